@@ -1,0 +1,47 @@
+"""Pixel grids and pixel conventions.
+
+One convention inside the library, kornia's: the centre of the top-left pixel is ``(0, 0)``, points are ``(x, y)``.
+Conversions to other conventions (COLMAP / D2-Net put the top-left pixel corner at ``(0, 0)``) live here and are
+used only where data enter or leave the library.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["grid_points", "grid_shape", "from_pixel_corner", "to_pixel_corner"]
+
+
+def grid_shape(height: int, width: int, stride: int) -> tuple[int, int]:
+    """Number of grid rows and columns of :func:`grid_points` for an image of ``height`` x ``width``."""
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    return max(0, (height - stride // 2 + stride - 1) // stride), max(0, (width - stride // 2 + stride - 1) // stride)
+
+
+def grid_points(
+    height: int, width: int, stride: int, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
+    """Integer pixel positions of a uniform grid: ``stride * i + stride // 2`` inside the image.
+
+    Grid points are integer pixels so that a descriptor sampled at one equals the dense map at that pixel, and two
+    images shifted by a multiple of ``stride`` share their grid.
+
+    Returns:
+        Points ``(x, y)`` in row-major order, shape :math:`(N, 2)` with ``N = rows * cols`` of :func:`grid_shape`.
+    """
+    rows, cols = grid_shape(height, width, stride)
+    ys = torch.arange(rows, device=device, dtype=dtype) * stride + stride // 2
+    xs = torch.arange(cols, device=device, dtype=dtype) * stride + stride // 2
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=-1)
+
+
+def from_pixel_corner(points: torch.Tensor) -> torch.Tensor:
+    """COLMAP / D2-Net coordinates (top-left pixel corner at 0) to kornia's pixel-centre coordinates."""
+    return points - 0.5
+
+
+def to_pixel_corner(points: torch.Tensor) -> torch.Tensor:
+    """Kornia's pixel-centre coordinates to COLMAP / D2-Net coordinates (top-left pixel corner at 0)."""
+    return points + 0.5

@@ -1,0 +1,80 @@
+"""HFFM, the high-level feature fusion module: spatial-pyramid average pooling fused pointwise with FEN's output."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["HFFM", "sample_upsampled"]
+
+
+def sample_upsampled(pooled: torch.Tensor, points: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Values of ``pooled`` bilinearly upsampled to ``height`` x ``width`` (``align_corners=False``), at ``points``.
+
+    Equals ``F.interpolate(pooled, (height, width), mode="bilinear")`` read at integer points, without building the
+    upsampled map.
+
+    Args:
+        pooled: small maps :math:`(B, C, h, w)`.
+        points: pixel positions ``(x, y)`` of the upsampled image :math:`(B, N, 2)`.
+
+    Returns:
+        :math:`(B, C, N, 1)`.
+    """
+    scale = points.new_tensor([width, height])
+    grid = (2.0 * (points + 0.5) / scale - 1.0).unsqueeze(2)
+    return F.grid_sample(pooled, grid, mode="bilinear", padding_mode="border", align_corners=False)
+
+
+class _ConvBNReLU(nn.Sequential):
+    def __init__(self, in_channels: int, out_channels: int) -> None:
+        super().__init__(nn.Conv2d(in_channels, out_channels, 1, bias=False), nn.BatchNorm2d(out_channels), nn.ReLU(True))
+
+
+class HFFM(nn.Module):
+    r"""Context descriptors from four average-pooling branches (PSMNet's SPP) fused with the low-level map.
+
+    Each branch averages ``d_low`` over ``k x k``-pixel cells anchored at the image origin (a last partial cell
+    averages what it covers, so any size from 1 x 1 works), maps it to ``branch_dim`` channels (1x1 conv, BN, ReLU)
+    and is upsampled bilinearly. The fusion of ``concat(d_low, branches)`` is pointwise (1x1 conv, BN, ReLU, 1x1
+    conv), which lets :class:`~rdn_kornia.models.RDN` evaluate it at N keypoints without the full map.
+
+    Args:
+        in_dim: channels of ``d_low``.
+        pool_sizes: the cell sizes in pixels.
+        branch_dim: channels of each branch.
+        out_dim: channels of ``d_high``.
+
+    Shape:
+        - Input: :math:`(B, in\_dim, H, W)`.
+        - Output: :math:`(B, out\_dim, H, W)`.
+    """
+
+    def __init__(
+        self, in_dim: int = 128, pool_sizes: tuple[int, ...] = (64, 32, 16, 8), branch_dim: int = 32, out_dim: int = 128
+    ) -> None:
+        super().__init__()
+        if not pool_sizes or min(pool_sizes) < 1:
+            raise ValueError(f"pool_sizes must be positive cell sizes, got {pool_sizes}")
+        self.pool_sizes = tuple(int(size) for size in pool_sizes)
+        self.branches = nn.ModuleList(_ConvBNReLU(in_dim, branch_dim) for _ in self.pool_sizes)
+        self.fusion = nn.Sequential(
+            _ConvBNReLU(in_dim + branch_dim * len(self.pool_sizes), out_dim), nn.Conv2d(out_dim, out_dim, 1)
+        )
+
+    def pool(self, d_low: torch.Tensor) -> list[torch.Tensor]:
+        """Branch maps at pooled resolution, :math:`(B, branch\\_dim, \\lceil H / k \\rceil, \\lceil W / k \\rceil)`."""
+        return [
+            branch(F.avg_pool2d(d_low, size, stride=size, ceil_mode=True))
+            for size, branch in zip(self.pool_sizes, self.branches)
+        ]
+
+    def fuse(self, d_low: torch.Tensor, upsampled: list[torch.Tensor]) -> torch.Tensor:
+        """Pointwise fusion of ``d_low`` :math:`(B, C, *)` with branch values at the same positions."""
+        return self.fusion(torch.cat([d_low, *upsampled], dim=1))
+
+    def forward(self, d_low: torch.Tensor) -> torch.Tensor:
+        size = d_low.shape[-2:]
+        upsampled = [F.interpolate(pooled, size, mode="bilinear", align_corners=False) for pooled in self.pool(d_low)]
+        return self.fuse(d_low, upsampled)

@@ -1,0 +1,122 @@
+"""RDN, the region-based descriptor network: ``L2(concat(d_low, d_high))``, 256-D per pixel or per keypoint."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..checks import check_image, check_points
+from .fen import FEN
+from .hffm import HFFM, sample_upsampled
+
+__all__ = ["RDN", "sample_descriptors"]
+
+
+def sample_descriptors(dense: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples of a dense descriptor map at sub-pixel points, re-normalised to unit length.
+
+    Points outside the image take the border value (as ``padding_mode="border"``).
+
+    Args:
+        dense: :math:`(B, D, H, W)`.
+        points: ``(x, y)`` in pixels, kornia's convention (top-left pixel centre at 0), :math:`(B, N, 2)`.
+
+    Returns:
+        :math:`(B, N, D)`.
+    """
+    height, width = dense.shape[-2:]
+    scale = points.new_tensor([max(width - 1, 1), max(height - 1, 1)])
+    grid = (2.0 * points / scale - 1.0).unsqueeze(2)
+    samples = F.grid_sample(dense, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    return F.normalize(samples.squeeze(-1).transpose(1, 2), dim=-1)
+
+
+class RDN(nn.Module):
+    r"""FEN (low-level, 128-D) + HFFM (context, 128-D) -> 256-D unit descriptors.
+
+    Two paths give the same descriptors: :meth:`forward` builds the dense map, :meth:`at_points` evaluates the
+    pointwise head only at the four pixels around each keypoint and interpolates, so it never materialises the
+    :math:`H \times W \times 256` map. At a keypoint both equal :func:`sample_descriptors` of the dense map.
+
+    Args:
+        mchan: FEN width multiplier (4 = R2D2 and the paper).
+        pool_sizes: HFFM's pooling cell sizes in pixels.
+
+    Example:
+        >>> rdn = RDN(mchan=1).eval()
+        >>> rdn(torch.rand(1, 3, 32, 48)).shape
+        torch.Size([1, 256, 32, 48])
+        >>> rdn.at_points(torch.rand(1, 3, 32, 48), torch.tensor([[[3.0, 4.5]]])).shape
+        torch.Size([1, 1, 256])
+    """
+
+    descriptor_dim: int = 256
+
+    def __init__(self, mchan: int = 4, pool_sizes: tuple[int, ...] = (64, 32, 16, 8)) -> None:
+        super().__init__()
+        self.fen = FEN(mchan=mchan, dim=128)
+        self.hffm = HFFM(in_dim=128, pool_sizes=pool_sizes, out_dim=128)
+
+    @property
+    def config(self) -> dict:
+        """The constructor arguments, stored beside the weights."""
+        return {"mchan": self.fen.mchan, "pool_sizes": list(self.hffm.pool_sizes)}
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        """Dense descriptors.
+
+        Args:
+            image: :math:`(B, 3, H, W)` RGB or :math:`(B, 1, H, W)` grey, float in [0, 1].
+
+        Returns:
+            :math:`(B, 256, H, W)`, unit length along dim 1.
+        """
+        check_image(image)
+        d_low = self.fen(image)
+        return F.normalize(torch.cat([d_low, self.hffm(d_low)], dim=1), dim=1)
+
+    def at_points(self, image: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """Descriptors at sub-pixel points, without the dense map.
+
+        Args:
+            image: :math:`(B, 3, H, W)` or :math:`(B, 1, H, W)`, float in [0, 1].
+            points: ``(x, y)`` in pixels, :math:`(B, N, 2)`.
+
+        Returns:
+            :math:`(B, N, 256)`, equal to ``sample_descriptors(self(image), points)``.
+        """
+        check_image(image)
+        check_points(points, image.shape[0])
+        batch, num_points = points.shape[:2]
+        height, width = image.shape[-2:]
+        if num_points == 0:
+            return image.new_zeros(batch, 0, self.descriptor_dim)
+        d_low_map = self.fen(image)
+
+        # the 4 integer neighbours of each point, clamped as grid_sample's border padding does
+        limit = points.new_tensor([width - 1, height - 1])
+        points = torch.minimum(points.clamp(min=0), limit)
+        corner0 = torch.minimum(points.floor(), limit)
+        weight = points - corner0
+        corner1 = torch.minimum(corner0 + 1, limit)
+        neighbours = torch.stack(
+            [
+                corner0,
+                torch.stack([corner1[..., 0], corner0[..., 1]], -1),
+                torch.stack([corner0[..., 0], corner1[..., 1]], -1),
+                corner1,
+            ],
+            dim=2,
+        ).reshape(batch, 4 * num_points, 2)
+        wx, wy = weight[..., 0], weight[..., 1]
+        weights = torch.stack([(1 - wx) * (1 - wy), wx * (1 - wy), (1 - wx) * wy, wx * wy], dim=2)
+
+        index = (neighbours[..., 1] * width + neighbours[..., 0]).long()
+        d_low = torch.gather(d_low_map.flatten(2), 2, index.unsqueeze(1).expand(-1, d_low_map.shape[1], -1))
+        d_low = d_low.unsqueeze(-1)  # (B, 128, 4N, 1)
+        branches = [sample_upsampled(pooled, neighbours, height, width) for pooled in self.hffm.pool(d_low_map)]
+        descriptors = F.normalize(torch.cat([d_low, self.hffm.fuse(d_low, branches)], dim=1), dim=1)
+
+        descriptors = descriptors.squeeze(-1).transpose(1, 2).reshape(batch, num_points, 4, self.descriptor_dim)
+        return F.normalize((descriptors * weights.unsqueeze(-1)).sum(dim=2), dim=-1)

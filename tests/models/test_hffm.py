@@ -1,0 +1,42 @@
+import pytest
+import torch
+import torch.nn.functional as F
+
+from rdn_kornia.models import HFFM
+from rdn_kornia.models.hffm import sample_upsampled
+
+
+@pytest.mark.parametrize("size", [(1, 1), (7, 5), (63, 64), (65, 100), (130, 70)])
+def test_any_size_from_one_pixel(size):
+    out = HFFM(in_dim=16, branch_dim=4, out_dim=8).eval()(torch.rand(2, 16, *size))
+    assert out.shape == (2, 8, *size)
+    assert torch.isfinite(out).all()
+
+
+def test_partial_cells_average_what_they_cover():
+    hffm = HFFM(in_dim=1, pool_sizes=(64, 8), branch_dim=1, out_dim=1)
+    d_low = torch.rand(1, 1, 70, 20)
+    torch.nn.init.ones_(hffm.branches[0][0].weight)
+    pooled_64 = F.avg_pool2d(d_low, 64, stride=64, ceil_mode=True)
+    assert pooled_64.shape[-2:] == (2, 1)
+    assert torch.allclose(pooled_64[0, 0, 0, 0], d_low[0, 0, :64, :].mean())
+    assert torch.allclose(pooled_64[0, 0, 1, 0], d_low[0, 0, 64:, :].mean())
+    assert [p.shape[-2:] for p in hffm.pool(d_low)] == [(2, 1), (9, 3)]
+
+
+def test_upsampled_samples_equal_interpolation():
+    pooled = torch.rand(2, 3, 4, 5)
+    height, width = 29, 37
+    dense = F.interpolate(pooled, (height, width), mode="bilinear", align_corners=False)
+    points = torch.stack(torch.meshgrid(torch.arange(width), torch.arange(height), indexing="xy"), -1).reshape(1, -1, 2)
+    samples = sample_upsampled(pooled, points.float().expand(2, -1, -1), height, width)
+    assert torch.allclose(samples[..., 0], dense.flatten(2), atol=1e-6)
+
+
+def test_context_reaches_beyond_the_local_window():
+    """A change far from a pixel (outside FEN's receptive field, inside its 64-px cell) moves d_high there."""
+    hffm = HFFM(in_dim=4, branch_dim=4, out_dim=4).eval()
+    d_low = torch.rand(1, 4, 64, 64)
+    changed = d_low.clone()
+    changed[..., 60:, 60:] += 1.0
+    assert not torch.allclose(hffm(d_low)[..., 2, 2], hffm(changed)[..., 2, 2])

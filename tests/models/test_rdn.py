@@ -1,0 +1,70 @@
+import pytest
+import torch
+
+from rdn_kornia.models import RDN, sample_descriptors
+
+
+@pytest.fixture(scope="module")
+def rdn() -> RDN:
+    torch.manual_seed(0)
+    return RDN(mchan=1).eval()
+
+
+@pytest.mark.parametrize("size", [(1, 1), (9, 13), (70, 45)])
+def test_dense_descriptors_are_unit_norm(rdn, size):
+    with torch.no_grad():
+        dense = rdn(torch.rand(2, 3, *size))
+    assert dense.shape == (2, 256, *size)
+    assert torch.allclose(dense.norm(dim=1), torch.ones(2, *size), atol=1e-5)
+
+
+@pytest.mark.parametrize("size", [(40, 56), (67, 33)])
+def test_at_points_equals_sampled_dense_map(rdn, size):
+    height, width = size
+    image = torch.rand(2, 3, height, width)
+    subpixel = torch.rand(2, 40, 2) * torch.tensor([width - 1.0, height - 1.0])
+    integer = subpixel.round()
+    outside = torch.tensor([[[-3.0, 2.0], [width + 4.0, height - 1.5]]]).expand(2, -1, -1)
+    points = torch.cat([subpixel, integer, outside], dim=1)
+    with torch.no_grad():
+        dense = rdn(image)
+        sparse = rdn.at_points(image, points)
+    assert sparse.shape == (2, 82, 256)
+    assert torch.allclose(sparse, sample_descriptors(dense, points), atol=1e-5)
+    assert torch.allclose(sparse.norm(dim=-1), torch.ones(2, 82), atol=1e-5)
+    # at an integer pixel the descriptor is exactly the dense map's
+    index = integer[0].long()
+    assert torch.allclose(sparse[0, 40:80], dense[0, :, index[:, 1], index[:, 0]].T, atol=1e-6)
+
+
+def test_subpixel_descriptor_differs_from_nearest_pixel(rdn):
+    image = torch.rand(1, 3, 32, 32)
+    with torch.no_grad():
+        a, b = rdn.at_points(image, torch.tensor([[[10.0, 10.0], [10.5, 10.0]]]))[0]
+    assert not torch.allclose(a, b, atol=1e-3)
+
+
+def test_zero_points_give_empty_descriptors(rdn):
+    assert rdn.at_points(torch.rand(2, 3, 16, 16), torch.zeros(2, 0, 2)).shape == (2, 0, 256)
+
+
+@pytest.mark.parametrize(
+    ("image", "error", "message"),
+    [
+        (torch.rand(3, 16, 16), ValueError, "rank 3"),
+        (torch.rand(1, 2, 16, 16), ValueError, "1 \\(grey\\) or 3 \\(RGB\\) channels, got 2"),
+        (torch.randint(0, 255, (1, 3, 16, 16), dtype=torch.uint8), TypeError, "dtype torch.uint8"),
+        (torch.rand(1, 3, 0, 16), ValueError, "empty"),
+        (torch.full((1, 3, 16, 16), float("nan")), ValueError, "NaN or Inf"),
+    ],
+)
+def test_bad_images_are_refused(rdn, image, error, message):
+    with pytest.raises(error, match=message):
+        rdn(image)
+    with pytest.raises(error, match=message):
+        rdn.at_points(image, torch.zeros(1, 1, 2))
+
+
+def test_bad_points_are_refused(rdn):
+    with pytest.raises(ValueError, match="shape \\(1, N, 2\\)"):
+        rdn.at_points(torch.rand(1, 3, 16, 16), torch.zeros(1, 5, 3))

@@ -1,0 +1,119 @@
+import kornia.feature as KF
+import pytest
+import torch
+from kornia.geometry.ransac import RANSAC
+
+from rdn_kornia import DenseGridDetector, RDNDescriptor, RDNFeature
+
+
+@pytest.fixture(scope="module")
+def feature() -> RDNFeature:
+    torch.manual_seed(0)
+    return RDNFeature(stride=8, mchan=1).eval()
+
+
+def test_grid_keypoints_are_cell_centres():
+    lafs, responses = DenseGridDetector(stride=8)(torch.rand(2, 3, 20, 33))
+    centers = KF.get_laf_center(lafs)
+    assert lafs.shape == (2, 2 * 4, 2, 3) and responses.shape == (2, 8)  # rows at y = 4, 12; columns at x = 4..28
+    assert centers[0, :4].tolist() == [[4, 4], [12, 4], [20, 4], [28, 4]]
+    assert torch.allclose(KF.get_laf_scale(lafs), torch.full((2, 8, 1, 1), 8.0))
+    assert torch.allclose(KF.get_laf_orientation(lafs), torch.zeros(2, 8, 1))
+
+
+def test_border_and_max_keypoints():
+    assert DenseGridDetector(stride=8, border=5)(torch.rand(1, 1, 32, 32))[0].shape[1] == 4
+    lafs, _ = DenseGridDetector(stride=4, max_keypoints=100)(torch.rand(1, 1, 64, 96))
+    assert 80 <= lafs.shape[1] <= 100
+    x = KF.get_laf_center(lafs)[0, :, 0].unique()
+    assert torch.allclose(x.diff(), x.diff()[:1].expand_as(x.diff()))  # still evenly spaced
+
+
+def test_mask_zeroes_the_masked_slots():
+    mask = torch.ones(1, 1, 32, 32)
+    mask[..., :16, :] = 0
+    lafs, responses = DenseGridDetector(stride=8)(torch.rand(1, 3, 32, 32), mask)
+    assert KF.laf_is_filled(lafs).sum() == 8 and responses.sum() == 8
+
+
+def test_local_feature_composition_matches_rdn_feature(feature):
+    image = torch.rand(1, 3, 48, 64)
+    composed = KF.LocalFeature(feature.detector, feature.descriptor)
+    lafs, responses, descs = composed(image)
+    lafs2, responses2, descs2 = feature(image)
+    assert descs.shape == (1, 48, 256) and responses.shape == (1, 48)
+    KF.laf.KORNIA_CHECK_LAF(lafs)
+    assert torch.equal(lafs, lafs2) and torch.allclose(descs, descs2)
+    assert torch.allclose(descs.norm(dim=-1), torch.ones(1, 48), atol=1e-5)
+
+
+def test_descriptor_refuses_bad_lafs(feature):
+    with pytest.raises(Exception, match="LAF|shape"):
+        feature.descriptor(torch.rand(1, 3, 16, 16), torch.zeros(1, 4, 3, 3))
+    with pytest.raises(ValueError, match="batch size"):
+        feature.descriptor(torch.rand(2, 3, 16, 16), torch.zeros(1, 4, 2, 3))
+
+
+def test_too_small_image_gives_no_keypoints(feature):
+    lafs, responses, descs = feature(torch.rand(2, 3, 3, 3))
+    assert lafs.shape == (2, 0, 2, 3) and descs.shape == (2, 0, 256)
+
+
+def shifted_pair(photo: torch.Tensor, dx: int, dy: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two 160x192 crops of a photo, the second's content shifted by (dx, dy) (multiples of the stride)."""
+    image0 = photo[..., 200:360, 180:372]
+    image1 = photo[..., 200 - dy : 360 - dy, 180 - dx : 372 - dx]
+    return image0, image1
+
+
+@pytest.mark.parametrize(
+    ("matcher", "min_correct"),
+    # plain NN also matches the ~13 % of grid points that left the view, so its bar is lower
+    [(KF.DescriptorMatcher("nn"), 0.45)]
+    + [(KF.DescriptorMatcher(mode), 0.6) for mode in ("mnn", "snn", "smnn")]
+    + [(KF.DescriptorMatcher("smnn", 0.95), 0.6)],
+)
+def test_local_feature_matcher_recovers_integer_shift(feature, photo, matcher, min_correct):
+    """Random weights already match a shifted copy: the grids coincide and the descriptors are deterministic."""
+    image0, image1 = shifted_pair(photo, 16, 8)
+    with torch.no_grad():
+        out = KF.LocalFeatureMatcher(feature, matcher)({"image0": image0, "image1": image1})
+    assert len(out["keypoints0"]) > 10
+    correct = (out["keypoints1"] - out["keypoints0"] - torch.tensor([16.0, 8.0])).norm(dim=-1) < 0.5
+    assert correct.float().mean() > min_correct
+
+
+def test_ransac_homography_of_shift(feature, photo):
+    image0, image1 = shifted_pair(photo, 16, 8)
+    with torch.no_grad():
+        out = KF.LocalFeatureMatcher(feature, KF.DescriptorMatcher("mnn"))({"image0": image0, "image1": image1})
+    homography, inliers = RANSAC("homography", inl_th=1.0)(out["keypoints0"], out["keypoints1"])
+    assert inliers.sum() > 20
+    assert torch.allclose(homography / homography[2, 2], torch.tensor([[1, 0, 16], [0, 1, 8], [0, 0, 1.0]]), atol=0.05)
+
+
+def test_geometry_aware_matchers(feature, photo):
+    image0, image1 = shifted_pair(photo, 16, 8)
+    with torch.no_grad():
+        lafs0, _, descs0 = feature(image0)
+        lafs1, _, descs1 = feature(image1)
+    for matcher in (KF.GeometryAwareDescriptorMatcher("fginn"), KF.GeometryAwareDescriptorMatcher("adalam")):
+        _, indices = matcher(descs0[0], descs1[0], lafs0, lafs1)
+        assert indices.ndim == 2 and indices.shape[1] == 2 and len(indices) > 0
+    _, indices = KF.match_adalam(descs0[0], descs1[0], lafs0, lafs1, hw1=image0.shape[-2:], hw2=image1.shape[-2:])
+    shift = KF.get_laf_center(lafs1)[0, indices[:, 1]] - KF.get_laf_center(lafs0)[0, indices[:, 0]]
+    assert ((shift - torch.tensor([16.0, 8.0])).norm(dim=-1) < 0.5).float().mean() > 0.6
+
+
+def test_grey_input(feature):
+    image = torch.rand(1, 1, 32, 32)
+    assert torch.allclose(feature(image)[2], feature(image.repeat(1, 3, 1, 1))[2], atol=1e-6)
+
+
+def test_descriptor_dense_and_sample_agree(feature):
+    image = torch.rand(1, 3, 40, 40)
+    lafs, _ = feature.detector(image)
+    with torch.no_grad():
+        sparse = feature.descriptor(image, lafs)
+        dense = feature.descriptor.dense(image)
+    assert torch.allclose(sparse, RDNDescriptor.sample(dense, KF.get_laf_center(lafs)), atol=1e-5)
