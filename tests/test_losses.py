@@ -1,0 +1,84 @@
+import pytest
+import torch
+import torch.nn.functional as F
+
+from rdn_kornia.geometry import grid_points
+from rdn_kornia.losses import TripletMarginRankingLoss
+
+SIZE, STRIDE = 64, 8  # an 8 x 8 loss grid
+
+
+def cell_coded_maps() -> torch.Tensor:
+    """A (1, 64, 64, 64) map whose descriptor at each pixel is the one-hot code of its 8x8 cell: all cells orthogonal."""
+    cell = torch.arange(SIZE) // STRIDE
+    index = cell[:, None] * (SIZE // STRIDE) + cell[None, :]
+    return F.one_hot(index, 64).permute(2, 0, 1)[None].float()
+
+
+def identity_correspondences() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    points = grid_points(SIZE, SIZE, STRIDE)[None]
+    return points, points.clone(), torch.ones(1, points.shape[1], dtype=torch.bool)
+
+
+def loss_fn(**kwargs) -> TripletMarginRankingLoss:
+    return TripletMarginRankingLoss(loss_stride=STRIDE, min_correspondences=16, **kwargs)
+
+
+def test_zero_when_positives_beat_negatives_by_the_margin():
+    maps = cell_coded_maps()
+    assert loss_fn()(maps, maps.clone(), *identity_correspondences()) == 0.0
+
+
+def test_positive_when_a_negative_equals_the_anchor():
+    maps0, maps1 = cell_coded_maps(), cell_coded_maps()
+    maps1[:, :, 60, 60] = maps0[:, :, 4, 4]  # the far corner cell of image 1 now looks like anchor 0
+    points0, points1, valid = identity_correspondences()
+    valid[0, 63] = False  # the correspondence whose positive was overwritten
+    # anchor 0 gets relu(1 + 0 - 0) = 1, the 62 others 0
+    assert loss_fn()(maps0, maps1, points0, points1, valid) == pytest.approx(1.0 / 63.0)
+
+
+def test_safe_radius_excludes_the_neighbours_of_the_match():
+    maps0, maps1 = cell_coded_maps(), cell_coded_maps()
+    maps1[:, :, 12, 12] = maps0[:, :, 4, 4]  # one cell from the true match of anchor (4, 4)
+    points0, points1, valid = identity_correspondences()
+    valid[0, 9] = False  # the correspondence whose positive was overwritten
+    assert loss_fn(safe_radius=1)(maps0, maps1, points0, points1, valid) == 0.0
+    assert loss_fn(safe_radius=0)(maps0, maps1, points0, points1, valid) == pytest.approx(1.0 / 63.0)
+
+
+def test_positive_is_sampled_at_subpixel_positions():
+    maps = cell_coded_maps()
+    points0, points1, valid = identity_correspondences()
+    # half-way between two cells the positive mixes both codes: cos = 1/sqrt(2), so d_pos = 2 - sqrt(2), while
+    # every negative is orthogonal (distance 2): the term is relu(margin + 2 - sqrt(2) - 2)
+    shifted = points1 + torch.tensor([3.5, 0.0])
+    loss = TripletMarginRankingLoss(margin=2.0, safe_radius=4, loss_stride=STRIDE, min_correspondences=1)
+    value = loss.pair_loss(maps[0], maps[0], points0[0, :1], shifted[0, :1])
+    assert value == pytest.approx(2.0 - 2.0**0.5, abs=1e-5)
+    assert loss.pair_loss(maps[0], maps[0], points0[0, :1], points1[0, :1] + 8.0) > 0
+
+
+def test_gradients_reach_both_images():
+    maps0 = F.normalize(torch.randn(2, 16, SIZE, SIZE), dim=1).requires_grad_()
+    maps1 = F.normalize(torch.randn(2, 16, SIZE, SIZE), dim=1).requires_grad_()
+    points0, points1, valid = identity_correspondences()
+    loss = loss_fn()(maps0, maps1, points0.expand(2, -1, -1), (points1 + 0.3).expand(2, -1, -1), valid.expand(2, -1))
+    loss.backward()
+    assert loss > 0 and maps0.grad.abs().sum() > 0 and maps1.grad.abs().sum() > 0
+
+
+def test_pairs_without_enough_correspondences_contribute_nothing():
+    maps0 = F.normalize(torch.randn(2, 16, SIZE, SIZE), dim=1).requires_grad_()
+    maps1 = maps0.detach().clone()
+    points0, points1, valid = identity_correspondences()
+    valid = valid.expand(2, -1).clone()
+    valid[1, 10:] = False  # pair 1 keeps 10 < 16 correspondences
+    both = loss_fn()(maps0, maps1, points0.expand(2, -1, -1), points1.expand(2, -1, -1), valid)
+    first = loss_fn()(maps0[:1], maps1[:1], points0, points1, valid[:1])
+    assert torch.allclose(both, first)
+
+    valid[:] = False
+    empty = loss_fn()(maps0, maps1, points0.expand(2, -1, -1), points1.expand(2, -1, -1), valid)
+    empty.backward()
+    assert empty == 0.0 and torch.isfinite(maps0.grad).all()
