@@ -4,6 +4,7 @@ import torch.nn.functional as F
 
 from rdn_kornia.geometry import grid_points
 from rdn_kornia.losses import TripletMarginRankingLoss
+from rdn_kornia.models import sample_descriptors
 
 SIZE, STRIDE = 64, 8  # an 8 x 8 loss grid
 
@@ -20,8 +21,26 @@ def identity_correspondences() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor
     return points, points.clone(), torch.ones(1, points.shape[1], dtype=torch.bool)
 
 
-def loss_fn(**kwargs) -> TripletMarginRankingLoss:
-    return TripletMarginRankingLoss(loss_stride=STRIDE, min_correspondences=16, **kwargs)
+class DenseLoss(TripletMarginRankingLoss):
+    """The loss on dense maps: anchors, positives and grid candidates sampled bilinearly from them."""
+
+    def forward(self, maps0, maps1, points0, points1, valid):
+        grid = grid_points(*maps0.shape[-2:], STRIDE)
+        grid_b = grid[None].expand(maps0.shape[0], -1, -1)
+        return super().forward(
+            sample_descriptors(maps0, points0),
+            sample_descriptors(maps1, points1),
+            sample_descriptors(maps0, grid_b),
+            sample_descriptors(maps1, grid_b),
+            points0,
+            points1,
+            grid,
+            valid,
+        )
+
+
+def loss_fn(**kwargs) -> DenseLoss:
+    return DenseLoss(loss_stride=STRIDE, min_correspondences=16, **kwargs)
 
 
 def test_zero_when_positives_beat_negatives_by_the_margin():
@@ -53,10 +72,10 @@ def test_positive_is_sampled_at_subpixel_positions():
     # half-way between two cells the positive mixes both codes: cos = 1/sqrt(2), so d_pos = 2 - sqrt(2), while
     # every negative is orthogonal (distance 2): the term is relu(margin + 2 - sqrt(2) - 2)
     shifted = points1 + torch.tensor([3.5, 0.0])
-    loss = TripletMarginRankingLoss(margin=2.0, safe_radius=4, loss_stride=STRIDE, min_correspondences=1)
-    value = loss.pair_loss(maps[0], maps[0], points0[0, :1], shifted[0, :1])
+    loss = DenseLoss(margin=2.0, safe_radius=4, loss_stride=STRIDE, min_correspondences=1)
+    value = loss(maps, maps, points0[:, :1], shifted[:, :1], valid[:, :1])
     assert value == pytest.approx(2.0 - 2.0**0.5, abs=1e-5)
-    assert loss.pair_loss(maps[0], maps[0], points0[0, :1], points1[0, :1] + 8.0) > 0
+    assert loss(maps, maps, points0[:, :1], points1[:, :1] + 8.0, valid[:, :1]) > 0
 
 
 def test_gradients_reach_both_images():

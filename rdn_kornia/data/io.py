@@ -38,7 +38,7 @@ def read_image(path: str | Path) -> torch.Tensor:
         raise FileNotFoundError(f"image file not found: {path}")
     try:
         with Image.open(path) as image:
-            array = np.asarray(image.convert("RGB"))
+            array = np.array(image.convert("RGB"))
     except (UnidentifiedImageError, OSError, SyntaxError) as error:
         raise ValueError(f"cannot read image {path}: {error}") from error
     return to_tensor(array)

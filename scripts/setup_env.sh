@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Create (or reuse) .venv and install rdn_kornia into it. Sourced by main.sh and test.sh.
+# torch is installed first, pinned by TORCH_SPEC (default: torch==2.13.0, a CPU build on our machines), so that the
+# package's `torch>=2.4` requirement is already met and pip pulls no multi-GB CUDA build. Users with GPUs can set
+# TORCH_SPEC to the build they want (or pre-install torch) before running.
+set -euo pipefail
+VENV=${VENV:-.venv}
+[ -x "$VENV/bin/python" ] || python3 -m venv "$VENV"
+. "$VENV/bin/activate"
+python -m pip install -q --upgrade pip
+python -c "import torch" 2>/dev/null || python -m pip install -q "${TORCH_SPEC:-torch==2.13.0}"
+python -m pip install -q -e ".[${EXTRAS:-dev}]"
