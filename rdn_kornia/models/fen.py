@@ -23,9 +23,13 @@ class FEN(nn.Module):
     2x2 dilated convs), so an R2D2 checkpoint loads with :func:`load_r2d2_weights`. The output is L2-normalised per
     pixel, as R2D2's descriptor. Receptive field: 51 px.
 
+    In eval mode an image larger than ``tile_size`` is processed in tiles that overlap by half the receptive field
+    (25 px), which bounds the activation memory by the tile and gives the same output as the whole image at once.
+
     Args:
         mchan: width multiplier; 4 is R2D2's and the paper's.
         dim: output descriptor size.
+        tile_size: the side of the tiles (without overlap) in eval mode; ``None`` never tiles.
 
     Shape:
         - Input: :math:`(B, 3, H, W)` RGB or :math:`(B, 1, H, W)` grey, float in [0, 1].
@@ -38,12 +42,15 @@ class FEN(nn.Module):
 
     receptive_field: int = 51
 
-    def __init__(self, mchan: int = 4, dim: int = 128) -> None:
+    def __init__(self, mchan: int = 4, dim: int = 128, tile_size: int | None = 1024) -> None:
         super().__init__()
         if mchan < 1:
             raise ValueError(f"mchan must be >= 1, got {mchan}")
+        if tile_size is not None and tile_size < 1:
+            raise ValueError(f"tile_size must be >= 1 or None, got {tile_size}")
         self.mchan = mchan
         self.dim = dim
+        self.tile_size = tile_size
         # (out channels, kernel, dilation, batch norm, relu), in R2D2's order
         layout = [
             (8 * mchan, 3, 1, True, True),
@@ -73,8 +80,27 @@ class FEN(nn.Module):
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         if image.shape[1] == 1:
             image = image.expand(-1, 3, -1, -1)
-        features = self.ops((image - self.rgb_mean) / self.rgb_std)
-        return F.normalize(features, dim=1)
+        height, width = image.shape[-2:]
+        if self.training or self.tile_size is None or max(height, width) <= self.tile_size:
+            return self._describe(image)
+        return self._describe_tiled(image, self.tile_size)
+
+    def _describe(self, image: torch.Tensor) -> torch.Tensor:
+        return F.normalize(self.ops((image - self.rgb_mean) / self.rgb_std), dim=1)
+
+    def _describe_tiled(self, image: torch.Tensor, tile: int) -> torch.Tensor:
+        # zero padding at a tile's edge reaches at most half the receptive field into the tile's output
+        margin = self.receptive_field // 2
+        batch, _, height, width = image.shape
+        output = image.new_empty(batch, self.dim, height, width)
+        for top in range(0, height, tile):
+            for left in range(0, width, tile):
+                bottom, right = min(top + tile, height), min(left + tile, width)
+                y0, x0 = max(top - margin, 0), max(left - margin, 0)
+                y1, x1 = min(bottom + margin, height), min(right + margin, width)
+                features = self._describe(image[..., y0:y1, x0:x1])
+                output[..., top:bottom, left:right] = features[..., top - y0 : bottom - y0, left - x0 : right - x0]
+        return output
 
 
 def load_r2d2_weights(fen: FEN, path: str | Path) -> FEN:

@@ -42,6 +42,7 @@ class RDN(nn.Module):
     Args:
         mchan: FEN width multiplier (4 = R2D2 and the paper).
         pool_sizes: HFFM's pooling cell sizes in pixels.
+        tile_size: FEN's tile side in eval mode (see :class:`FEN`); ``None`` never tiles.
 
     Example:
         >>> rdn = RDN(mchan=1).eval()
@@ -53,9 +54,11 @@ class RDN(nn.Module):
 
     descriptor_dim: int = 256
 
-    def __init__(self, mchan: int = 4, pool_sizes: tuple[int, ...] = (64, 32, 16, 8)) -> None:
+    def __init__(
+        self, mchan: int = 4, pool_sizes: tuple[int, ...] = (64, 32, 16, 8), tile_size: int | None = 1024
+    ) -> None:
         super().__init__()
-        self.fen = FEN(mchan=mchan, dim=128)
+        self.fen = FEN(mchan=mchan, dim=128, tile_size=tile_size)
         self.hffm = HFFM(in_dim=128, pool_sizes=pool_sizes, out_dim=128)
 
     @property

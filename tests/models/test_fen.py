@@ -99,3 +99,22 @@ def test_load_r2d2_missing_or_corrupt_file(tmp_path):
     corrupt.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="corrupt.pt"):
         load_r2d2_weights(FEN(mchan=1), corrupt)
+
+
+@pytest.mark.parametrize("tile_size", [16, 40, 64])
+def test_tiled_output_equals_whole_image(tile_size):
+    fen = FEN(mchan=1, tile_size=None).eval()
+    image = torch.rand(1, 3, 101, 75)
+    with torch.no_grad():
+        whole = fen(image)
+        fen.tile_size = tile_size
+        tiled = fen(image)
+    assert torch.allclose(tiled, whole, atol=1e-5)
+
+
+def test_training_mode_never_tiles():
+    fen = FEN(mchan=1, tile_size=16).train()
+    image = torch.rand(2, 3, 40, 40)
+    whole = FEN(mchan=1, tile_size=None).train()
+    whole.load_state_dict(fen.state_dict())
+    assert torch.allclose(fen(image), whole(image), atol=1e-6)
