@@ -1,0 +1,244 @@
+"""Lightning data modules for the two training sources: homography pairs from photos, and MegaDepth.
+
+Redrawing training pairs every epoch: both datasets draw all randomness from ``(seed, epoch, index)``, and the
+training loader's sampler is an :class:`EpochSampler`, whose ``set_epoch`` (which Lightning calls on the train
+sampler before every epoch) also sets the dataset's epoch. The data loaders are built once (Lightning caches them
+with its default ``reload_dataloaders_every_n_epochs=0``), and nothing has to be added to the model or the
+callbacks. Workers are not persistent, so every epoch's workers start from the dataset with its new epoch.
+A resumed run builds its loader and starts the first epoch's workers before Lightning calls ``set_epoch``, so
+``train_dataloader`` sets the trainer's current epoch itself. Validation loaders keep epoch 0: the same pairs in
+every validation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import lightning
+import numpy as np
+import torch.distributed
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+
+from .builtin import builtin_images
+from .homography import HomographyPairDataset, list_images
+from .megadepth import MegaDepthPairDataset
+
+__all__ = ["EpochSampler", "HomographyDataModule", "MegaDepthDataModule"]
+
+
+class EpochSampler(DistributedSampler):
+    """A shuffling sampler that passes every ``set_epoch`` on to its dataset, so the dataset redraws its pairs.
+
+    It is a :class:`~torch.utils.data.DistributedSampler` so that Lightning keeps it under DDP (each rank takes its
+    share of the indices; every rank's dataset draws the same pairs) instead of wrapping it in a sampler that would
+    not pass the epoch on. Without an initialised process group it is a plain shuffling sampler over all indices.
+
+    Args:
+        dataset: a dataset with a ``set_epoch(epoch)`` method.
+        shuffle: whether to visit the indices in a new random order every epoch.
+        seed: the seed of the order.
+    """
+
+    def __init__(self, dataset: Dataset, shuffle: bool = True, seed: int = 0) -> None:
+        distributed = torch.distributed.is_available() and torch.distributed.is_initialized()
+        super().__init__(
+            dataset,
+            num_replicas=None if distributed else 1,
+            rank=None if distributed else 0,
+            shuffle=shuffle,
+            seed=seed,
+        )
+
+    def set_epoch(self, epoch: int) -> None:
+        super().set_epoch(epoch)
+        self.dataset.set_epoch(epoch)
+
+
+def _split_evenly(paths: list, val_fraction: float) -> tuple[list, list]:
+    """Disjoint (train, val) lists: ``val_fraction`` of ``paths``, evenly spaced over the sorted list, validate.
+
+    The split depends only on the file list, not on any seed, so runs with different seeds never validate on an
+    image that another run trained on; even spacing spreads validation over the subfolders.
+    """
+    if not 0 < val_fraction < 1:
+        raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
+    if len(paths) < 2:
+        raise ValueError(f"need at least 2 images to split into train and validation, got {len(paths)}")
+    count = min(len(paths) - 1, max(1, round(val_fraction * len(paths))))
+    val_index = set(np.linspace(0, len(paths) - 1, count).round().astype(int).tolist())
+    train = [path for index, path in enumerate(paths) if index not in val_index]
+    val = [path for index, path in enumerate(paths) if index in val_index]
+    return train, val
+
+
+class _PairDataModule(lightning.LightningDataModule):
+    """The loaders both data modules share; subclasses build ``self.train_set`` and ``self.val_set`` in setup."""
+
+    def __init__(self, batch_size: int, num_workers: int, seed: int) -> None:
+        super().__init__()
+        self.batch_size = batch_size
+        self.num_workers = num_workers
+        self.seed = seed
+        self.train_set: Dataset | None = None
+        self.val_set: Dataset | None = None
+
+    def train_dataloader(self) -> DataLoader:
+        sampler = EpochSampler(self.train_set, shuffle=True, seed=self.seed)
+        if self.trainer is not None:
+            sampler.set_epoch(self.trainer.current_epoch)
+        return DataLoader(
+            self.train_set,
+            batch_size=self.batch_size,
+            sampler=sampler,
+            num_workers=self.num_workers,
+            persistent_workers=False,
+        )
+
+    def val_dataloader(self) -> DataLoader:
+        return DataLoader(self.val_set, batch_size=self.batch_size, shuffle=False, num_workers=self.num_workers)
+
+
+class HomographyDataModule(_PairDataModule):
+    """Homography pairs (:class:`~rdn_kornia.data.homography.HomographyPairDataset`) for training and validation.
+
+    Without ``image_dir`` it uses the built-in photos' fixed split (:mod:`rdn_kornia.data.builtin`). With a folder,
+    its images (found recursively) are split once: ``val_fraction`` of them, evenly spaced in sorted order, are
+    the validation images, the others train.
+
+    Args:
+        image_dir: a folder of photos, or ``None`` for the built-in photos.
+        crop_size: the side of both views.
+        loss_stride: the spacing of the anchor grid.
+        batch_size: pairs per batch.
+        num_workers: data loader worker processes.
+        train_pairs: training pairs per epoch.
+        val_pairs: validation pairs (the same every time).
+        val_fraction: the share of a folder's images that validate.
+        seed: the seed of all draws (validation stays at epoch 0, so its pairs are fixed).
+        photometric: whether each view gets a random photometric change.
+        max_angle_deg: see :func:`~rdn_kornia.data.homography.random_homography`.
+        min_scale: the smallest zoom factor.
+        max_scale: the largest zoom factor.
+        perspective: see :func:`~rdn_kornia.data.homography.random_homography`.
+        max_corner_shift: see :func:`~rdn_kornia.data.homography.random_homography`.
+        max_translation: see :func:`~rdn_kornia.data.homography.random_homography`.
+    """
+
+    def __init__(
+        self,
+        image_dir: str | None = None,
+        crop_size: int = 256,
+        loss_stride: int = 8,
+        batch_size: int = 1,
+        num_workers: int = 0,
+        train_pairs: int = 1000,
+        val_pairs: int = 60,
+        val_fraction: float = 0.2,
+        seed: int = 0,
+        photometric: bool = True,
+        max_angle_deg: float = 30.0,
+        min_scale: float = 0.7,
+        max_scale: float = 1.4,
+        perspective: float = 0.2,
+        max_corner_shift: float = 0.05,
+        max_translation: float = 0.1,
+    ) -> None:
+        super().__init__(batch_size, num_workers, seed)
+        self.save_hyperparameters()
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_set is not None:
+            return
+        hp = self.hparams
+        if hp.image_dir is None:
+            train_images = [image for _, image in builtin_images("train")]
+            val_images = [image for _, image in builtin_images("val")]
+        else:
+            train_images, val_images = _split_evenly(list_images(hp.image_dir), hp.val_fraction)
+
+        def dataset(images: list, pairs: int) -> HomographyPairDataset:
+            return HomographyPairDataset(
+                images,
+                crop_size=hp.crop_size,
+                loss_stride=hp.loss_stride,
+                pairs_per_epoch=pairs,
+                seed=hp.seed,
+                photometric=hp.photometric,
+                max_angle_deg=hp.max_angle_deg,
+                scale_range=(hp.min_scale, hp.max_scale),
+                perspective=hp.perspective,
+                max_corner_shift=hp.max_corner_shift,
+                max_translation=hp.max_translation,
+            )
+
+        self.train_set = dataset(train_images, hp.train_pairs)
+        self.val_set = dataset(val_images, hp.val_pairs)
+
+
+class MegaDepthDataModule(_PairDataModule):
+    """MegaDepth pairs (:class:`~rdn_kornia.data.megadepth.MegaDepthPairDataset`) for training and validation.
+
+    Args:
+        root: the MegaDepth root.
+        train_scenes: a scene list file (D2-Net's ``train_scenes.txt``) or scene names.
+        val_scenes: a scene list file (D2-Net's ``valid_scenes.txt``) or scene names.
+        scene_info_dir: the folder of scene infos; default ``<root>/scene_info``.
+        crop_size: the side of both crops.
+        loss_stride: the spacing of the anchor grid.
+        batch_size: pairs per batch.
+        num_workers: data loader worker processes.
+        pairs_per_scene: training pairs per scene and epoch.
+        val_pairs_per_scene: validation pairs per scene (the same every time).
+        min_overlap: the smallest overlap of a pair.
+        max_overlap: the largest overlap of a pair.
+        max_scale_ratio: the largest scale ratio of a pair (``inf``: no limit).
+        max_depth_error: the depth consistency threshold in SfM units.
+        seed: the seed of all draws (validation stays at epoch 0, so its pairs are fixed).
+        skip_missing: warn about and skip missing or unreadable files instead of raising.
+    """
+
+    def __init__(
+        self,
+        root: str,
+        train_scenes: str | list[str],
+        val_scenes: str | list[str],
+        scene_info_dir: str | None = None,
+        crop_size: int = 256,
+        loss_stride: int = 8,
+        batch_size: int = 1,
+        num_workers: int = 0,
+        pairs_per_scene: int = 100,
+        val_pairs_per_scene: int = 100,
+        min_overlap: float = 0.5,
+        max_overlap: float = 1.0,
+        max_scale_ratio: float = math.inf,
+        max_depth_error: float = 0.05,
+        seed: int = 0,
+        skip_missing: bool = False,
+    ) -> None:
+        super().__init__(batch_size, num_workers, seed)
+        self.save_hyperparameters()
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_set is not None:
+            return
+        hp = self.hparams
+
+        def dataset(scenes: str | list[str], pairs: int) -> MegaDepthPairDataset:
+            return MegaDepthPairDataset(
+                hp.root,
+                scenes,
+                scene_info_dir=hp.scene_info_dir,
+                min_overlap=hp.min_overlap,
+                max_overlap=hp.max_overlap,
+                max_scale_ratio=hp.max_scale_ratio,
+                pairs_per_scene=pairs,
+                crop_size=hp.crop_size,
+                loss_stride=hp.loss_stride,
+                max_depth_error=hp.max_depth_error,
+                seed=hp.seed,
+                skip_missing=hp.skip_missing,
+            )
+
+        self.train_set = dataset(hp.train_scenes, hp.pairs_per_scene)
+        self.val_set = dataset(hp.val_scenes, hp.val_pairs_per_scene)
