@@ -14,13 +14,13 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".tif
 
 
 def to_tensor(array: np.ndarray) -> torch.Tensor:
-    """An ``uint8`` / float image array ``(H, W)`` or ``(H, W, C)`` to a float RGB tensor :math:`(3, H, W)` in [0, 1]."""
+    """An ``uint8`` / float array ``(H, W)`` or ``(H, W, C)`` to a float RGB tensor :math:`(3, H, W)` in [0, 1]."""
     if array.ndim == 2:
         array = np.repeat(array[..., None], 3, axis=-1)
     if array.ndim != 3 or array.shape[-1] not in (3, 4):
         raise ValueError(f"expected an image array of shape (H, W), (H, W, 3) or (H, W, 4), got {array.shape}")
     array = array[..., :3]
-    tensor = torch.from_numpy(np.ascontiguousarray(array)).permute(2, 0, 1)
+    tensor = torch.from_numpy(np.array(array, copy=True)).permute(2, 0, 1)  # a copy: decoded arrays may be read-only
     if array.dtype == np.uint8:
         return tensor.float() / 255.0
     return tensor.float().clamp(0.0, 1.0)
