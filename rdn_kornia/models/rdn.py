@@ -91,12 +91,22 @@ class RDN(nn.Module):
         """
         check_image(image)
         check_points(points, image.shape[0])
-        batch, num_points = points.shape[:2]
-        height, width = image.shape[-2:]
-        if num_points == 0:
-            return image.new_zeros(batch, 0, self.descriptor_dim)
-        d_low_map = self.fen(image)
+        if points.shape[1] == 0:
+            return image.new_zeros(image.shape[0], 0, self.descriptor_dim)
+        return self.describe(self.fen(image), points)
 
+    def describe(self, d_low_map: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """Descriptors at sub-pixel points from FEN's map, for callers that reuse one FEN pass.
+
+        Args:
+            d_low_map: FEN's output :math:`(B, 128, H, W)`.
+            points: ``(x, y)`` in pixels, :math:`(B, N, 2)`.
+
+        Returns:
+            :math:`(B, N, 256)`.
+        """
+        batch, num_points = points.shape[:2]
+        height, width = d_low_map.shape[-2:]
         # the 4 integer neighbours of each point, clamped as grid_sample's border padding does
         limit = points.new_tensor([width - 1, height - 1])
         points = torch.minimum(points.clamp(min=0), limit)

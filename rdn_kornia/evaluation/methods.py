@@ -1,0 +1,156 @@
+"""The local features the benchmarks compare, all as kornia ``LocalFeature``-like modules on RGB images.
+
+Every method is called as ``lafs, responses, descriptors = feature(image)`` on a float RGB batch
+:math:`(B, 3, H, W)` in [0, 1], so that the same :class:`kornia.feature.LocalFeatureMatcher`, matcher and geometry
+run on all of them:
+
+- ``rdn``: :class:`~rdn_kornia.feature.RDNFeature`, RDN descriptors on a uniform grid.
+- ``kornia_sift``: kornia's :class:`~kornia.feature.SIFTFeature` (DoG + RootSIFT), which takes one grey image per
+  call; :class:`GreyPerImage` adapts it.
+- ``grid_densesift``: the hand-crafted analogue of RDN, the same uniform grid with kornia's
+  :class:`~kornia.feature.DenseSIFTDescriptor` sampled at the keypoints (:class:`DenseSIFTLAFDescriptor`).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from kornia.color import rgb_to_grayscale
+from kornia.core.check import KORNIA_CHECK_LAF
+from kornia.feature import DenseSIFTDescriptor, LocalFeature, SIFTFeature, get_laf_center
+from torch import nn
+
+from ..checks import check_image
+from ..feature import DenseGridDetector, RDNFeature
+
+__all__ = ["METHODS", "GreyPerImage", "DenseSIFTLAFDescriptor", "build_feature"]
+
+METHODS: tuple[str, ...] = ("rdn", "kornia_sift", "grid_densesift")
+
+
+def _grey(image: torch.Tensor) -> torch.Tensor:
+    return rgb_to_grayscale(image) if image.shape[1] == 3 else image
+
+
+class GreyPerImage(nn.Module):
+    """Run a local feature that takes one grey image per call on an RGB batch, image by image.
+
+    Args:
+        feature: a ``LocalFeature`` taking :math:`(1, 1, H, W)` and returning a fixed number of (padded) slots, such
+            as :class:`~kornia.feature.SIFTFeature`.
+
+    Shape:
+        - Input: :math:`(B, 3, H, W)` or :math:`(B, 1, H, W)` in [0, 1].
+        - Output: LAFs :math:`(B, N, 2, 3)`, responses :math:`(B, N)`, descriptors :math:`(B, N, D)`.
+
+    Example:
+        >>> lafs, responses, descs = GreyPerImage(SIFTFeature(16))(torch.rand(2, 3, 64, 64))
+        >>> lafs.shape, descs.shape
+        (torch.Size([2, 16, 2, 3]), torch.Size([2, 16, 128]))
+    """
+
+    def __init__(self, feature: nn.Module) -> None:
+        super().__init__()
+        self.feature = feature
+
+    def forward(
+        self, image: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        check_image(image)
+        grey = _grey(image)
+        outputs = [
+            self.feature(grey[i : i + 1], None if mask is None else mask[i : i + 1]) for i in range(grey.shape[0])
+        ]
+        lafs, responses, descriptors = (torch.cat(parts, dim=0) for parts in zip(*outputs))
+        return lafs, responses, descriptors
+
+
+class DenseSIFTLAFDescriptor(nn.Module):
+    r"""Kornia's dense SIFT map of the grey image, sampled bilinearly at the LAF centres (upright, fixed scale).
+
+    :class:`~kornia.feature.DenseSIFTDescriptor`'s output pixel ``j`` describes the window centred on input position
+    ``j + offset`` with ``offset = (num_spatial_bins - 1) * spatial_bin_size / 2 - e / 2 - padding`` (``e`` = 1 for an
+    even ``spatial_bin_size``, its docstring's convention). The padding is chosen so that ``-1 < offset <= 0``, so the
+    map covers every pixel; a keypoint ``x`` is read at map position ``x - offset`` and the result is
+    re-normalised to unit length. With the default 4 x 4 cells of 4 pixels, windows are centred on half pixels and a
+    keypoint gets the bilinear blend of the four windows around it, which is centred on the keypoint itself.
+
+    Args:
+        num_ang_bins: orientation bins.
+        num_spatial_bins: cells per side.
+        spatial_bin_size: cell side in pixels.
+        rootsift: RootSIFT instead of SIFT.
+
+    Shape:
+        - Input: image :math:`(B, 3, H, W)` or :math:`(B, 1, H, W)` in [0, 1], LAFs :math:`(B, N, 2, 3)`.
+        - Output: :math:`(B, N, \text{num_ang_bins} \cdot \text{num_spatial_bins}^2)`, unit length.
+
+    Example:
+        >>> lafs, _ = DenseGridDetector(stride=8)(torch.rand(1, 3, 32, 32))
+        >>> DenseSIFTLAFDescriptor()(torch.rand(1, 3, 32, 32), lafs).shape
+        torch.Size([1, 16, 128])
+    """
+
+    def __init__(
+        self, num_ang_bins: int = 8, num_spatial_bins: int = 4, spatial_bin_size: int = 4, rootsift: bool = True
+    ) -> None:
+        super().__init__()
+        centre = (num_spatial_bins - 1) * spatial_bin_size / 2 - (spatial_bin_size % 2 == 0) / 2
+        padding = math.ceil(centre)
+        self.offset = centre - padding
+        self.dense = DenseSIFTDescriptor(
+            num_ang_bins, num_spatial_bins, spatial_bin_size, rootsift=rootsift, stride=1, padding=padding
+        ).requires_grad_(False)
+
+    def forward(self, image: torch.Tensor, lafs: torch.Tensor) -> torch.Tensor:
+        check_image(image)
+        KORNIA_CHECK_LAF(lafs)
+        if lafs.shape[0] != image.shape[0]:
+            raise ValueError(f"lafs batch size {lafs.shape[0]} differs from the image batch size {image.shape[0]}")
+        dense = self.dense(_grey(image))
+        positions = get_laf_center(lafs).to(dense.dtype) - self.offset
+        height, width = dense.shape[-2:]
+        scale = positions.new_tensor([max(width - 1, 1), max(height - 1, 1)])
+        grid = (2.0 * positions / scale - 1.0)[:, :, None]
+        sampled = F.grid_sample(dense, grid, mode="bilinear", padding_mode="border", align_corners=True)
+        return F.normalize(sampled[..., 0].transpose(1, 2), dim=-1)
+
+
+def build_feature(
+    method: str,
+    *,
+    weights: str | Path | None = None,
+    random_init: bool = False,
+    mchan: int = 4,
+    stride: int = 8,
+    max_keypoints: int | None = None,
+) -> nn.Module:
+    """Build one of :data:`METHODS` in eval mode.
+
+    Args:
+        method: ``"rdn"``, ``"kornia_sift"`` or ``"grid_densesift"``.
+        weights: RDN checkpoint (``rdn`` only); required unless ``random_init``.
+        random_init: an untrained RDN of width ``mchan`` (``rdn`` only), for smoke tests.
+        mchan: FEN width multiplier of an untrained RDN.
+        stride: grid spacing of the grid methods.
+        max_keypoints: at most this many keypoints per image; ``kornia_sift`` defaults to kornia's 8000.
+
+    Raises:
+        ValueError: an unknown method, or ``rdn`` without ``weights`` nor ``random_init``.
+    """
+    if method == "rdn":
+        if random_init:
+            return RDNFeature(stride=stride, max_keypoints=max_keypoints, mchan=mchan).eval()
+        if weights is None:
+            raise ValueError("method 'rdn' needs RDN weights (a checkpoint path) or random_init=True")
+        return RDNFeature.from_pretrained(weights, stride=stride, max_keypoints=max_keypoints)
+    if weights is not None or random_init:
+        raise ValueError(f"method {method!r} takes no weights; weights and random_init are for 'rdn'")
+    if method == "kornia_sift":
+        return GreyPerImage(SIFTFeature(8000 if max_keypoints is None else max_keypoints)).eval()
+    if method == "grid_densesift":
+        return LocalFeature(DenseGridDetector(stride, max_keypoints=max_keypoints), DenseSIFTLAFDescriptor()).eval()
+    raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
