@@ -20,7 +20,7 @@ from kornia.feature import DescriptorMatcher, LocalFeatureMatcher
 from torch.utils.data import Dataset, Subset
 
 from .datasets import HPatchesSequences, MegaDepth1500, write_builtin_benchmark
-from .methods import METHODS, build_feature
+from .methods import METHODS, RDN_METHODS, build_feature, build_refiner
 from .plots import plot_curves, plot_matches
 from .protocol import EvaluationResult, evaluate_homography, evaluate_relative_pose
 
@@ -48,7 +48,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
         "to; builtin: where the built-in benchmark is (written there first if absent)",
     )
     parser.add_argument("--method", nargs="+", choices=METHODS, default=["rdn"], help="one or several methods")
-    parser.add_argument("--weights", type=Path, help="RDN checkpoint (method rdn)")
+    parser.add_argument("--weights", type=Path, help="RDN checkpoint (methods rdn, rdn_refined)")
     parser.add_argument("--random-init", action="store_true", help="untrained RDN (method rdn), for smoke tests")
     parser.add_argument(
         "--mchan", type=_positive, default=4, help="width multiplier of an untrained RDN (a checkpoint has its own)"
@@ -169,8 +169,8 @@ def _write_outputs(result: EvaluationResult, run: dict, folder: Path) -> dict:
 def _matcher(args: argparse.Namespace, method: str) -> LocalFeatureMatcher:
     feature = build_feature(
         method,
-        weights=args.weights if method == "rdn" else None,
-        random_init=args.random_init and method == "rdn",
+        weights=args.weights if method in RDN_METHODS else None,
+        random_init=args.random_init and method in RDN_METHODS,
         mchan=args.mchan,
         stride=args.stride,
         max_keypoints=args.max_keypoints,
@@ -204,8 +204,11 @@ def run_evaluate(args: argparse.Namespace) -> int:
     summaries, curves = {}, {}
     evaluate = evaluate_relative_pose if args.dataset == "megadepth1500" else evaluate_homography
     for method, matcher in matchers.items():
-        result = evaluate(pairs, matcher, num_examples=args.num_examples, progress=not args.no_progress)
-        weights = None if method != "rdn" else ("random" if args.random_init else str(args.weights))
+        refiner = build_refiner(method, matcher.local_feature)
+        result = evaluate(
+            pairs, matcher, num_examples=args.num_examples, progress=not args.no_progress, refiner=refiner
+        )
+        weights = None if method not in RDN_METHODS else ("random" if args.random_init else str(args.weights))
         summaries[method] = _write_outputs(result, {**run, "method": method, "weights": weights}, folders[method])
         # the last curve is the overall one: split "all" of a homography benchmark, or the pose curve
         label, curve = list(result.curves.items())[-1]

@@ -5,6 +5,8 @@ Every method is called as ``lafs, responses, descriptors = feature(image)`` on a
 run on all of them:
 
 - ``rdn``: :class:`~rdn_kornia.feature.RDNFeature`, RDN descriptors on a uniform grid.
+- ``rdn_refined``: the same features, each match refined to sub-pixel in image 1 by
+  :class:`~rdn_kornia.refinement.GridMatchRefiner` (see :func:`build_refiner`).
 - ``kornia_sift``: kornia's :class:`~kornia.feature.SIFTFeature` (DoG + RootSIFT), which takes one grey image per
   call; :class:`GreyPerImage` adapts it.
 - ``grid_densesift``: the hand-crafted analogue of RDN, the same uniform grid with kornia's
@@ -25,10 +27,12 @@ from torch import nn
 
 from ..checks import check_image
 from ..feature import DenseGridDetector, RDNFeature
+from ..refinement import GridMatchRefiner
 
-__all__ = ["METHODS", "GreyPerImage", "DenseSIFTLAFDescriptor", "build_feature"]
+__all__ = ["METHODS", "RDN_METHODS", "GreyPerImage", "DenseSIFTLAFDescriptor", "build_feature", "build_refiner"]
 
-METHODS: tuple[str, ...] = ("rdn", "kornia_sift", "grid_densesift")
+METHODS: tuple[str, ...] = ("rdn", "rdn_refined", "kornia_sift", "grid_densesift")
+RDN_METHODS: tuple[str, ...] = ("rdn", "rdn_refined")
 
 
 def _grey(image: torch.Tensor) -> torch.Tensor:
@@ -141,16 +145,23 @@ def build_feature(
     Raises:
         ValueError: an unknown method, or ``rdn`` without ``weights`` nor ``random_init``.
     """
-    if method == "rdn":
+    if method in RDN_METHODS:
         if random_init:
             return RDNFeature(stride=stride, max_keypoints=max_keypoints, mchan=mchan).eval()
         if weights is None:
             raise ValueError("method 'rdn' needs RDN weights (a checkpoint path) or random_init=True")
         return RDNFeature.from_pretrained(weights, stride=stride, max_keypoints=max_keypoints)
     if weights is not None or random_init:
-        raise ValueError(f"method {method!r} takes no weights; weights and random_init are for 'rdn'")
+        raise ValueError(f"method {method!r} takes no weights; weights and random_init are for {RDN_METHODS}")
     if method == "kornia_sift":
         return GreyPerImage(SIFTFeature(8000 if max_keypoints is None else max_keypoints)).eval()
     if method == "grid_densesift":
         return LocalFeature(DenseGridDetector(stride, max_keypoints=max_keypoints), DenseSIFTLAFDescriptor()).eval()
     raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+
+
+def build_refiner(method: str, feature: nn.Module, radius: int | None = None) -> GridMatchRefiner | None:
+    """The match refiner of ``method`` (``rdn_refined``: a window of about half the grid stride), else ``None``."""
+    if method != "rdn_refined":
+        return None
+    return GridMatchRefiner(feature.descriptor.rdn, radius=radius or max(1, feature.detector.stride // 2))

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import torch
@@ -56,6 +56,8 @@ __all__ = [
     "evaluate_relative_pose",
 ]
 
+Refiner = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+"""``refiner(image0 (1, 3, H, W), image1, keypoints0 (M, 2), keypoints1 (M, 2)) -> keypoints1 (M, 2)``."""
 CORRECT_THRESHOLD = 3.0
 """Pixels within which a homography match counts as correct (flat-region, coverage, visualisation)."""
 EPIPOLAR_THRESHOLD = 1e-4
@@ -109,13 +111,16 @@ class EvaluationResult:
 
 
 @torch.inference_mode()
-def match_pair(matcher: LocalFeatureMatcher, image0: torch.Tensor, image1: torch.Tensor) -> Matches:
+def match_pair(
+    matcher: LocalFeatureMatcher, image0: torch.Tensor, image1: torch.Tensor, refiner: Refiner | None = None
+) -> Matches:
     """Detect, describe and match two images with a kornia ``LocalFeatureMatcher``.
 
     Args:
         matcher: ``LocalFeatureMatcher(feature, DescriptorMatcher(...))``; the feature takes RGB batches.
         image0: :math:`(3, H_0, W_0)` in [0, 1].
         image1: :math:`(3, H_1, W_1)` in [0, 1].
+        refiner: moves the image-1 keypoints of the matches, e.g. :class:`~rdn_kornia.refinement.GridMatchRefiner`.
     """
     device = next(itertools.chain(matcher.parameters(), matcher.buffers()), torch.empty(0)).device
     batch0, batch1 = image0[None].to(device), image1[None].to(device)
@@ -130,9 +135,12 @@ def match_pair(matcher: LocalFeatureMatcher, image0: torch.Tensor, image1: torch
             "descriptors1": features1["descriptors"],
         }
     )
+    points1 = output["keypoints1"]
+    if refiner is not None:
+        points1 = refiner(batch0, batch1, output["keypoints0"], points1)
     return Matches(
         output["keypoints0"].float().cpu(),
-        output["keypoints1"].float().cpu(),
+        points1.float().cpu(),
         int(laf_is_filled(features0["lafs"]).sum()),
         int(laf_is_filled(features1["lafs"]).sum()),
     )
@@ -264,6 +272,7 @@ def evaluate_homography(
     ransac_threshold: float = 3.0,
     num_examples: int = 3,
     progress: bool = True,
+    refiner: Refiner | None = None,
 ) -> EvaluationResult:
     """HPatches protocol on homography pairs: MMA at 1..10 px, homography accuracy, counts, flat-region matches.
 
@@ -277,11 +286,12 @@ def evaluate_homography(
         ransac_threshold: inlier threshold of the homography RANSAC in pixels.
         num_examples: how many of the first pairs to keep for the match visualisation.
         progress: show a tqdm progress bar.
+        refiner: moves the image-1 keypoints of the matches (see :func:`match_pair`).
     """
     splits = {"i": _HomographySplit(), "v": _HomographySplit(), "all": _HomographySplit()}
     rows, examples = [], []
     for pair in _progress(pairs, "pairs", progress):
-        matches = match_pair(matcher, pair.image0, pair.image1)
+        matches = match_pair(matcher, pair.image0, pair.image1, refiner)
         truth1 = transform_points(pair.H_0to1[None], matches.points0.double()[None])[0]
         H = estimate_homography(matches.points0, matches.points1, ransac_threshold)
         for split in (pair.kind, "all"):
@@ -319,6 +329,7 @@ def evaluate_relative_pose(
     ransac_threshold: float = 0.5,
     num_examples: int = 3,
     progress: bool = True,
+    refiner: Refiner | None = None,
 ) -> EvaluationResult:
     """MegaDepth-1500 protocol: relative pose from the essential matrix, AUC of the pose error at 5/10/20 degrees.
 
@@ -331,12 +342,13 @@ def evaluate_relative_pose(
         ransac_threshold: RANSAC threshold in pixels (divided by the mean focal length).
         num_examples: how many of the first pairs to keep for the match visualisation.
         progress: show a tqdm progress bar.
+        refiner: moves the image-1 keypoints of the matches (see :func:`match_pair`).
     """
     auc = RelativePoseAUC(POSE_THRESHOLDS)
     precision, num_keypoints, num_matches = MeanMetric(), MeanMetric(), MeanMetric()
     rows, examples = [], []
     for pair in _progress(pairs, "pairs", progress):
-        matches = match_pair(matcher, pair.image0, pair.image1)
+        matches = match_pair(matcher, pair.image0, pair.image1, refiner)
         R_true, t_true = pair.T_0to1[:3, :3], pair.T_0to1[:3, 3]
         pose = estimate_relative_pose(matches.points0, matches.points1, pair.K0, pair.K1, ransac_threshold)
         auc.update(*(pose if pose is not None else (None, None)), R_true, t_true)

@@ -5,7 +5,7 @@ import torch
 from kornia.feature import SIFTFeature, laf_from_center_scale_ori
 from kornia.filters import gaussian_blur2d
 
-from rdn_kornia.evaluation.methods import METHODS, DenseSIFTLAFDescriptor, GreyPerImage, build_feature
+from rdn_kornia.evaluation.methods import METHODS, RDN_METHODS, DenseSIFTLAFDescriptor, GreyPerImage, build_feature, build_refiner
 
 
 def _lafs(points: list[tuple[float, float]]) -> torch.Tensor:
@@ -52,7 +52,7 @@ def test_grey_per_image_runs_sift_image_by_image() -> None:
 
 @pytest.mark.parametrize("method", METHODS)
 def test_every_method_is_a_local_feature_on_rgb(method: str) -> None:
-    options = {"random_init": True, "mchan": 1} if method == "rdn" else {}
+    options = {"random_init": True, "mchan": 1} if method in RDN_METHODS else {}
     feature = build_feature(method, max_keypoints=32, **options)
     lafs, responses, descriptors = feature(torch.rand(1, 3, 64, 64))
     assert lafs.shape[:2] == responses.shape == descriptors.shape[:2] and lafs.shape[1] <= 32
@@ -66,3 +66,10 @@ def test_build_feature_refuses_bad_requests() -> None:
         build_feature("rdn")
     with pytest.raises(ValueError, match="takes no weights"):
         build_feature("kornia_sift", weights="x.pt")
+
+
+def test_only_rdn_refined_gets_a_refiner() -> None:
+    feature = build_feature("rdn_refined", random_init=True, mchan=1, stride=8)
+    refiner = build_refiner("rdn_refined", feature)
+    assert refiner is not None and refiner.radius == 4 and refiner.rdn is feature.descriptor.rdn
+    assert build_refiner("rdn", feature) is None

@@ -1,0 +1,95 @@
+"""Sub-pixel refinement of grid matches, composable after any kornia matcher."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .checks import check_image
+from .models import RDN
+
+__all__ = ["GridMatchRefiner"]
+
+
+class GridMatchRefiner(nn.Module):
+    r"""Move each match's image-1 keypoint to where image 1's descriptors best fit the image-0 descriptor.
+
+    Grid keypoints quantise matches to the grid: the true position of a match lies anywhere within half a stride of
+    the image-1 grid point. For a match ``(p, q)``, the refiner scores the descriptors of image 1 at every pixel of
+    a ``(2 radius + 1)^2`` window around ``q`` by cosine similarity to the descriptor of image 0 at ``p``, takes the
+    best pixel and fits a parabola through it and its neighbours in x and in y (sub-pixel, at most half a pixel).
+
+    Args:
+        rdn: the network that described the images.
+        radius: the half-side of the search window in pixels (about half the grid stride).
+        chunk_size: matches scored at once, which bounds the memory to ``chunk_size * (2 radius + 1)^2``
+            descriptors.
+
+    Shape:
+        - image0, image1: :math:`(1, C, H, W)`; keypoints0, keypoints1: :math:`(M, 2)`.
+        - Output: refined keypoints1 :math:`(M, 2)`.
+
+    Example:
+        >>> refiner = GridMatchRefiner(RDN(mchan=1).eval(), radius=2)
+        >>> refiner(torch.rand(1, 3, 32, 32), torch.rand(1, 3, 32, 32), torch.rand(5, 2) * 31, torch.rand(5, 2) * 31).shape
+        torch.Size([5, 2])
+    """
+
+    def __init__(self, rdn: RDN, radius: int = 4, chunk_size: int = 256) -> None:
+        super().__init__()
+        if radius < 1:
+            raise ValueError(f"radius must be >= 1, got {radius}")
+        self.rdn = rdn
+        self.radius = radius
+        self.chunk_size = chunk_size
+        side = torch.arange(-radius, radius + 1, dtype=torch.float32)
+        offsets = torch.stack(torch.meshgrid(side, side, indexing="xy"), dim=-1).reshape(-1, 2)
+        self.register_buffer("offsets", offsets, persistent=False)  # (K, 2), row-major over (y, x)
+
+    @torch.inference_mode()
+    def forward(
+        self, image0: torch.Tensor, image1: torch.Tensor, keypoints0: torch.Tensor, keypoints1: torch.Tensor
+    ) -> torch.Tensor:
+        for name, image in (("image0", image0), ("image1", image1)):
+            check_image(image, name)
+            if image.shape[0] != 1:
+                raise ValueError(f"{name} must hold one image (1, C, H, W), got {tuple(image.shape)}")
+        if keypoints0.shape != keypoints1.shape or keypoints0.ndim != 2 or keypoints0.shape[-1] != 2:
+            raise ValueError(
+                f"keypoints0 and keypoints1 must both be (M, 2), got {tuple(keypoints0.shape)}, {tuple(keypoints1.shape)}"
+            )
+        if keypoints0.shape[0] == 0:
+            return keypoints1.clone()
+        queries = self.rdn.at_points(image0, keypoints0[None].to(image0.dtype))[0]
+        d_low1 = self.rdn.fen(image1)
+        height, width = image1.shape[-2:]
+        limit = keypoints1.new_tensor([width - 1, height - 1])
+        refined = []
+        for start in range(0, keypoints0.shape[0], self.chunk_size):
+            centres = keypoints1[start : start + self.chunk_size].round()
+            window = torch.minimum((centres[:, None] + self.offsets).clamp(min=0), limit)  # (m, K, 2)
+            candidates = self.rdn.describe(d_low1, window.reshape(1, -1, 2)).reshape(*window.shape[:2], -1)
+            similarity = (candidates * queries[start : start + self.chunk_size, None]).sum(-1)
+            refined.append(self._peak(similarity, window))
+        return torch.cat(refined)
+
+    def _peak(self, similarity: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
+        """The sub-pixel maximum of each row's window scores :math:`(m, K)`, as a position :math:`(m, 2)`."""
+        side = 2 * self.radius + 1
+        best = similarity.argmax(dim=1)
+        position = window[torch.arange(len(best)), best]
+        scores = similarity.reshape(-1, side, side)
+        row, col = best // side, best % side
+        shift = []
+        for index, along_x in ((col, True), (row, False)):
+            inner = (index > 0) & (index < side - 1)
+            low, high = (index - 1).clamp(min=0), (index + 1).clamp(max=side - 1)
+            rows = torch.arange(len(best))
+            if along_x:
+                before, centre, after = scores[rows, row, low], scores[rows, row, col], scores[rows, row, high]
+            else:
+                before, centre, after = scores[rows, low, col], scores[rows, row, col], scores[rows, high, col]
+            curvature = before - 2 * centre + after
+            delta = torch.where(curvature < 0, 0.5 * (before - after) / curvature.clamp(max=-1e-12), 0.0)
+            shift.append(torch.where(inner, delta.clamp(-0.5, 0.5), 0.0))
+        return position + torch.stack(shift, dim=-1)
