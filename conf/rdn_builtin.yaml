@@ -1,12 +1,18 @@
 # The shipped default model: the whole network from scratch on the built-in scikit-image photos, sized to finish on
 # 2 CPU cores in about an hour (strong viewpoint, rotation, scale and illumination change).
 #   rdn-kornia fit --config conf/rdn_builtin.yaml
+# Why these sizes (benchmarks/training_step.py on 2 cores): mchan=1 steps ~2.5x faster than mchan=2 and ~5x faster
+# than mchan=4 at the same crop, so an hour buys ~4000 steps instead of ~1500 / ~800; 192-px crops in pairs of two
+# keep the 64-px HFFM cells meaningful while doubling the pairs seen per pixel computed; safe_radius=1 (one 8-px
+# grid cell, not D2-Net's 4) makes the descriptor separate neighbouring grid points, which is what mutual-NN
+# matching of two uniform grids has to do.
 seed_everything: 0
 trainer:
   default_root_dir: runs/rdn_builtin
   accelerator: auto
   devices: 1
-  max_epochs: 24
+  max_epochs: 40
+  max_time: "00:01:10:00"
   log_every_n_steps: 20
   callbacks:
     - class_path: rdn_kornia.training.RunCheckpoint
@@ -23,18 +29,19 @@ trainer:
 model:
   mchan: 1
   lr: 1.0e-3
-  lr_step_epochs: 8
+  lr_step_epochs: 10
   lr_gamma: 0.5
   loss_stride: 8
+  safe_radius: 1
   min_correspondences: 128
 data:
   class_path: rdn_kornia.data.HomographyDataModule
   init_args:
     image_dir: null
-    crop_size: 256
-    batch_size: 1
+    crop_size: 192
+    batch_size: 2
     train_pairs: 200
-    val_pairs: 30
+    val_pairs: 24
     max_angle_deg: 45.0
     min_scale: 0.6
     max_scale: 1.6
