@@ -55,7 +55,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    print(f"crop {args.crop_size}, batch {args.batch_size} pair(s), {args.threads} threads, median of {args.steps} steps")
+    print(
+        f"crop {args.crop_size}, batch {args.batch_size} pair(s), {args.threads} threads, median of {args.steps} steps"
+    )
     print("| mchan | step (s) | data loading (s) | data share | peak RSS (MB) |")
     print("|---|---|---|---|---|")
     for mchan in args.mchan:

@@ -19,8 +19,7 @@ __all__ = ["add_demo_arguments", "add_match_arguments", "run_demo", "run_match"]
 
 
 def _add_common(parser: argparse.ArgumentParser, default_output: str) -> None:
-    parser.add_argument("--weights", help="an RDN checkpoint (.ckpt of a fit, or an exported .pt)")
-    parser.add_argument("--mchan", type=int, default=1, help="width of an untrained RDN when no --weights is given")
+    parser.add_argument("--weights", help="an RDN checkpoint (.ckpt of a fit, or an exported .pt); default: shipped")
     parser.add_argument("--stride", type=int, default=8, help="grid spacing in pixels")
     parser.add_argument("--matcher", choices=("mnn", "smnn"), default="mnn")
     parser.add_argument("--threshold", type=float, default=0.9, help="ratio threshold of smnn")
@@ -43,11 +42,7 @@ def add_match_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _matcher(args: argparse.Namespace) -> LocalFeatureMatcher:
-    if args.weights is None:
-        print(f"no --weights given: using an untrained RDN (mchan={args.mchan})")
-        feature = RDNFeature(stride=args.stride, mchan=args.mchan).eval()
-    else:
-        feature = RDNFeature.from_pretrained(args.weights, stride=args.stride)
+    feature = RDNFeature.from_pretrained(args.weights, stride=args.stride)
     threshold = args.threshold if args.matcher == "smnn" else 0.8
     return LocalFeatureMatcher(feature, DescriptorMatcher(args.matcher, threshold))
 
@@ -101,7 +96,12 @@ def run_match(args: argparse.Namespace) -> int:
         f"{int(inliers.sum())} RANSAC inliers (green; rejected red)"
     )
     example = MatchExample(
-        f"{Path(args.image0).name} - {Path(args.image1).name}", image0, image1, matches.points0, matches.points1, inliers
+        f"{Path(args.image0).name} - {Path(args.image1).name}",
+        image0,
+        image1,
+        matches.points0,
+        matches.points1,
+        inliers,
     )
     plot_matches([example], output)
     print(f"wrote {output}")

@@ -5,6 +5,9 @@ Examples:
     rdn-kornia fit --config conf/quickstart.yaml --ckpt_path last          # resume
     rdn-kornia evaluate --dataset builtin --root data/builtin --method rdn --weights W --output out/
     rdn-kornia demo --output matches.png
+    rdn-kornia match a.jpg b.jpg --output matches.png
+    rdn-kornia extract --image-dir images/ --output features.h5          # hloc layout
+    rdn-kornia match-pairs --features features.h5 --pairs pairs.txt --output matches.h5
 """
 
 from __future__ import annotations
@@ -65,22 +68,37 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv and argv[0] in LIGHTNING_COMMANDS:
         lightning_main(argv)
         return 0
-    parser = argparse.ArgumentParser(prog="rdn-kornia", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="rdn-kornia", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
     commands = parser.add_subparsers(dest="command", metavar="command")
     for name in LIGHTNING_COMMANDS:
         commands.add_parser(name, help=f"LightningCLI {name} (rdn-kornia {name} --help)")
     from .evaluation.command import add_evaluate_arguments, run_evaluate
 
-    add_evaluate_arguments(commands.add_parser("evaluate", help="benchmark a method on HPatches / MegaDepth-1500 / builtin"))
-    from .apps import add_match_arguments, add_demo_arguments, run_demo, run_match
+    add_evaluate_arguments(
+        commands.add_parser("evaluate", help="benchmark a method on HPatches / MegaDepth-1500 / builtin")
+    )
+    from .apps import add_demo_arguments, add_match_arguments, run_demo, run_match
 
     add_demo_arguments(commands.add_parser("demo", help="match a built-in photo with a warped copy, save a picture"))
     add_match_arguments(commands.add_parser("match", help="match two images, save a picture of the verified matches"))
+    from .export import add_extract_arguments, add_match_pairs_arguments, run_extract, run_match_pairs
+
+    add_extract_arguments(commands.add_parser("extract", help="hloc features.h5 of an image folder (predict, DDP)"))
+    add_match_pairs_arguments(commands.add_parser("match-pairs", help="hloc matches.h5 of a pairs file"))
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 2
-    return {"evaluate": run_evaluate, "demo": run_demo, "match": run_match}[args.command](args)
+    commands_run = {
+        "evaluate": run_evaluate,
+        "demo": run_demo,
+        "match": run_match,
+        "extract": run_extract,
+        "match-pairs": run_match_pairs,
+    }
+    return commands_run[args.command](args)
 
 
 if __name__ == "__main__":

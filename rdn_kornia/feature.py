@@ -102,6 +102,8 @@ class RDNDescriptor(nn.Module):
         pool_sizes: HFFM's pooling cell sizes in pixels.
         weights: a checkpoint of this library (exported or a Lightning ``.ckpt``) to load; its ``mchan`` and
             ``pool_sizes`` override the arguments.
+        pretrained: load the shipped default weights (trained on the built-in photos, see
+            :func:`~rdn_kornia.weights.weights_record`) unless ``weights`` names another file.
 
     Shape:
         - Input: image :math:`(B, 3, H, W)` RGB or :math:`(B, 1, H, W)` grey in [0, 1], LAFs :math:`(B, N, 2, 3)`.
@@ -114,10 +116,17 @@ class RDNDescriptor(nn.Module):
     """
 
     def __init__(
-        self, mchan: int = 4, pool_sizes: tuple[int, ...] = (64, 32, 16, 8), weights: str | Path | None = None
+        self,
+        mchan: int = 4,
+        pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
+        weights: str | Path | None = None,
+        pretrained: bool = False,
     ) -> None:
         super().__init__()
-        self.rdn = load_rdn(weights) if weights is not None else RDN(mchan=mchan, pool_sizes=pool_sizes)
+        if weights is not None or pretrained:
+            self.rdn = load_rdn(weights)
+        else:
+            self.rdn = RDN(mchan=mchan, pool_sizes=pool_sizes)
 
     def forward(self, image: torch.Tensor, lafs: torch.Tensor) -> torch.Tensor:
         check_image(image)
@@ -143,6 +152,7 @@ class RDNFeature(LocalFeature):
         mchan: FEN width multiplier.
         pool_sizes: HFFM's pooling cell sizes.
         weights: a checkpoint to load (see :class:`RDNDescriptor`).
+        pretrained: load the shipped default weights (see :class:`RDNDescriptor`).
 
     Example:
         >>> import kornia.feature as KF
@@ -160,15 +170,20 @@ class RDNFeature(LocalFeature):
         mchan: int = 4,
         pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
         weights: str | Path | None = None,
+        pretrained: bool = False,
     ) -> None:
-        super().__init__(DenseGridDetector(stride, border, max_keypoints), RDNDescriptor(mchan, pool_sizes, weights))
+        descriptor = RDNDescriptor(mchan, pool_sizes, weights, pretrained)
+        super().__init__(DenseGridDetector(stride, border, max_keypoints), descriptor)
 
     @classmethod
-    def from_pretrained(cls, weights: str | Path, **detector_kwargs) -> RDNFeature:
-        """RDN with the weights of a local checkpoint file (nothing is downloaded), in eval mode.
+    def from_pretrained(cls, weights: str | Path | None = None, **detector_kwargs) -> RDNFeature:
+        """RDN with the shipped default weights, or those of a local checkpoint file, in eval mode.
+
+        Nothing is downloaded: the default weights ship inside the package.
 
         Args:
-            weights: path of a checkpoint written by this library (exported or a Lightning ``.ckpt``).
+            weights: ``None`` for the shipped weights, or the path of a checkpoint written by this library
+                (exported or a Lightning ``.ckpt``).
             detector_kwargs: ``stride``, ``border``, ``max_keypoints`` of the grid.
         """
-        return cls(weights=weights, **detector_kwargs).eval()
+        return cls(weights=weights, pretrained=True, **detector_kwargs).eval()

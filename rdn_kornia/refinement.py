@@ -31,7 +31,8 @@ class GridMatchRefiner(nn.Module):
 
     Example:
         >>> refiner = GridMatchRefiner(RDN(mchan=1).eval(), radius=2)
-        >>> refiner(torch.rand(1, 3, 32, 32), torch.rand(1, 3, 32, 32), torch.rand(5, 2) * 31, torch.rand(5, 2) * 31).shape
+        >>> image0, image1 = torch.rand(1, 3, 32, 32), torch.rand(1, 3, 32, 32)
+        >>> refiner(image0, image1, torch.rand(5, 2) * 31, torch.rand(5, 2) * 31).shape
         torch.Size([5, 2])
     """
 
@@ -56,7 +57,8 @@ class GridMatchRefiner(nn.Module):
                 raise ValueError(f"{name} must hold one image (1, C, H, W), got {tuple(image.shape)}")
         if keypoints0.shape != keypoints1.shape or keypoints0.ndim != 2 or keypoints0.shape[-1] != 2:
             raise ValueError(
-                f"keypoints0 and keypoints1 must both be (M, 2), got {tuple(keypoints0.shape)}, {tuple(keypoints1.shape)}"
+                "keypoints0 and keypoints1 must both be (M, 2), "
+                f"got {tuple(keypoints0.shape)} and {tuple(keypoints1.shape)}"
             )
         if keypoints0.shape[0] == 0:
             return keypoints1.clone()

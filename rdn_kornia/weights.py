@@ -8,9 +8,11 @@ import torch
 
 from .models import RDN
 
-__all__ = ["load_rdn", "save_rdn"]
+__all__ = ["DEFAULT_WEIGHTS", "weights_record", "export_checkpoint", "load_rdn", "save_rdn"]
 
 _LIGHTNING_PREFIX = "rdn."
+DEFAULT_WEIGHTS = Path(__file__).parent / "pretrained" / "rdn_builtin.pt"
+"""The shipped default: trained from scratch on the built-in photos with ``conf/rdn_builtin.yaml``."""
 
 
 def save_rdn(rdn: RDN, path: str | Path, metadata: dict | None = None, overwrite: bool = False) -> Path:
@@ -24,20 +26,17 @@ def save_rdn(rdn: RDN, path: str | Path, metadata: dict | None = None, overwrite
     return path
 
 
-def load_rdn(path: str | Path) -> RDN:
+def load_rdn(path: str | Path | None = None) -> RDN:
     """Build an :class:`RDN` from a file written by :func:`save_rdn` or a Lightning checkpoint of ``RDNTraining``.
+
+    ``None`` loads the shipped default weights (:data:`DEFAULT_WEIGHTS`); nothing is ever downloaded.
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
         ValueError: the file is unreadable or not an RDN checkpoint; the message names the file and the keys.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"RDN weights not found: {path}")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises several types for corrupt / non-tensor files
-        raise ValueError(f"cannot read RDN weights {path}: {error}") from error
+    path = DEFAULT_WEIGHTS if path is None else Path(path)
+    checkpoint = _read(path)
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise ValueError(f"{path} is not an RDN checkpoint: expected a dict with a 'state_dict' entry")
     if "config" in checkpoint:
@@ -58,3 +57,31 @@ def load_rdn(path: str | Path) -> RDN:
             f"unexpected keys {result.unexpected_keys}"
         )
     return rdn
+
+
+def _read(path: Path) -> dict:
+    if not path.is_file():
+        raise FileNotFoundError(f"RDN weights not found: {path}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises several types for corrupt / non-tensor files
+        raise ValueError(f"cannot read RDN weights {path}: {error}") from error
+
+
+def weights_record(path: str | Path | None = None) -> dict:
+    """How a weights file (default: the shipped one) was made: config, commit, steps, time, benchmark numbers."""
+    return _read(DEFAULT_WEIGHTS if path is None else Path(path)).get("metadata", {})
+
+
+def export_checkpoint(checkpoint: str | Path, output: str | Path, metadata: dict, overwrite: bool = False) -> Path:
+    """Write the network of a Lightning checkpoint as a small weights file (no optimizer state) with ``metadata``.
+
+    The training step and time are read from the checkpoint and added to ``metadata`` as ``steps``, ``epochs`` and
+    ``train_seconds`` (when a ``Timer`` ran, as it does with ``trainer.max_time``).
+    """
+    state = _read(Path(checkpoint))
+    timer = state.get("callbacks", {}).get("Timer", {}).get("time_elapsed", {})
+    record = {"steps": state.get("global_step"), "epochs": state.get("epoch", -1) + 1, **metadata}
+    if "train" in timer:
+        record["train_seconds"] = round(float(timer["train"]), 1)
+    return save_rdn(load_rdn(checkpoint), output, record, overwrite=overwrite)

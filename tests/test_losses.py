@@ -10,7 +10,7 @@ SIZE, STRIDE = 64, 8  # an 8 x 8 loss grid
 
 
 def cell_coded_maps() -> torch.Tensor:
-    """A (1, 64, 64, 64) map whose descriptor at each pixel is the one-hot code of its 8x8 cell: all cells orthogonal."""
+    """A (1, 64, 64, 64) map whose descriptor at a pixel is the one-hot code of its 8x8 cell: cells are orthogonal."""
     cell = torch.arange(SIZE) // STRIDE
     index = cell[:, None] * (SIZE // STRIDE) + cell[None, :]
     return F.one_hot(index, 64).permute(2, 0, 1)[None].float()

@@ -48,7 +48,9 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
         "to; builtin: where the built-in benchmark is (written there first if absent)",
     )
     parser.add_argument("--method", nargs="+", choices=METHODS, default=["rdn"], help="one or several methods")
-    parser.add_argument("--weights", type=Path, help="RDN checkpoint (methods rdn, rdn_refined)")
+    parser.add_argument(
+        "--weights", type=Path, help="RDN checkpoint (methods rdn, rdn_refined); default: the shipped weights"
+    )
     parser.add_argument("--random-init", action="store_true", help="untrained RDN (method rdn), for smoke tests")
     parser.add_argument(
         "--mchan", type=_positive, default=4, help="width multiplier of an untrained RDN (a checkpoint has its own)"
@@ -178,6 +180,20 @@ def _matcher(args: argparse.Namespace, method: str) -> LocalFeatureMatcher:
     return LocalFeatureMatcher(feature, DescriptorMatcher(args.matcher, args.threshold))
 
 
+def _headline(method: str, summary: Mapping, folder: Path) -> str:
+    """One line of the main numbers of a summary, for the terminal."""
+    split = "all" if "all" in summary.get("mma", {}) else None
+    if split is None:  # relative pose
+        auc = summary.get("pose_auc", {})
+        return f"{method}: pose AUC {', '.join(f'@{k} {v:.3f}' for k, v in auc.items())} -> {folder}"
+    mma = summary["mma"][split]
+    return (
+        f"{method}: MMA@1 {mma['1']:.3f}  MMA@3 {mma['3']:.3f}  MMA@5 {mma['5']:.3f}  "
+        f"H acc@3 {summary['homography'][split]['accuracy@3']:.3f}  "
+        f"{summary['num_keypoints'][split]:.0f} keypoints  {summary['num_matches'][split]:.0f} matches -> {folder}"
+    )
+
+
 def run_evaluate(args: argparse.Namespace) -> int:
     """Run ``evaluate`` with parsed arguments; returns the exit status (0 on success, 2 on a refused or bad input)."""
     methods = list(dict.fromkeys(args.method))
@@ -208,8 +224,11 @@ def run_evaluate(args: argparse.Namespace) -> int:
         result = evaluate(
             pairs, matcher, num_examples=args.num_examples, progress=not args.no_progress, refiner=refiner
         )
-        weights = None if method not in RDN_METHODS else ("random" if args.random_init else str(args.weights))
+        weights = (
+            None if method not in RDN_METHODS else ("random" if args.random_init else str(args.weights or "shipped"))
+        )
         summaries[method] = _write_outputs(result, {**run, "method": method, "weights": weights}, folders[method])
+        print(_headline(method, summaries[method], folders[method]))
         # the last curve is the overall one: split "all" of a homography benchmark, or the pose curve
         label, curve = list(result.curves.items())[-1]
         curves[f"{method} ({label})"] = curve

@@ -112,9 +112,7 @@ def resize_long_side(image: torch.Tensor, long_side: int) -> tuple[torch.Tensor,
         image[None], size=(new_height, new_width), mode="bilinear", align_corners=False, antialias=True
     )[0].clamp(0.0, 1.0)
     sx, sy = new_width / width, new_height / height
-    scaling = torch.tensor(
-        [[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]], dtype=torch.float64
-    )
+    scaling = torch.tensor([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
     return resized, scaling
 
 

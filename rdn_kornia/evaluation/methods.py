@@ -136,20 +136,18 @@ def build_feature(
 
     Args:
         method: ``"rdn"``, ``"kornia_sift"`` or ``"grid_densesift"``.
-        weights: RDN checkpoint (``rdn`` only); required unless ``random_init``.
+        weights: RDN checkpoint (``rdn`` only); ``None`` is the shipped default.
         random_init: an untrained RDN of width ``mchan`` (``rdn`` only), for smoke tests.
         mchan: FEN width multiplier of an untrained RDN.
         stride: grid spacing of the grid methods.
         max_keypoints: at most this many keypoints per image; ``kornia_sift`` defaults to kornia's 8000.
 
     Raises:
-        ValueError: an unknown method, or ``rdn`` without ``weights`` nor ``random_init``.
+        ValueError: an unknown method, or weights for a method that takes none.
     """
     if method in RDN_METHODS:
         if random_init:
             return RDNFeature(stride=stride, max_keypoints=max_keypoints, mchan=mchan).eval()
-        if weights is None:
-            raise ValueError("method 'rdn' needs RDN weights (a checkpoint path) or random_init=True")
         return RDNFeature.from_pretrained(weights, stride=stride, max_keypoints=max_keypoints)
     if weights is not None or random_init:
         raise ValueError(f"method {method!r} takes no weights; weights and random_init are for {RDN_METHODS}")

@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import torch
-from kornia.feature import LocalFeatureMatcher, laf_is_filled
+from kornia.feature import DescriptorMatcher, LocalFeatureMatcher, laf_is_filled
 from kornia.geometry.epipolar import (
     essential_from_Rt,
     motion_from_essential_choose_solution,
@@ -25,6 +25,8 @@ from kornia.geometry.ransac import RANSAC
 from torchmetrics import MeanMetric
 from tqdm import tqdm
 
+from ..data.builtin import builtin_images
+from ..data.homography import sample_homography_pair, seeded_generator
 from .datasets import HomographyPair, PosePair
 from .metrics import (
     MMA_THRESHOLDS,
@@ -50,6 +52,7 @@ __all__ = [
     "MatchExample",
     "EvaluationResult",
     "match_pair",
+    "reference_pair_accuracy",
     "estimate_homography",
     "estimate_relative_pose",
     "evaluate_homography",
@@ -224,7 +227,14 @@ def _by_threshold(values: torch.Tensor, thresholds: Iterable[float]) -> dict[str
 
 
 _HOMOGRAPHY_KEYS = (
-    "pairs", "mma", "homography", "num_keypoints", "num_matches", "flat_region_correct", "coverage", "failures"
+    "pairs",
+    "mma",
+    "homography",
+    "num_keypoints",
+    "num_matches",
+    "flat_region_correct",
+    "coverage",
+    "failures",
 )
 
 
@@ -391,3 +401,18 @@ def evaluate_relative_pose(
     }
     curves = {"pose": (degrees, [sum(e <= d for e in pose_errors) / max(len(rows), 1) for d in degrees])}
     return EvaluationResult(summary, rows, curves, examples)
+
+
+def reference_pair_accuracy(
+    feature: torch.nn.Module, photo: str = "coffee", seed: int = 0, crop_size: int = 256, threshold: float = 3.0
+) -> float:
+    """Mutual-NN matching accuracy at ``threshold`` px on one fixed built-in pair: a validation photo and its warp.
+
+    The shipped weights record this number, so a test can check that they load and behave as when they were made.
+    """
+    image0, image1, H_0to1 = sample_homography_pair(
+        dict(builtin_images("val"))[photo], crop_size, seeded_generator(seed)
+    )
+    matches = match_pair(LocalFeatureMatcher(feature, DescriptorMatcher("mnn")), image0, image1)
+    truth = transform_points(H_0to1[None].double(), matches.points0.double()[None])[0]
+    return float(matching_accuracy(match_errors(matches.points1, truth), (threshold,))[0])

@@ -67,7 +67,9 @@ class FEN(nn.Module):
         in_channels = 3
         for out_channels, kernel, dilation, batch_norm, relu in layout:
             # (k - 1) * d is even for every layer, so symmetric padding keeps H x W for odd and even sizes alike
-            ops.append(nn.Conv2d(in_channels, out_channels, kernel, padding=(kernel - 1) * dilation // 2, dilation=dilation))
+            ops.append(
+                nn.Conv2d(in_channels, out_channels, kernel, padding=(kernel - 1) * dilation // 2, dilation=dilation)
+            )
             if batch_norm:
                 ops.append(nn.BatchNorm2d(out_channels, affine=False))
             if relu:

@@ -29,7 +29,9 @@ def sample_upsampled(pooled: torch.Tensor, points: torch.Tensor, height: int, wi
 
 class _ConvBNReLU(nn.Sequential):
     def __init__(self, in_channels: int, out_channels: int) -> None:
-        super().__init__(nn.Conv2d(in_channels, out_channels, 1, bias=False), nn.BatchNorm2d(out_channels), nn.ReLU(True))
+        super().__init__(
+            nn.Conv2d(in_channels, out_channels, 1, bias=False), nn.BatchNorm2d(out_channels), nn.ReLU(True)
+        )
 
 
 class HFFM(nn.Module):

@@ -63,8 +63,16 @@ def test_random_homography_respects_bounds() -> None:
     corners = torch.tensor([[0.0, 0.0], [99.0, 0.0], [99.0, 99.0], [0.0, 99.0]])
     centre = torch.tensor([49.5, 49.5])
     for seed in range(20):
-        H = random_homography(size, size, torch.Generator().manual_seed(seed), max_angle_deg=10.0,
-                              scale_range=(0.9, 1.1), perspective=0.0, max_corner_shift=0.0, max_translation=0.0)
+        H = random_homography(
+            size,
+            size,
+            torch.Generator().manual_seed(seed),
+            max_angle_deg=10.0,
+            scale_range=(0.9, 1.1),
+            perspective=0.0,
+            max_corner_shift=0.0,
+            max_translation=0.0,
+        )
         warped = apply_by_hand(H, corners).float()
         radius = (warped - centre).norm(dim=-1) / (corners - centre).norm(dim=-1)
         assert ((radius > 0.9 - 1e-4) & (radius < 1.1 + 1e-4)).all()

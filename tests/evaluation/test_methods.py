@@ -5,7 +5,14 @@ import torch
 from kornia.feature import SIFTFeature, laf_from_center_scale_ori
 from kornia.filters import gaussian_blur2d
 
-from rdn_kornia.evaluation.methods import METHODS, RDN_METHODS, DenseSIFTLAFDescriptor, GreyPerImage, build_feature, build_refiner
+from rdn_kornia.evaluation.methods import (
+    METHODS,
+    RDN_METHODS,
+    DenseSIFTLAFDescriptor,
+    GreyPerImage,
+    build_feature,
+    build_refiner,
+)
 
 
 def _lafs(points: list[tuple[float, float]]) -> torch.Tensor:
@@ -62,8 +69,8 @@ def test_every_method_is_a_local_feature_on_rgb(method: str) -> None:
 def test_build_feature_refuses_bad_requests() -> None:
     with pytest.raises(ValueError, match="unknown method"):
         build_feature("orb")
-    with pytest.raises(ValueError, match="weights"):
-        build_feature("rdn")
+    with pytest.raises(FileNotFoundError, match="nothere.ckpt"):
+        build_feature("rdn", weights="nothere.ckpt")
     with pytest.raises(ValueError, match="takes no weights"):
         build_feature("kornia_sift", weights="x.pt")
 

@@ -221,8 +221,16 @@ def _pairs(num_pairs: int = 5) -> list[dict]:
         R = axis_angle_to_rotation_matrix(torch.randn(1, 3, generator=generator, dtype=torch.float64) * 0.05)[0]
         image = torch.rand(3, 48, 64, generator=generator) * (0.05 if index % 2 else 1.0)
         pairs.append(
-            {"image": image, "points0": points0, "matched": matched, "truth": truth, "H_estimated": H_estimated,
-             "H": H, "R": R, "t": torch.tensor([1.0, 0.1 * index, 0.0], dtype=torch.float64)}
+            {
+                "image": image,
+                "points0": points0,
+                "matched": matched,
+                "truth": truth,
+                "H_estimated": H_estimated,
+                "H": H,
+                "R": R,
+                "t": torch.tensor([1.0, 0.1 * index, 0.0], dtype=torch.float64),
+            }
         )
     return pairs
 

@@ -1,0 +1,370 @@
+"""Extraction time and peak memory of RDN against kornia DISK, kornia SIFT and OpenCV SIFT, and matching time.
+
+    python benchmarks/extraction.py                                  # 480x640 and 1200x1600, 5 repeats, 2 threads
+    python benchmarks/extraction.py --huge --json extraction.json    # also one 3000x4000 image, raw numbers to JSON
+    python benchmarks/extraction.py --sizes --match-sizes --huge                     # only the 3000x4000 image
+    python benchmarks/extraction.py --sizes 120x160 --repeats 1 --match-sizes 1000   # a quick smoke test
+
+Every configuration runs in a fresh Python process (the script re-invokes itself with ``--single``), so that one
+configuration's allocations, caches and thread pools neither slow down nor inflate another. In that process the
+model and the input are built first; then the resident set size (RSS) is read and the peak-RSS counter reset
+(``/proc/self/clear_refs``), the first call is made, and its peak memory is the peak RSS minus that baseline. That
+call is the warm-up; the time is the median of ``--repeats`` further calls, under ``torch.inference_mode()`` with
+``torch.set_num_threads(--threads)`` (and ``cv2.setNumThreads`` for OpenCV).
+
+The peak is read from ``VmHWM`` rather than ``getrusage().ru_maxrss``: a process started by ``subprocess`` inherits
+the parent's peak in ``ru_maxrss`` (the kernel carries it over ``exec``), while ``VmHWM`` starts afresh and can be
+reset. Where ``clear_refs`` cannot be written, the script falls back to ``ru_maxrss`` and says so in the table.
+
+Configurations, all on the same image (scikit-image's ``astronaut`` resized to each size):
+
+- RDN (``RDNFeature(mchan=m, stride=8)``, random weights, eval) on the dense path (``descriptor.dense`` then
+  ``sample_descriptors`` at the grid) and the ``at_points`` path (``feature(image)``, the normal call); FEN tiles
+  images with a side above ``FEN.tile_size`` (1024), so 1200x1600 runs in tiles;
+- kornia ``DISK()`` (random weights: timing only), ``n`` = RDN's grid size, zero-padded to multiples of 16;
+- kornia ``SIFTFeature`` (grey, one image) and OpenCV ``SIFT_create`` (uint8 grey; skipped when ``cv2`` is not
+  installed), both asked for as many features as RDN's grid has;
+- ``kornia.feature.match_mnn`` and ``match_smnn(th=0.9)`` between two sets of N random unit descriptors;
+- with ``--huge``: RDN ``at_points`` on one ``--huge-size`` image, which FEN tiles (``FEN.tile_size``); a single
+  call (no warm-up: it is the one that is timed and measured).
+
+The ratio columns divide the reference, RDN ``at_points`` at the largest ``--mchan`` (4, the library default, unless
+told otherwise), by each row: "RDN time / this" of 3 means RDN takes three times as long. Linux only (``/proc``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import kornia
+import kornia.feature as KF
+import torch
+import torch.nn.functional as F
+from kornia.color import rgb_to_grayscale
+from skimage import data as skimage_data
+
+from rdn_kornia import FEN, DenseGridDetector, RDNFeature, sample_descriptors
+from rdn_kornia.data.io import to_tensor
+
+BASELINES = ("disk", "kornia-sift", "opencv-sift")
+MATCHERS = ("match-mnn", "match-smnn")
+SMNN_THRESHOLD = 0.9
+GRID_STRIDE = 8
+
+
+@dataclass(frozen=True)
+class Case:
+    """One configuration: an extractor at an image size, or a matcher on ``num`` descriptors of ``dim``."""
+
+    method: str
+    height: int = 0
+    width: int = 0
+    mchan: int = 0
+    num: int = 0
+    dim: int = 0
+    warmup: bool = True
+
+    @property
+    def label(self) -> str:
+        names = {
+            "rdn-dense": f"RDN m{self.mchan} dense",
+            "rdn-points": f"RDN m{self.mchan} at_points",
+            "disk": "kornia DISK",
+            "kornia-sift": "kornia SIFTFeature",
+            "opencv-sift": "OpenCV SIFT",
+            "match-mnn": "match_mnn",
+            "match-smnn": f"match_smnn {SMNN_THRESHOLD}",
+        }
+        return names[self.method]
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Memory
+
+
+def _proc_status_mb(field: str) -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(f"{field}:"):
+            return int(line.split()[1]) / 1024  # kB
+    raise KeyError(f"{field} not in /proc/self/status")
+
+
+class PeakMemory:
+    """The peak RSS of this process above the RSS at :meth:`start`, in MB."""
+
+    def start(self) -> None:
+        self.baseline_mb = _proc_status_mb("VmRSS")
+        try:
+            Path("/proc/self/clear_refs").write_text("5")  # resets VmHWM to the current RSS
+            self.source = "VmHWM"
+        except OSError:
+            self.source = "ru_maxrss"
+
+    def peak_mb(self) -> float:
+        if self.source == "VmHWM":
+            peak = _proc_status_mb("VmHWM")
+        else:
+            peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
+        return peak - self.baseline_mb
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Configurations (run inside the fresh process)
+
+
+def test_image(height: int, width: int) -> torch.Tensor:
+    """scikit-image's astronaut, RGB in [0, 1], resized to ``(1, 3, height, width)``."""
+    image = to_tensor(skimage_data.astronaut())[None]
+    return F.interpolate(image, (height, width), mode="bilinear", align_corners=False, antialias=True).clamp(0, 1)
+
+
+def grid_size(height: int, width: int) -> int:
+    """The number of RDN grid keypoints, the feature budget every extractor is given."""
+    return DenseGridDetector(stride=GRID_STRIDE).keypoints(height, width).shape[0]
+
+
+def prepare(case: Case, threads: int) -> Callable[[], int]:
+    """Build the model and input of ``case``; return the call to measure, which returns its keypoint/match count."""
+    if case.method in MATCHERS:
+        generator = torch.Generator().manual_seed(0)
+        desc1 = F.normalize(torch.randn(case.num, case.dim, generator=generator), dim=1)
+        desc2 = F.normalize(torch.randn(case.num, case.dim, generator=generator), dim=1)
+        if case.method == "match-mnn":
+            return lambda: KF.match_mnn(desc1, desc2)[1].shape[0]
+        return lambda: KF.match_smnn(desc1, desc2, SMNN_THRESHOLD)[1].shape[0]
+
+    image = test_image(case.height, case.width)
+    budget = grid_size(case.height, case.width)
+    if case.method in ("rdn-dense", "rdn-points"):
+        feature = RDNFeature(mchan=case.mchan, stride=GRID_STRIDE).eval()
+        if case.method == "rdn-points":
+            return lambda: feature(image)[2].shape[1]
+
+        def dense() -> int:
+            points = feature.detector.keypoints(case.height, case.width)[None]
+            return sample_descriptors(feature.descriptor.dense(image), points).shape[1]
+
+        return dense
+    if case.method == "disk":
+        disk = KF.DISK().eval()  # random weights: the constructor downloads nothing
+        return lambda: disk(image, n=budget, pad_if_not_divisible=True)[0].keypoints.shape[0]
+    if case.method == "kornia-sift":
+        sift = KF.SIFTFeature(num_features=budget).eval()
+        grey = rgb_to_grayscale(image)
+        return lambda: int(KF.laf_is_filled(sift(grey)[0]).sum())
+    if case.method == "opencv-sift":
+        import cv2
+
+        cv2.setNumThreads(threads)
+        opencv_sift = cv2.SIFT_create(nfeatures=budget)
+        grey_uint8 = (rgb_to_grayscale(image)[0, 0] * 255).round().to(torch.uint8).numpy()
+        return lambda: len(opencv_sift.detectAndCompute(grey_uint8, None)[0])
+    raise ValueError(f"unknown method {case.method!r}")
+
+
+def seconds(call: Callable[[], int]) -> float:
+    start = time.perf_counter()
+    call()
+    return time.perf_counter() - start
+
+
+def run_single(case: Case, threads: int, repeats: int) -> dict[str, float | int | str | list[float]]:
+    """Measure ``case`` in this process: peak memory of the first call, median time of ``repeats`` more."""
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    with torch.inference_mode():
+        call = prepare(case, threads)
+        memory = PeakMemory()
+        memory.start()
+        start = time.perf_counter()
+        count = call()
+        first_s = time.perf_counter() - start
+        peak_mb = memory.peak_mb()
+        times = [seconds(call) for _ in range(repeats)] if case.warmup else [first_s]
+    return {
+        "time_s": statistics.median(times),
+        "times_s": times,
+        "peak_mb": peak_mb,
+        "memory_source": memory.source,
+        "count": count,
+    }
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Orchestration and report
+
+
+def measure(case: Case, threads: int, repeats: int) -> dict:
+    """Run ``case`` in a fresh process; the result, or ``{"error": ...}`` when that process failed."""
+    where = f"{case.num}x{case.dim}" if case.method in MATCHERS else f"{case.height}x{case.width}"
+    print(f"  measuring {case.label} at {where}", file=sys.stderr, flush=True)
+    command = [sys.executable, __file__, "--single", json.dumps(asdict(case))]
+    command += ["--threads", str(threads), "--repeats", str(repeats)]
+    completed = subprocess.run(command, capture_output=True, text=True)
+    if completed.returncode < 0:
+        return asdict(case) | {"label": case.label, "error": f"killed by signal {-completed.returncode} (memory?)"}
+    if completed.returncode > 0:
+        lines = completed.stderr.strip().splitlines() or [f"exit status {completed.returncode}"]
+        return asdict(case) | {"label": case.label, "error": lines[-1]}
+    return asdict(case) | {"label": case.label} | json.loads(completed.stdout.strip().splitlines()[-1])
+
+
+def ratio(reference: dict, row: dict, key: str) -> str:
+    if "error" in reference or "error" in row or row[key] <= 0:
+        return "-"
+    return f"{reference[key] / row[key]:.2f}"
+
+
+def memory_note(rows: list[dict]) -> str:
+    return " (ru_maxrss fallback)" if any(row.get("memory_source") == "ru_maxrss" for row in rows) else ""
+
+
+def extraction_table(rows: list[dict], reference: dict, skipped: list[str]) -> list[str]:
+    name = f"RDN m{reference['mchan']} at_points"
+    lines = [
+        f"| method | keypoints | time (s) | peak memory (MB){memory_note(rows)} | {name} time / this "
+        f"| {name} memory / this |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        if "error" in row:
+            lines.append(f"| {row['label']} | failed: {row['error']} | | | | |")
+            continue
+        lines.append(
+            f"| {row['label']} | {row['count']} | {row['time_s']:.3f} | {row['peak_mb']:.0f} "
+            f"| {ratio(reference, row, 'time_s')} | {ratio(reference, row, 'peak_mb')} |"
+        )
+    lines += [f"| {label} | skipped: {why} | | | | |" for label, why in skipped]
+    return lines
+
+
+def matching_table(rows: list[dict]) -> list[str]:
+    lines = [
+        f"| descriptors | dim | mnn (s) | smnn {SMNN_THRESHOLD} (s) | mnn peak (MB){memory_note(rows)} "
+        f"| smnn peak (MB) | smnn matches |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    by_key = {(row["num"], row["dim"], row["method"]): row for row in rows}
+
+    def cell(row: dict, key: str, fmt: str) -> str:
+        return f"failed: {row['error']}" if "error" in row else format(row[key], fmt)
+
+    for num, dim in sorted({(row["num"], row["dim"]) for row in rows}):
+        mnn, smnn = by_key[num, dim, "match-mnn"], by_key[num, dim, "match-smnn"]
+        lines.append(
+            f"| {num} | {dim} | {cell(mnn, 'time_s', '.3f')} | {cell(smnn, 'time_s', '.3f')} "
+            f"| {cell(mnn, 'peak_mb', '.0f')} | {cell(smnn, 'peak_mb', '.0f')} | {cell(smnn, 'count', 'd')} |"
+        )
+    return lines
+
+
+def cpu_name() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.machine()
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        height, width = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH such as 480x640, got {text!r}") from None
+    if height < 1 or width < 1:
+        raise argparse.ArgumentTypeError(f"sizes must be positive, got {text!r}")
+    return height, width
+
+
+def report_extraction(size: tuple[int, int], args: argparse.Namespace, have_opencv: bool) -> list[dict]:
+    height, width = size
+    rdn = [Case(method, height, width, mchan) for mchan in args.mchan for method in ("rdn-dense", "rdn-points")]
+    baselines = [Case(method, height, width) for method in BASELINES if method != "opencv-sift" or have_opencv]
+    rows = [measure(case, args.threads, args.repeats) for case in rdn + baselines]
+    reference = next(row for row in rows if row["method"] == "rdn-points" and row["mchan"] == max(args.mchan))
+    skipped = [] if have_opencv else [("OpenCV SIFT", "cv2 not installed (pip install opencv-python-headless)")]
+    print(f"\n### Extraction at {height}x{width} ({grid_size(height, width)} grid keypoints, stride {GRID_STRIDE})\n")
+    print("\n".join(extraction_table(rows, reference, skipped)))
+    return rows
+
+
+def report_matching(args: argparse.Namespace) -> list[dict]:
+    sets = [(num, dim) for dim in args.match_dims for num in args.match_sizes]
+    cases = [Case(method, num=num, dim=dim) for num, dim in sets for method in MATCHERS]
+    rows = [measure(case, args.threads, args.repeats) for case in cases]
+    print("\n### Matching N x N random unit descriptors\n")
+    print("\n".join(matching_table(rows)))
+    return rows
+
+
+def report_huge(args: argparse.Namespace) -> dict:
+    height, width = args.huge_size
+    case = Case("rdn-points", height, width, max(args.mchan), warmup=False)
+    row = measure(case, args.threads, args.repeats)
+    print(f"\n### Huge image, one call without warm-up (FEN tiles of {FEN().tile_size} px)\n")
+    print(f"| method | size | keypoints | time (s) | peak memory (MB){memory_note([row])} |\n|---|---|---|---|---|")
+    if "error" in row:
+        print(f"| {case.label} | {height}x{width} | failed: {row['error']} | | |")
+    else:
+        print(f"| {case.label} | {height}x{width} | {row['count']} | {row['time_s']:.1f} | {row['peak_mb']:.0f} |")
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", type=parse_size, nargs="*", default=[(480, 640), (1200, 1600)], help="HxW, or none")
+    parser.add_argument("--mchan", type=int, nargs="+", default=[1, 2, 4], help="RDN widths; the largest: reference")
+    parser.add_argument("--repeats", type=int, default=5, help="timed calls after the warm-up (median reported)")
+    parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads and cv2.setNumThreads")
+    parser.add_argument("--match-sizes", type=int, nargs="*", default=[4000, 8000, 16000], help="N, or none")
+    parser.add_argument("--match-dims", type=int, nargs="+", default=[128, 256], help="descriptor sizes")
+    parser.add_argument("--huge", action="store_true", help="also RDN at_points on one --huge-size image")
+    parser.add_argument("--huge-size", type=parse_size, default=(3000, 4000), help="HxW of --huge")
+    parser.add_argument("--json", type=Path, help="write the raw numbers here")
+    parser.add_argument("--single", help=argparse.SUPPRESS)  # internal: measure one JSON-encoded Case, print JSON
+    args = parser.parse_args()
+    if args.repeats < 1 or args.threads < 1:
+        parser.error("--repeats and --threads must be >= 1")
+
+    if args.single is not None:
+        print(json.dumps(run_single(Case(**json.loads(args.single)), args.threads, args.repeats)))
+        return
+
+    have_opencv = importlib.util.find_spec("cv2") is not None
+    print(
+        f"torch {torch.__version__}, kornia {kornia.__version__}, {cpu_name()}, {args.threads} threads, median of "
+        f"{args.repeats} calls after one warm-up, each configuration in a fresh process"
+    )
+    results: list[dict] = []
+    for size in args.sizes:
+        results += report_extraction(size, args, have_opencv)
+    if args.match_sizes:
+        results += report_matching(args)
+    if args.huge:
+        results.append(report_huge(args))
+
+    if args.json is not None:
+        settings = {
+            "torch": torch.__version__,
+            "kornia": kornia.__version__,
+            "cpu": cpu_name(),
+            "threads": args.threads,
+            "repeats": args.repeats,
+            "opencv": have_opencv,
+        }
+        args.json.write_text(json.dumps({"settings": settings, "results": results}, indent=2))
+        print(f"\nraw numbers: {args.json}")
+
+
+if __name__ == "__main__":
+    main()

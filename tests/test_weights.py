@@ -1,0 +1,62 @@
+import pytest
+import torch
+
+from rdn_kornia import RDN, RDNDescriptor, RDNFeature, load_rdn, save_rdn
+from rdn_kornia.evaluation.protocol import reference_pair_accuracy
+from rdn_kornia.training import RDNTraining
+from rdn_kornia.weights import DEFAULT_WEIGHTS, export_checkpoint, weights_record
+
+
+def test_save_and_load_round_trip(tmp_path):
+    rdn = RDN(mchan=2, pool_sizes=(32, 8)).eval()
+    path = save_rdn(rdn, tmp_path / "w.pt", {"note": "test"})
+    loaded = load_rdn(path).eval()
+    assert loaded.config == {"mchan": 2, "pool_sizes": [32, 8]}
+    image = torch.rand(1, 3, 40, 40)
+    assert torch.allclose(loaded(image), rdn(image))
+    assert weights_record(path) == {"note": "test"}
+    with pytest.raises(FileExistsError, match="w.pt exists"):
+        save_rdn(rdn, path)
+
+
+def test_lightning_checkpoint_exports_small_weights(tmp_path):
+    module = RDNTraining(mchan=1)
+    checkpoint = {"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams), "global_step": 7}
+    checkpoint["callbacks"] = {"Timer": {"time_elapsed": {"train": 12.34}}}
+    torch.save(checkpoint, tmp_path / "last.ckpt")
+    path = export_checkpoint(tmp_path / "last.ckpt", tmp_path / "rdn.pt", {"commit": "abc"})
+    assert weights_record(path) == {"steps": 7, "epochs": 0, "commit": "abc", "train_seconds": 12.3}
+    assert torch.equal(load_rdn(path).fen.ops[0].weight, module.rdn.fen.ops[0].weight)
+
+
+def test_bad_weight_files_are_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="absent.pt"):
+        load_rdn(tmp_path / "absent.pt")
+    (tmp_path / "corrupt.pt").write_bytes(b"\x00garbage")
+    with pytest.raises(ValueError, match="corrupt.pt"):
+        load_rdn(tmp_path / "corrupt.pt")
+    torch.save({"config": {"mchan": 1}, "state_dict": {"fen.ops.0.weight": torch.zeros(1)}}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="other.pt does not fit"):
+        load_rdn(tmp_path / "other.pt")
+
+
+def test_shipped_weights_are_small_and_documented():
+    assert DEFAULT_WEIGHTS.is_file() and DEFAULT_WEIGHTS.stat().st_size < 5e6
+    record = weights_record()
+    assert {"config", "commit", "steps", "train_seconds", "benchmark", "reference_pair"} <= set(record)
+    assert "rdn_kornia.data.HomographyDataModule" in record["config"]
+
+
+def test_shipped_weights_reproduce_their_recorded_accuracy():
+    feature = RDNFeature.from_pretrained()
+    reference = weights_record()["reference_pair"]
+    accuracy = reference_pair_accuracy(feature, reference["photo"], reference["seed"], reference["crop_size"])
+    assert accuracy == pytest.approx(reference["mma@3"], abs=0.02)
+    # and they are far from an untrained network of the same width
+    untrained = RDNFeature(mchan=feature.descriptor.rdn.fen.mchan).eval()
+    assert accuracy > reference_pair_accuracy(untrained, reference["photo"], reference["seed"]) + 0.1
+
+
+def test_pretrained_descriptor_equals_from_pretrained():
+    descriptor = RDNDescriptor(pretrained=True)
+    assert torch.equal(descriptor.rdn.fen.ops[0].weight, RDNFeature.from_pretrained().descriptor.rdn.fen.ops[0].weight)
