@@ -11,7 +11,7 @@ from torch import nn
 
 from .checks import check_image
 from .geometry import grid_points, grid_shape
-from .models import RDN, sample_descriptors
+from .models import RDN, optimize_for_inference, sample_descriptors
 from .weights import load_rdn
 
 __all__ = ["DenseGridDetector", "RDNDescriptor", "RDNFeature"]
@@ -176,7 +176,9 @@ class RDNFeature(LocalFeature):
         super().__init__(DenseGridDetector(stride, border, max_keypoints), descriptor)
 
     @classmethod
-    def from_pretrained(cls, weights: str | Path | None = None, **detector_kwargs) -> RDNFeature:
+    def from_pretrained(
+        cls, weights: str | Path | None = None, optimize: bool = True, **detector_kwargs
+    ) -> RDNFeature:
         """RDN with the shipped default weights, or those of a local checkpoint file, in eval mode.
 
         Nothing is downloaded: the default weights ship inside the package.
@@ -184,6 +186,11 @@ class RDNFeature(LocalFeature):
         Args:
             weights: ``None`` for the shipped weights, or the path of a checkpoint written by this library
                 (exported or a Lightning ``.ckpt``).
+            optimize: fold BatchNorm into the convolutions and use channels-last memory
+                (:func:`~rdn_kornia.models.optimize_for_inference`): same descriptors, faster, inference only.
             detector_kwargs: ``stride``, ``border``, ``max_keypoints`` of the grid.
         """
-        return cls(weights=weights, pretrained=True, **detector_kwargs).eval()
+        feature = cls(weights=weights, pretrained=True, **detector_kwargs).eval()
+        if optimize:
+            feature.descriptor.rdn = optimize_for_inference(feature.descriptor.rdn)
+        return feature

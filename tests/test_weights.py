@@ -57,6 +57,10 @@ def test_shipped_weights_reproduce_their_recorded_accuracy():
     assert accuracy > reference_pair_accuracy(untrained, reference["photo"], reference["seed"]) + 0.1
 
 
-def test_pretrained_descriptor_equals_from_pretrained():
-    descriptor = RDNDescriptor(pretrained=True)
-    assert torch.equal(descriptor.rdn.fen.ops[0].weight, RDNFeature.from_pretrained().descriptor.rdn.fen.ops[0].weight)
+def test_pretrained_descriptor_equals_optimized_from_pretrained():
+    image = torch.rand(1, 3, 48, 64)
+    lafs, _ = RDNFeature().detector(image)
+    with torch.no_grad():
+        plain = RDNDescriptor(pretrained=True).eval()(image, lafs)
+        optimized = RDNFeature.from_pretrained().descriptor(image, lafs)
+    assert torch.allclose(plain, optimized, atol=1e-5)

@@ -1,7 +1,8 @@
 """The networks: FEN (low level), HFFM (context) and RDN (both, 256-D)."""
 
 from .fen import FEN, load_r2d2_weights
+from .fusion import fold_batch_norm, optimize_for_inference
 from .hffm import HFFM
 from .rdn import RDN, sample_descriptors
 
-__all__ = ["FEN", "HFFM", "RDN", "load_r2d2_weights", "sample_descriptors"]
+__all__ = ["FEN", "HFFM", "RDN", "fold_batch_norm", "load_r2d2_weights", "optimize_for_inference", "sample_descriptors"]

@@ -42,6 +42,10 @@ class HFFM(nn.Module):
     and is upsampled bilinearly. The fusion of ``concat(d_low, branches)`` is pointwise (1x1 conv, BN, ReLU, 1x1
     conv), which lets :class:`~rdn_kornia.models.RDN` evaluate it at N keypoints without the full map.
 
+    ``d_high`` is L2-normalised per pixel, as FEN's ``d_low`` is, so that both halves weigh the same in RDN's 256-D
+    descriptor. Without it the unbounded context half dominated the concatenation and training from scratch
+    collapsed to one descriptor for every pixel (the triplet loss stuck at its margin, 1.0, within 100 steps).
+
     Args:
         in_dim: channels of ``d_low``.
         pool_sizes: the cell sizes in pixels.
@@ -73,8 +77,8 @@ class HFFM(nn.Module):
         ]
 
     def fuse(self, d_low: torch.Tensor, upsampled: list[torch.Tensor]) -> torch.Tensor:
-        """Pointwise fusion of ``d_low`` :math:`(B, C, *)` with branch values at the same positions."""
-        return self.fusion(torch.cat([d_low, *upsampled], dim=1))
+        """Pointwise fusion of ``d_low`` :math:`(B, C, *)` with branch values at the same positions, unit length."""
+        return F.normalize(self.fusion(torch.cat([d_low, *upsampled], dim=1)), dim=1)
 
     def forward(self, d_low: torch.Tensor) -> torch.Tensor:
         size = d_low.shape[-2:]

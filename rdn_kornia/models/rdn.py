@@ -32,6 +32,18 @@ def sample_descriptors(dense: torch.Tensor, points: torch.Tensor) -> torch.Tenso
     return F.normalize(samples.squeeze(-1).transpose(1, 2), dim=-1)
 
 
+def _gather_pixels(feature_map: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """Columns ``index`` :math:`(B, K)` (row-major pixel indices) of a map :math:`(B, C, H, W)`, as :math:`(B, C, K)`.
+
+    Reads a channels-last map in its own layout, so neither layout is copied.
+    """
+    batch, channels = feature_map.shape[:2]
+    if feature_map.is_contiguous(memory_format=torch.channels_last) and not feature_map.is_contiguous():
+        rows = feature_map.permute(0, 2, 3, 1).reshape(batch, -1, channels)
+        return torch.gather(rows, 1, index.unsqueeze(-1).expand(-1, -1, channels)).transpose(1, 2)
+    return torch.gather(feature_map.flatten(2), 2, index.unsqueeze(1).expand(-1, channels, -1))
+
+
 class RDN(nn.Module):
     r"""FEN (low-level, 128-D) + HFFM (context, 128-D) -> 256-D unit descriptors.
 
@@ -126,8 +138,7 @@ class RDN(nn.Module):
         weights = torch.stack([(1 - wx) * (1 - wy), wx * (1 - wy), (1 - wx) * wy, wx * wy], dim=2)
 
         index = (neighbours[..., 1] * width + neighbours[..., 0]).long()
-        d_low = torch.gather(d_low_map.flatten(2), 2, index.unsqueeze(1).expand(-1, d_low_map.shape[1], -1))
-        d_low = d_low.unsqueeze(-1)  # (B, 128, 4N, 1)
+        d_low = _gather_pixels(d_low_map, index).unsqueeze(-1)  # (B, 128, 4N, 1)
         branches = [sample_upsampled(pooled, neighbours, height, width) for pooled in self.hffm.pool(d_low_map)]
         descriptors = F.normalize(torch.cat([d_low, self.hffm.fuse(d_low, branches)], dim=1), dim=1)
 

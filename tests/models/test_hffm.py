@@ -10,7 +10,7 @@ from rdn_kornia.models.hffm import sample_upsampled
 def test_any_size_from_one_pixel(size):
     out = HFFM(in_dim=16, branch_dim=4, out_dim=8).eval()(torch.rand(2, 16, *size))
     assert out.shape == (2, 8, *size)
-    assert torch.isfinite(out).all()
+    assert torch.allclose(out.norm(dim=1), torch.ones(2, *size), atol=1e-5)
 
 
 def test_partial_cells_average_what_they_cover():

@@ -1,0 +1,46 @@
+"""Inference speed-ups that keep the descriptors: BatchNorm folded into convolutions, channels-last memory."""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from torch import nn
+
+__all__ = ["fold_batch_norm", "optimize_for_inference"]
+
+
+@torch.no_grad()
+def _fold(conv: nn.Conv2d, norm: nn.BatchNorm2d) -> None:
+    """Fold eval-mode ``norm`` into the preceding ``conv`` in place: ``norm(conv(x)) == conv'(x)``."""
+    scale = torch.rsqrt(norm.running_var + norm.eps)
+    shift = -norm.running_mean * scale
+    if norm.affine:
+        scale, shift = scale * norm.weight, shift * norm.weight + norm.bias
+    bias = conv.bias if conv.bias is not None else torch.zeros_like(norm.running_mean)
+    conv.weight.mul_(scale.view(-1, 1, 1, 1))
+    conv.bias = nn.Parameter(bias * scale + shift)
+
+
+def fold_batch_norm(module: nn.Module) -> nn.Module:
+    """Fold every BatchNorm that directly follows a convolution in an ``nn.Sequential`` into it, in place.
+
+    The BatchNorm becomes ``nn.Identity`` (same indices, so the structure reads the same); outputs equal those of
+    the module in eval mode, to float rounding. Only for inference: the folded module has no BatchNorm to train.
+    """
+    for sequence in [m for m in module.modules() if isinstance(m, nn.Sequential)]:
+        children = list(sequence.named_children())
+        for (_, first), (name, second) in zip(children, children[1:]):
+            if isinstance(first, nn.Conv2d) and isinstance(second, nn.BatchNorm2d):
+                _fold(first, second)
+                setattr(sequence, name, nn.Identity())
+    return module
+
+
+def optimize_for_inference(module: nn.Module) -> nn.Module:
+    """An eval-mode copy of ``module`` with BatchNorm folded and channels-last weights (faster oneDNN convolutions).
+
+    Measured with ``benchmarks/fen_efficiency.py``; the descriptors stay equal to float tolerance (a test).
+    """
+    optimized = fold_batch_norm(copy.deepcopy(module).eval())
+    return optimized.to(memory_format=torch.channels_last)
