@@ -290,12 +290,17 @@ class ShardedFeatureWriter(BasePredictionWriter):
 
 
 def build_feature(
-    weights: str | Path | None = None, mchan: int = 1, stride: int = 8, max_keypoints: int | None = None
+    weights: str | Path | None = None,
+    random_init: int | None = None,
+    stride: int = 8,
+    max_keypoints: int | None = None,
 ) -> RDNFeature:
-    """RDN from a checkpoint, or an untrained one (with a printed warning) seeded so every process builds the same."""
-    if weights is not None:
+    """RDN with the shipped weights or a checkpoint's, or (``random_init=mchan``) an untrained one, seeded so that
+    every process builds the same, with a printed warning."""
+    if random_init is None:
         return RDNFeature.from_pretrained(weights, stride=stride, max_keypoints=max_keypoints)
-    _say(f"no weights given: using an untrained RDN (mchan={mchan}); its descriptors are not meaningful")
+    mchan = random_init
+    _say(f"using an untrained RDN (mchan={mchan}); its descriptors are not meaningful")
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         return RDNFeature(stride=stride, max_keypoints=max_keypoints, mchan=mchan).eval()
@@ -344,7 +349,7 @@ def extract_features(
     feature: RDNFeature | None = None,
     *,
     weights: str | Path | None = None,
-    mchan: int = 1,
+    random_init: int | None = None,
     stride: int = 8,
     max_keypoints: int | None = None,
     resize_max: int | None = 1024,
@@ -362,8 +367,8 @@ def extract_features(
     Args:
         image_dir: the image folder; names are paths relative to it with ``'/'``.
         output: the features file to write or complete.
-        feature: the feature to run; by default :func:`build_feature` of ``weights``, ``mchan``, ``stride`` and
-            ``max_keypoints``.
+        feature: the feature to run; by default :func:`build_feature` of ``weights`` (``None``: the shipped ones),
+            ``random_init``, ``stride`` and ``max_keypoints``.
         resize_max: shrink images whose long side exceeds this before extraction; ``None`` or 0 keeps them.
         float16: store float arrays as float16 (hloc's ``as_half``).
         overwrite: replace an existing ``output``.
@@ -376,7 +381,7 @@ def extract_features(
     image_dir, output = Path(image_dir), Path(output)
     names = [path.relative_to(image_dir).as_posix() for path in list_images(image_dir)]
     if feature is None:
-        feature = build_feature(weights, mchan, stride, max_keypoints)
+        feature = build_feature(weights, random_init, stride, max_keypoints)
     settings = _settings(feature, resize_max, float16)
     done = set() if overwrite else _completed_names(output, settings)
     todo = [name for name in names if name not in done]
@@ -533,8 +538,8 @@ def _devices(value: str) -> int | str:
 def add_extract_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-dir", required=True, help="image folder, searched recursively")
     parser.add_argument("--output", required=True, help="hloc features file (.h5) to write or complete")
-    parser.add_argument("--weights", help="an RDN checkpoint (.ckpt of a fit, or an exported .pt)")
-    parser.add_argument("--mchan", type=int, default=1, help="width of an untrained RDN when no --weights is given")
+    parser.add_argument("--weights", help="an RDN checkpoint (.ckpt of a fit, or an exported .pt); default: shipped")
+    parser.add_argument("--random-init", type=int, metavar="MCHAN", help="an untrained RDN of this width instead")
     parser.add_argument("--stride", type=int, default=8, help="grid spacing in pixels (of the resized image)")
     parser.add_argument("--max-keypoints", type=int, help="at most this many keypoints per image (wider grid)")
     parser.add_argument("--resize-max", type=int, default=1024, help="shrink the long side to this; 0 keeps sizes")
@@ -552,7 +557,7 @@ def run_extract(args: argparse.Namespace) -> int:
         args.image_dir,
         args.output,
         weights=args.weights,
-        mchan=args.mchan,
+        random_init=args.random_init,
         stride=args.stride,
         max_keypoints=args.max_keypoints,
         resize_max=args.resize_max,

@@ -176,9 +176,7 @@ class RDNFeature(LocalFeature):
         super().__init__(DenseGridDetector(stride, border, max_keypoints), descriptor)
 
     @classmethod
-    def from_pretrained(
-        cls, weights: str | Path | None = None, optimize: bool = True, **detector_kwargs
-    ) -> RDNFeature:
+    def from_pretrained(cls, weights: str | Path | None = None, optimize: bool = True, **detector_kwargs) -> RDNFeature:
         """RDN with the shipped default weights, or those of a local checkpoint file, in eval mode.
 
         Nothing is downloaded: the default weights ship inside the package.

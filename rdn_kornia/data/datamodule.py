@@ -72,7 +72,7 @@ def _split_evenly(paths: list, val_fraction: float) -> tuple[list, list]:
 
 
 class _PairDataModule(lightning.LightningDataModule):
-    """The loaders both data modules share; subclasses build ``self.train_set`` and ``self.val_set`` in setup."""
+    """The loaders both data modules share; subclasses say what their two datasets are in :meth:`datasets`."""
 
     def __init__(self, batch_size: int, num_workers: int, seed: int) -> None:
         super().__init__()
@@ -81,6 +81,14 @@ class _PairDataModule(lightning.LightningDataModule):
         self.seed = seed
         self.train_set: Dataset | None = None
         self.val_set: Dataset | None = None
+
+    def datasets(self) -> tuple[Dataset, Dataset]:
+        """The (training, validation) datasets, built once in :meth:`setup`."""
+        raise NotImplementedError
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_set is None:
+            self.train_set, self.val_set = self.datasets()
 
     def train_dataloader(self) -> DataLoader:
         sampler = EpochSampler(self.train_set, shuffle=True, seed=self.seed)
@@ -146,9 +154,7 @@ class HomographyDataModule(_PairDataModule):
         super().__init__(batch_size, num_workers, seed)
         self.save_hyperparameters()
 
-    def setup(self, stage: str | None = None) -> None:
-        if self.train_set is not None:
-            return
+    def datasets(self) -> tuple[HomographyPairDataset, HomographyPairDataset]:
         hp = self.hparams
         if hp.image_dir is None:
             train_images = [image for _, image in builtin_images("train")]
@@ -171,8 +177,7 @@ class HomographyDataModule(_PairDataModule):
                 max_translation=hp.max_translation,
             )
 
-        self.train_set = dataset(train_images, hp.train_pairs)
-        self.val_set = dataset(val_images, hp.val_pairs)
+        return dataset(train_images, hp.train_pairs), dataset(val_images, hp.val_pairs)
 
 
 class MegaDepthDataModule(_PairDataModule):
@@ -219,9 +224,7 @@ class MegaDepthDataModule(_PairDataModule):
         super().__init__(batch_size, num_workers, seed)
         self.save_hyperparameters()
 
-    def setup(self, stage: str | None = None) -> None:
-        if self.train_set is not None:
-            return
+    def datasets(self) -> tuple[MegaDepthPairDataset, MegaDepthPairDataset]:
         hp = self.hparams
 
         def dataset(scenes: str | list[str], pairs: int) -> MegaDepthPairDataset:
@@ -240,5 +243,4 @@ class MegaDepthDataModule(_PairDataModule):
                 skip_missing=hp.skip_missing,
             )
 
-        self.train_set = dataset(hp.train_scenes, hp.pairs_per_scene)
-        self.val_set = dataset(hp.val_scenes, hp.val_pairs_per_scene)
+        return dataset(hp.train_scenes, hp.pairs_per_scene), dataset(hp.val_scenes, hp.val_pairs_per_scene)
