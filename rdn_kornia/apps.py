@@ -28,7 +28,7 @@ def _add_common(parser: argparse.ArgumentParser, default_output: str) -> None:
 
 
 def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--photo", choices=BUILTIN_VAL, default=BUILTIN_VAL[0], help="a built-in validation photo")
+    parser.add_argument("--photo", choices=BUILTIN_VAL, default="coffee", help="a built-in validation photo")
     parser.add_argument("--crop-size", type=int, default=320)
     parser.add_argument("--seed", type=int, default=0, help="seed of the random homography and photometric change")
     _add_common(parser, "matches.png")

@@ -13,7 +13,6 @@ NOTEBOOKS = Path(__file__).parents[1] / "notebooks"
 def test_notebook_runs(name, monkeypatch, tmp_path):
     monkeypatch.setenv("RDN_NOTEBOOK_MAX_SIZE", "160")
     monkeypatch.setenv("RDN_NOTEBOOK_QUICK", "1")
-    monkeypatch.setenv("MPLBACKEND", "Agg")
     notebook = nbformat.read(NOTEBOOKS / name, as_version=4)
     assert all(not cell.get("outputs") for cell in notebook.cells if cell.cell_type == "code"), "commit without outputs"
     NotebookClient(

@@ -5,14 +5,11 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-import matplotlib
+import torch
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")  # files only: no display is needed or assumed
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
-from matplotlib.collections import LineCollection  # noqa: E402
-
-from .protocol import MatchExample  # noqa: E402
+from .protocol import MatchExample
 
 __all__ = ["plot_curves", "plot_matches"]
 
@@ -33,7 +30,9 @@ def plot_curves(
         >>> path.is_file()
         True
     """
-    figure, axis = plt.subplots(figsize=(5, 4))
+    # a bare Figure draws to files without pyplot, so no backend is chosen for (or taken from) the caller
+    figure = Figure(figsize=(5, 4))
+    axis = figure.subplots()
     for label, (x, y) in curves.items():
         axis.plot(x, y, marker="o", markersize=3, label=label)
     axis.set(xlabel=xlabel, ylabel=ylabel, title=title, ylim=(0.0, 1.0))
@@ -41,7 +40,6 @@ def plot_curves(
     axis.legend()
     figure.tight_layout()
     figure.savefig(path, dpi=100)
-    plt.close(figure)
     return Path(path)
 
 
@@ -63,7 +61,8 @@ def plot_matches(examples: Sequence[MatchExample], path: str | Path, max_matches
         max_matches: at most this many matches per pair are drawn (evenly spaced), to keep the figure readable.
     """
     rows = max(len(examples), 1)
-    figure, axes = plt.subplots(rows, 1, figsize=(10, 4 * rows), squeeze=False)
+    figure = Figure(figsize=(10, 4 * rows))
+    axes = figure.subplots(rows, 1, squeeze=False)
     for axis, example in zip(axes[:, 0], examples):
         canvas, offset = _side_by_side(example.image0.float().cpu(), example.image1.float().cpu())
         axis.imshow(canvas.clamp(0.0, 1.0).numpy())
@@ -80,5 +79,4 @@ def plot_matches(examples: Sequence[MatchExample], path: str | Path, max_matches
         axes[0, 0].axis("off")
     figure.tight_layout()
     figure.savefig(path, dpi=100)
-    plt.close(figure)
     return Path(path)
