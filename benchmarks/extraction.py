@@ -28,8 +28,10 @@ Configurations, all on the same image (scikit-image's ``astronaut`` resized to e
 - with ``--huge``: RDN ``at_points`` on one ``--huge-size`` image, which FEN tiles (``FEN.tile_size``); a single
   call (no warm-up: it is the one that is timed and measured).
 
-The ratio columns divide the reference, RDN ``at_points`` at the largest ``--mchan`` (4, the library default, unless
-told otherwise), by each row: "RDN time / this" of 3 means RDN takes three times as long. Linux only (``/proc``).
+- the shipped default, ``RDNFeature.from_pretrained()`` (its width, BatchNorm folded, channels-last), ``at_points``.
+
+The ratio columns divide the reference, the shipped default, by each row: "RDN time / this" of 3 means RDN takes
+three times as long. Linux only (``/proc``).
 """
 
 from __future__ import annotations
@@ -80,6 +82,7 @@ class Case:
         names = {
             "rdn-dense": f"RDN m{self.mchan} dense",
             "rdn-points": f"RDN m{self.mchan} at_points",
+            "rdn-shipped": "RDN shipped (from_pretrained) at_points",
             "disk": "kornia DISK",
             "kornia-sift": "kornia SIFTFeature",
             "opencv-sift": "OpenCV SIFT",
@@ -146,6 +149,9 @@ def prepare(case: Case, threads: int) -> Callable[[], int]:
 
     image = test_image(case.height, case.width)
     budget = grid_size(case.height, case.width)
+    if case.method == "rdn-shipped":
+        shipped = RDNFeature.from_pretrained(stride=GRID_STRIDE)  # folded BatchNorm, channels-last
+        return lambda: shipped(image)[2].shape[1]
     if case.method in ("rdn-dense", "rdn-points"):
         feature = RDNFeature(mchan=case.mchan, stride=GRID_STRIDE).eval()
         if case.method == "rdn-points":
@@ -231,7 +237,7 @@ def memory_note(rows: list[dict]) -> str:
 
 
 def extraction_table(rows: list[dict], reference: dict, skipped: list[str]) -> list[str]:
-    name = f"RDN m{reference['mchan']} at_points"
+    name = "shipped RDN"
     lines = [
         f"| method | keypoints | time (s) | peak memory (MB){memory_note(rows)} | {name} time / this "
         f"| {name} memory / this |",
@@ -289,9 +295,10 @@ def parse_size(text: str) -> tuple[int, int]:
 def report_extraction(size: tuple[int, int], args: argparse.Namespace, have_opencv: bool) -> list[dict]:
     height, width = size
     rdn = [Case(method, height, width, mchan) for mchan in args.mchan for method in ("rdn-dense", "rdn-points")]
+    rdn.append(Case("rdn-shipped", height, width))
     baselines = [Case(method, height, width) for method in BASELINES if method != "opencv-sift" or have_opencv]
     rows = [measure(case, args.threads, args.repeats) for case in rdn + baselines]
-    reference = next(row for row in rows if row["method"] == "rdn-points" and row["mchan"] == max(args.mchan))
+    reference = next(row for row in rows if row["method"] == "rdn-shipped")
     skipped = [] if have_opencv else [("OpenCV SIFT", "cv2 not installed (pip install opencv-python-headless)")]
     print(f"\n### Extraction at {height}x{width} ({grid_size(height, width)} grid keypoints, stride {GRID_STRIDE})\n")
     print("\n".join(extraction_table(rows, reference, skipped)))
@@ -309,7 +316,7 @@ def report_matching(args: argparse.Namespace) -> list[dict]:
 
 def report_huge(args: argparse.Namespace) -> dict:
     height, width = args.huge_size
-    case = Case("rdn-points", height, width, max(args.mchan), warmup=False)
+    case = Case("rdn-shipped", height, width, warmup=False)
     row = measure(case, args.threads, args.repeats)
     print(f"\n### Huge image, one call without warm-up (FEN tiles of {FEN().tile_size} px)\n")
     print(f"| method | size | keypoints | time (s) | peak memory (MB){memory_note([row])} |\n|---|---|---|---|---|")
@@ -323,7 +330,7 @@ def report_huge(args: argparse.Namespace) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", type=parse_size, nargs="*", default=[(480, 640), (1200, 1600)], help="HxW, or none")
-    parser.add_argument("--mchan", type=int, nargs="+", default=[1, 2, 4], help="RDN widths; the largest: reference")
+    parser.add_argument("--mchan", type=int, nargs="+", default=[1, 2, 4], help="RDN widths (random weights)")
     parser.add_argument("--repeats", type=int, default=5, help="timed calls after the warm-up (median reported)")
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads and cv2.setNumThreads")
     parser.add_argument("--match-sizes", type=int, nargs="*", default=[4000, 8000, 16000], help="N, or none")

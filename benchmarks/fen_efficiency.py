@@ -19,7 +19,8 @@ Options (``--options``):
 
 - ``plain``: ``FEN.eval()`` as the library ships it.
 - ``channels-last``: model and input in ``torch.channels_last``.
-- ``bn-fold``: :func:`fold_batch_norm` (batch norm folded into the conv before it); ``bn-fold-cl`` adds channels-last.
+- ``bn-fold``: the library's ``fold_batch_norm`` (batch norm folded into the conv before it); ``bn-fold-cl`` adds
+  channels-last: ``optimize_for_inference``, what ``RDNFeature.from_pretrained()`` uses.
 - ``jit-freeze``: ``torch.jit.trace`` + ``torch.jit.freeze`` (folds conv + BN, constant weights);
   ``jit-inference``: ``torch.jit.optimize_for_inference`` (freeze + oneDNN layouts and fusions). A trace holds for
   the traced size only.
@@ -53,6 +54,7 @@ from torch import nn
 
 from rdn_kornia import FEN
 from rdn_kornia.data.io import to_tensor
+from rdn_kornia.models import fold_batch_norm, optimize_for_inference
 
 TOLERANCE = 1e-4
 OPTIONS = (
@@ -66,33 +68,6 @@ OPTIONS = (
     "bf16",
     "bf16-cl",
 )
-
-
-def fold_batch_norm(fen: FEN) -> FEN:
-    """A copy of ``fen`` in eval mode with each ``BatchNorm2d`` folded into the conv before it (then an identity).
-
-    In eval mode, batch norm is the per-channel affine map ``y -> (y - mean) / sqrt(var + eps) * gamma + beta``
-    (``gamma = 1``, ``beta = 0`` without ``affine``), so after ``y = W x + b`` it folds exactly into the conv:
-    ``W' = W * s`` and ``b' = b * s + beta - mean * s`` with ``s = gamma / sqrt(var + eps)``. The indices in ``ops``
-    are kept (identities), not the batch-norm buffers.
-    """
-    folded = copy.deepcopy(fen).eval()
-    for index, module in enumerate(folded.ops):
-        if not isinstance(module, nn.BatchNorm2d):
-            continue
-        conv = folded.ops[index - 1] if index > 0 else None
-        if not isinstance(conv, nn.Conv2d):
-            raise ValueError(f"ops[{index}] is a batch norm that does not follow a conv")
-        with torch.no_grad():
-            scale = torch.rsqrt(module.running_var + module.eps)
-            shift = -module.running_mean * scale
-            if module.affine:
-                scale, shift = scale * module.weight, shift * module.weight + module.bias
-            bias = conv.bias if conv.bias is not None else torch.zeros_like(scale)
-            conv.weight.mul_(scale.view(-1, 1, 1, 1))
-            conv.bias = nn.Parameter(bias * scale + shift)
-        folded.ops[index] = nn.Identity()
-    return folded
 
 
 def conv_flops(fen: FEN, height: int, width: int) -> int:
@@ -169,9 +144,9 @@ def prepare(option: str, fen: FEN, image: torch.Tensor) -> Prepared:
     if option == "channels-last":
         return Prepared(copy.deepcopy(fen).to(memory_format=torch.channels_last), channels_last)
     if option == "bn-fold":
-        return Prepared(fold_batch_norm(fen), image)
-    if option == "bn-fold-cl":
-        return Prepared(fold_batch_norm(fen).to(memory_format=torch.channels_last), channels_last)
+        return Prepared(fold_batch_norm(copy.deepcopy(fen).eval()), image)
+    if option == "bn-fold-cl":  # what RDNFeature.from_pretrained() does (optimize_for_inference)
+        return Prepared(optimize_for_inference(fen), channels_last)
     if option in ("jit-freeze", "jit-inference"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape branches: fixed for the traced size
