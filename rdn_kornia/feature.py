@@ -104,6 +104,8 @@ class RDNDescriptor(nn.Module):
             ``pool_sizes`` override the arguments.
         pretrained: load the shipped default weights (trained on the built-in photos, see
             :func:`~rdn_kornia.weights.weights_record`) unless ``weights`` names another file.
+        bf16: compute under bfloat16 autocast (descriptors returned as float32): several times faster on CPUs with
+            AMX / AVX512-BF16, descriptors within about 2e-2 (see ``benchmarks/RESULTS.md`` for its matching cost).
 
     Shape:
         - Input: image :math:`(B, 3, H, W)` RGB or :math:`(B, 1, H, W)` grey in [0, 1], LAFs :math:`(B, N, 2, 3)`.
@@ -121,8 +123,10 @@ class RDNDescriptor(nn.Module):
         pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
         weights: str | Path | None = None,
         pretrained: bool = False,
+        bf16: bool = False,
     ) -> None:
         super().__init__()
+        self.bf16 = bf16
         if weights is not None or pretrained:
             self.rdn = load_rdn(weights)
         else:
@@ -133,7 +137,11 @@ class RDNDescriptor(nn.Module):
         KORNIA_CHECK_LAF(lafs)
         if lafs.shape[0] != image.shape[0]:
             raise ValueError(f"lafs batch size {lafs.shape[0]} differs from the image batch size {image.shape[0]}")
-        return self.rdn.at_points(image, get_laf_center(lafs).to(image.dtype))
+        points = get_laf_center(lafs).to(image.dtype)
+        if not self.bf16:
+            return self.rdn.at_points(image, points)
+        with torch.autocast(image.device.type, dtype=torch.bfloat16):
+            return self.rdn.at_points(image, points).float()
 
     def dense(self, image: torch.Tensor) -> torch.Tensor:
         """Dense descriptors :math:`(B, 256, H, W)` of an image :math:`(B, C, H, W)`."""
@@ -176,7 +184,9 @@ class RDNFeature(LocalFeature):
         super().__init__(DenseGridDetector(stride, border, max_keypoints), descriptor)
 
     @classmethod
-    def from_pretrained(cls, weights: str | Path | None = None, optimize: bool = True, **detector_kwargs) -> RDNFeature:
+    def from_pretrained(
+        cls, weights: str | Path | None = None, optimize: bool = True, bf16: bool = False, **detector_kwargs
+    ) -> RDNFeature:
         """RDN with the shipped default weights, or those of a local checkpoint file, in eval mode.
 
         Nothing is downloaded: the default weights ship inside the package.
@@ -186,9 +196,11 @@ class RDNFeature(LocalFeature):
                 (exported or a Lightning ``.ckpt``).
             optimize: fold BatchNorm into the convolutions and use channels-last memory
                 (:func:`~rdn_kornia.models.optimize_for_inference`): same descriptors, faster, inference only.
+            bf16: bfloat16 autocast (see :class:`RDNDescriptor`).
             detector_kwargs: ``stride``, ``border``, ``max_keypoints`` of the grid.
         """
         feature = cls(weights=weights, pretrained=True, **detector_kwargs).eval()
+        feature.descriptor.bf16 = bf16
         if optimize:
             feature.descriptor.rdn = optimize_for_inference(feature.descriptor.rdn)
         return feature

@@ -117,3 +117,17 @@ def test_descriptor_dense_and_sample_agree(feature):
         sparse = feature.descriptor(image, lafs)
         dense = feature.descriptor.dense(image)
     assert torch.allclose(sparse, RDNDescriptor.sample(dense, KF.get_laf_center(lafs)), atol=1e-5)
+
+
+def test_bf16_descriptors_are_close_and_float32(feature):
+    image = torch.rand(1, 3, 48, 48)
+    lafs, _ = feature.detector(image)
+    with torch.no_grad():
+        reference = feature.descriptor(image, lafs)
+        feature.descriptor.bf16 = True
+        try:
+            low = feature.descriptor(image, lafs)
+        finally:
+            feature.descriptor.bf16 = False
+    assert low.dtype == torch.float32
+    assert (low - reference).abs().max() < 0.05 and not torch.equal(low, reference)

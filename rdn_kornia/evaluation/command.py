@@ -57,6 +57,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
     )
     parser.add_argument("--stride", type=_positive, default=8, help="grid spacing of the grid methods")
     parser.add_argument("--max-keypoints", type=_positive, help="at most this many keypoints per image")
+    parser.add_argument("--bf16", action="store_true", help="RDN under bfloat16 autocast (descriptors in float32)")
     parser.add_argument("--matcher", choices=_MATCHERS, default="mnn", help="kornia DescriptorMatcher mode")
     parser.add_argument("--threshold", type=float, default=0.9, help="ratio threshold of snn / smnn")
     parser.add_argument(
@@ -176,6 +177,7 @@ def _matcher(args: argparse.Namespace, method: str) -> LocalFeatureMatcher:
         mchan=args.mchan,
         stride=args.stride,
         max_keypoints=args.max_keypoints,
+        bf16=args.bf16 and method in RDN_METHODS,
     ).to(args.device)
     return LocalFeatureMatcher(feature, DescriptorMatcher(args.matcher, args.threshold))
 
@@ -216,6 +218,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         "max_pairs": args.max_pairs,
         "stride": args.stride,
         "max_keypoints": args.max_keypoints,
+        "bf16": args.bf16,
     }
     summaries, curves = {}, {}
     evaluate = evaluate_relative_pose if args.dataset == "megadepth1500" else evaluate_homography

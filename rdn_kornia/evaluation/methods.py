@@ -131,6 +131,7 @@ def build_feature(
     mchan: int = 4,
     stride: int = 8,
     max_keypoints: int | None = None,
+    bf16: bool = False,
 ) -> nn.Module:
     """Build one of :data:`METHODS` in eval mode.
 
@@ -141,14 +142,17 @@ def build_feature(
         mchan: FEN width multiplier of an untrained RDN.
         stride: grid spacing of the grid methods.
         max_keypoints: at most this many keypoints per image; ``kornia_sift`` defaults to kornia's 8000.
+        bf16: RDN under bfloat16 autocast (``rdn`` only).
 
     Raises:
         ValueError: an unknown method, or weights for a method that takes none.
     """
     if method in RDN_METHODS:
         if random_init:
-            return RDNFeature(stride=stride, max_keypoints=max_keypoints, mchan=mchan).eval()
-        return RDNFeature.from_pretrained(weights, stride=stride, max_keypoints=max_keypoints)
+            feature = RDNFeature(stride=stride, max_keypoints=max_keypoints, mchan=mchan).eval()
+            feature.descriptor.bf16 = bf16
+            return feature
+        return RDNFeature.from_pretrained(weights, bf16=bf16, stride=stride, max_keypoints=max_keypoints)
     if weights is not None or random_init:
         raise ValueError(f"method {method!r} takes no weights; weights and random_init are for {RDN_METHODS}")
     if method == "kornia_sift":
