@@ -50,7 +50,7 @@ def _matcher(args: argparse.Namespace) -> LocalFeatureMatcher:
 def _output(args: argparse.Namespace) -> Path:
     output = Path(args.output)
     if output.exists() and not args.overwrite:
-        raise SystemExit(f"{output} exists; pass --overwrite to replace it")
+        raise FileExistsError(f"{output} exists; pass --overwrite to replace it")
     output.parent.mkdir(parents=True, exist_ok=True)
     return output
 

@@ -98,7 +98,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         "extract": run_extract,
         "match-pairs": run_match_pairs,
     }
-    return commands_run[args.command](args)
+    try:
+        return commands_run[args.command](args)
+    except (OSError, ValueError) as error:  # bad input: a message that names it, not a traceback
+        print(f"error: {error}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

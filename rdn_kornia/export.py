@@ -484,6 +484,8 @@ def match_pairs(
     if matcher not in ("mnn", "smnn"):
         raise ValueError(f"matcher must be 'mnn' or 'smnn', got {matcher!r}")
     features, output = Path(features), Path(output)
+    if output.resolve() == features.resolve():
+        raise ValueError(f"the matches output {output} is the features file: choose another --output")
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     pair_list = read_pairs(pairs)
     match = DescriptorMatcher(matcher, threshold)

@@ -11,7 +11,7 @@ from torch import nn
 
 from .checks import check_image
 from .geometry import grid_points, grid_shape
-from .models import RDN, optimize_for_inference, sample_descriptors
+from .models import RDN, optimize_for_inference
 from .weights import load_rdn
 
 __all__ = ["DenseGridDetector", "RDNDescriptor", "RDNFeature"]
@@ -80,7 +80,7 @@ class DenseGridDetector(nn.Module):
         if mask is not None:
             if mask.shape[0] != batch or mask.shape[-2:] != (height, width) or mask.numel() != batch * height * width:
                 raise ValueError(f"mask must have shape ({batch}, 1, {height}, {width}), got {tuple(mask.shape)}")
-            index = (points[:, 1] * width + points[:, 0]).long()
+            index = points[:, 1].long() * width + points[:, 0].long()
             keep = mask.reshape(batch, -1)[:, index] > 0
             lafs = lafs * keep[..., None, None]
             responses = responses * keep
@@ -146,8 +146,6 @@ class RDNDescriptor(nn.Module):
     def dense(self, image: torch.Tensor) -> torch.Tensor:
         """Dense descriptors :math:`(B, 256, H, W)` of an image :math:`(B, C, H, W)`."""
         return self.rdn(image)
-
-    sample = staticmethod(sample_descriptors)
 
 
 class RDNFeature(LocalFeature):

@@ -64,13 +64,14 @@ class GridMatchRefiner(nn.Module):
             return keypoints1.clone()
         queries = self.rdn.at_points(image0, keypoints0[None].to(image0.dtype))[0]
         d_low1 = self.rdn.fen(image1)
+        pooled1 = self.rdn.hffm.pool(d_low1)
         height, width = image1.shape[-2:]
         limit = keypoints1.new_tensor([width - 1, height - 1])
         refined = []
         for start in range(0, keypoints0.shape[0], self.chunk_size):
             centres = keypoints1[start : start + self.chunk_size].round()
             window = torch.minimum((centres[:, None] + self.offsets).clamp(min=0), limit)  # (m, K, 2)
-            candidates = self.rdn.describe(d_low1, window.reshape(1, -1, 2)).reshape(*window.shape[:2], -1)
+            candidates = self.rdn.describe(d_low1, window.reshape(1, -1, 2), pooled1).reshape(*window.shape[:2], -1)
             similarity = (candidates * queries[start : start + self.chunk_size, None]).sum(-1)
             refined.append(self._peak(similarity, window))
         return torch.cat(refined)

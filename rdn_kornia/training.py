@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import lightning as L
@@ -62,6 +63,8 @@ class RDNTraining(L.LightningModule):
         if r2d2_weights is not None:
             load_r2d2_weights(self.rdn.fen, r2d2_weights)
         if freeze_fen:
+            if r2d2_weights is None:
+                warnings.warn("freeze_fen=True without r2d2_weights freezes a randomly initialised FEN", stacklevel=2)
             self.rdn.fen.requires_grad_(False)
         self.loss = TripletMarginRankingLoss(margin, safe_radius, loss_stride, min_correspondences)
         self.val_precision = MatchingPrecision(precision_threshold)

@@ -20,6 +20,8 @@ def save_rdn(rdn: RDN, path: str | Path, metadata: dict | None = None, overwrite
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+    if not any(isinstance(module, torch.nn.BatchNorm2d) for module in rdn.modules()):
+        raise ValueError("this RDN has its BatchNorm folded (optimize_for_inference): save the network before folding")
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {key: value.detach().cpu().clone() for key, value in rdn.state_dict().items()}
     torch.save({"config": rdn.config, "state_dict": state, "metadata": metadata or {}}, path)
@@ -50,7 +52,10 @@ def load_rdn(path: str | Path | None = None) -> RDN:
             if key.startswith(_LIGHTNING_PREFIX)
         }
     rdn = RDN(mchan=int(config.get("mchan", 4)), pool_sizes=tuple(config.get("pool_sizes", (64, 32, 16, 8))))
-    result = rdn.load_state_dict(state, strict=False)
+    try:
+        result = rdn.load_state_dict(state, strict=False)
+    except RuntimeError as error:  # shapes that do not fit
+        raise ValueError(f"{path} does not fit RDN(mchan={rdn.fen.mchan}): {error}") from error
     if result.missing_keys or result.unexpected_keys:
         raise ValueError(
             f"{path} does not fit RDN(mchan={rdn.fen.mchan}): missing keys {result.missing_keys}, "
@@ -60,6 +65,8 @@ def load_rdn(path: str | Path | None = None) -> RDN:
 
 
 def _read(path: Path) -> dict:
+    if path == DEFAULT_WEIGHTS and not path.is_file():
+        raise FileNotFoundError(f"the shipped weights {path} are missing: this installation of rdn_kornia lacks them")
     if not path.is_file():
         raise FileNotFoundError(f"RDN weights not found: {path}")
     try:

@@ -48,8 +48,11 @@ def main() -> None:
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
 
+    if args.weights.exists() and not args.overwrite:  # before the benchmark, not after it
+        raise SystemExit(f"{args.weights} exists; pass --overwrite to replace it")
     mchan = load_rdn(args.checkpoint).fen.mchan
-    common = ["--dataset", "builtin", "--root", str(args.benchmark_root), "--no-progress", "--overwrite"]
+    common = ["--dataset", "builtin", "--root", str(args.benchmark_root), "--no-progress"]
+    common += ["--overwrite"] if args.overwrite else []
     runs = {  # output folder: (table label, evaluate arguments)
         "rdn": ("RDN (trained)", ["--method", "rdn", "--weights", str(args.checkpoint)]),
         "rdn_refined": ("RDN (trained) + refinement", ["--method", "rdn_refined", "--weights", str(args.checkpoint)]),
@@ -72,7 +75,7 @@ def main() -> None:
     print(markdown)
 
     run_dir = args.checkpoint.parent.parent
-    config = next(run_dir.glob("csv/version_*/config.yaml"), None)
+    config = max(run_dir.glob("csv/version_*/config.yaml"), default=None, key=lambda p: int(p.parent.name[8:]))
     reference = reference_pair_accuracy(RDNFeature.from_pretrained(args.checkpoint))
     metadata = {
         "config": config.read_text() if config else None,

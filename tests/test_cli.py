@@ -98,11 +98,12 @@ def test_demo_writes_a_picture_and_never_overwrites(tmp_path, capsys):
     output = tmp_path / "matches.png"
     assert main(["demo", "--crop-size", "96", "--output", str(output)]) == 0
     assert output.stat().st_size > 1000 and "matches" in capsys.readouterr().out
-    with pytest.raises(SystemExit, match="exists"):
-        main(["demo", "--crop-size", "96", "--output", str(output)])
+    before = output.read_bytes()
+    assert main(["demo", "--crop-size", "96", "--output", str(output)]) == 2
+    assert "exists; pass --overwrite" in capsys.readouterr().err and output.read_bytes() == before
 
 
-def test_match_two_files(tmp_path, photo):
+def test_match_two_files(tmp_path, photo, capsys):
     from PIL import Image
 
     for name, crop in (("a.png", photo[0, :, 100:260, 100:300]), ("b.png", photo[0, :, 108:268, 116:316])):
@@ -110,8 +111,9 @@ def test_match_two_files(tmp_path, photo):
     output = tmp_path / "m.png"
     assert main(["match", str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--output", str(output)]) == 0
     assert output.is_file()
-    with pytest.raises(FileNotFoundError, match="missing.png"):
-        main(["match", str(tmp_path / "missing.png"), str(tmp_path / "b.png"), "--output", str(tmp_path / "x.png")])
+    missing = tmp_path / "missing.png"
+    assert main(["match", str(missing), str(tmp_path / "b.png"), "--output", str(tmp_path / "x.png")]) == 2
+    assert str(missing) in capsys.readouterr().err
 
 
 def test_configs_are_valid_yaml_with_checkpointing():

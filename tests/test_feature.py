@@ -3,7 +3,7 @@ import pytest
 import torch
 from kornia.geometry.ransac import RANSAC
 
-from rdn_kornia import DenseGridDetector, RDNDescriptor, RDNFeature
+from rdn_kornia import DenseGridDetector, RDNFeature, sample_descriptors
 
 
 @pytest.fixture(scope="module")
@@ -36,14 +36,16 @@ def test_mask_zeroes_the_masked_slots():
     assert KF.laf_is_filled(lafs).sum() == 8 and responses.sum() == 8
 
 
-def test_local_feature_composition_matches_rdn_feature(feature):
+def test_kornia_local_feature_of_grid_and_descriptor(feature):
+    """kornia's own LocalFeature around our two modules: valid LAFs, and the dense map's values at the grid."""
     image = torch.rand(1, 3, 48, 64)
-    composed = KF.LocalFeature(feature.detector, feature.descriptor)
-    lafs, responses, descs = composed(image)
-    lafs2, responses2, descs2 = feature(image)
+    lafs, responses, descs = KF.LocalFeature(DenseGridDetector(stride=8), feature.descriptor)(image)
     assert descs.shape == (1, 48, 256) and responses.shape == (1, 48)
     KF.laf.KORNIA_CHECK_LAF(lafs)
-    assert torch.equal(lafs, lafs2) and torch.allclose(descs, descs2)
+    with torch.no_grad():
+        dense = feature.descriptor.dense(image)
+    centres = KF.get_laf_center(lafs)[0].long()
+    assert torch.allclose(descs[0], dense[0, :, centres[:, 1], centres[:, 0]].T, atol=1e-5)
     assert torch.allclose(descs.norm(dim=-1), torch.ones(1, 48), atol=1e-5)
 
 
@@ -116,7 +118,7 @@ def test_descriptor_dense_and_sample_agree(feature):
     with torch.no_grad():
         sparse = feature.descriptor(image, lafs)
         dense = feature.descriptor.dense(image)
-    assert torch.allclose(sparse, RDNDescriptor.sample(dense, KF.get_laf_center(lafs)), atol=1e-5)
+    assert torch.allclose(sparse, sample_descriptors(dense, KF.get_laf_center(lafs)), atol=1e-5)
 
 
 def test_bf16_descriptors_are_close_and_float32(feature):

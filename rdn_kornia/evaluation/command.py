@@ -186,7 +186,7 @@ def _headline(method: str, summary: Mapping, folder: Path) -> str:
     """One line of the main numbers of a summary, for the terminal."""
     split = "all" if "all" in summary.get("mma", {}) else None
     if split is None:  # relative pose
-        auc = summary.get("pose_auc", {})
+        auc = summary["auc"]
         return f"{method}: pose AUC {', '.join(f'@{k} {v:.3f}' for k, v in auc.items())} -> {folder}"
     mma = summary["mma"][split]
     return (

@@ -19,7 +19,6 @@ import math
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 from kornia.color import rgb_to_grayscale
 from kornia.core.check import KORNIA_CHECK_LAF
 from kornia.feature import DenseSIFTDescriptor, LocalFeature, SIFTFeature, get_laf_center
@@ -27,6 +26,7 @@ from torch import nn
 
 from ..checks import check_image
 from ..feature import DenseGridDetector, RDNFeature
+from ..models import sample_descriptors
 from ..refinement import GridMatchRefiner
 
 __all__ = ["METHODS", "RDN_METHODS", "GreyPerImage", "DenseSIFTLAFDescriptor", "build_feature", "build_refiner"]
@@ -115,12 +115,7 @@ class DenseSIFTLAFDescriptor(nn.Module):
         if lafs.shape[0] != image.shape[0]:
             raise ValueError(f"lafs batch size {lafs.shape[0]} differs from the image batch size {image.shape[0]}")
         dense = self.dense(_grey(image))
-        positions = get_laf_center(lafs).to(dense.dtype) - self.offset
-        height, width = dense.shape[-2:]
-        scale = positions.new_tensor([max(width - 1, 1), max(height - 1, 1)])
-        grid = (2.0 * positions / scale - 1.0)[:, :, None]
-        sampled = F.grid_sample(dense, grid, mode="bilinear", padding_mode="border", align_corners=True)
-        return F.normalize(sampled[..., 0].transpose(1, 2), dim=-1)
+        return sample_descriptors(dense, get_laf_center(lafs).to(dense.dtype) - self.offset)
 
 
 def build_feature(
@@ -136,20 +131,22 @@ def build_feature(
     """Build one of :data:`METHODS` in eval mode.
 
     Args:
-        method: ``"rdn"``, ``"kornia_sift"`` or ``"grid_densesift"``.
-        weights: RDN checkpoint (``rdn`` only); ``None`` is the shipped default.
-        random_init: an untrained RDN of width ``mchan`` (``rdn`` only), for smoke tests.
+        method: one of :data:`METHODS`.
+        weights: RDN checkpoint (RDN methods only); ``None`` is the shipped default.
+        random_init: an untrained RDN of width ``mchan`` (RDN methods only, seeded), the untrained baseline.
         mchan: FEN width multiplier of an untrained RDN.
         stride: grid spacing of the grid methods.
         max_keypoints: at most this many keypoints per image; ``kornia_sift`` defaults to kornia's 8000.
-        bf16: RDN under bfloat16 autocast (``rdn`` only).
+        bf16: RDN under bfloat16 autocast (RDN methods only).
 
     Raises:
         ValueError: an unknown method, or weights for a method that takes none.
     """
     if method in RDN_METHODS:
         if random_init:
-            feature = RDNFeature(stride=stride, max_keypoints=max_keypoints, mchan=mchan).eval()
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(0)  # the same untrained network in every run
+                feature = RDNFeature(stride=stride, max_keypoints=max_keypoints, mchan=mchan).eval()
             feature.descriptor.bf16 = bf16
             return feature
         return RDNFeature.from_pretrained(weights, bf16=bf16, stride=stride, max_keypoints=max_keypoints)

@@ -107,12 +107,15 @@ class RDN(nn.Module):
             return image.new_zeros(image.shape[0], 0, self.descriptor_dim)
         return self.describe(self.fen(image), points)
 
-    def describe(self, d_low_map: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    def describe(
+        self, d_low_map: torch.Tensor, points: torch.Tensor, pooled: list[torch.Tensor] | None = None
+    ) -> torch.Tensor:
         """Descriptors at sub-pixel points from FEN's map, for callers that reuse one FEN pass.
 
         Args:
             d_low_map: FEN's output :math:`(B, 128, H, W)`.
             points: ``(x, y)`` in pixels, :math:`(B, N, 2)`.
+            pooled: ``self.hffm.pool(d_low_map)``, when the caller describes one map several times.
 
         Returns:
             :math:`(B, N, 256)`.
@@ -137,9 +140,10 @@ class RDN(nn.Module):
         wx, wy = weight[..., 0], weight[..., 1]
         weights = torch.stack([(1 - wx) * (1 - wy), wx * (1 - wy), (1 - wx) * wy, wx * wy], dim=2)
 
-        index = (neighbours[..., 1] * width + neighbours[..., 0]).long()
+        index = neighbours[..., 1].long() * width + neighbours[..., 0].long()  # exact beyond float32's 2^24
         d_low = _gather_pixels(d_low_map, index).unsqueeze(-1)  # (B, 128, 4N, 1)
-        branches = [sample_upsampled(pooled, neighbours, height, width) for pooled in self.hffm.pool(d_low_map)]
+        pooled = self.hffm.pool(d_low_map) if pooled is None else pooled
+        branches = [sample_upsampled(cells, neighbours, height, width) for cells in pooled]
         descriptors = F.normalize(torch.cat([d_low, self.hffm.fuse(d_low, branches)], dim=1), dim=1)
 
         descriptors = descriptors.squeeze(-1).transpose(1, 2).reshape(batch, num_points, 4, self.descriptor_dim)

@@ -67,8 +67,9 @@ def test_cli_refuses_to_overwrite_a_summary(builtin_root: Path, tmp_path: Path, 
 
 
 def test_cli_reports_bad_inputs(builtin_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    assert main(_builtin_args(builtin_root, tmp_path / "a", "--method", "rdn")) == 2
-    assert "weights" in capsys.readouterr().err
+    missing_weights = tmp_path / "missing.ckpt"
+    assert main(_builtin_args(builtin_root, tmp_path / "a", "--method", "rdn", "--weights", str(missing_weights))) == 2
+    assert str(missing_weights) in capsys.readouterr().err
     missing = tmp_path / "no-hpatches"
     assert main(["--dataset", "hpatches", "--root", str(missing), "--method", "grid_densesift",
                  "--output", str(tmp_path / "b")]) == 2  # fmt: skip

@@ -14,14 +14,17 @@ def test_any_size_from_one_pixel(size):
 
 
 def test_partial_cells_average_what_they_cover():
-    hffm = HFFM(in_dim=1, pool_sizes=(64, 8), branch_dim=1, out_dim=1)
+    """With an identity branch (1x1 conv weight 1, BN at its initial statistics) a cell is the plain mean."""
+    hffm = HFFM(in_dim=1, pool_sizes=(64, 8), branch_dim=1, out_dim=1).eval()
+    for branch in hffm.branches:
+        torch.nn.init.ones_(branch[0].weight)
     d_low = torch.rand(1, 1, 70, 20)
-    torch.nn.init.ones_(hffm.branches[0][0].weight)
-    pooled_64 = F.avg_pool2d(d_low, 64, stride=64, ceil_mode=True)
-    assert pooled_64.shape[-2:] == (2, 1)
-    assert torch.allclose(pooled_64[0, 0, 0, 0], d_low[0, 0, :64, :].mean())
-    assert torch.allclose(pooled_64[0, 0, 1, 0], d_low[0, 0, 64:, :].mean())
-    assert [p.shape[-2:] for p in hffm.pool(d_low)] == [(2, 1), (9, 3)]
+    pooled_64, pooled_8 = hffm.pool(d_low)
+    eps = hffm.branches[0][1].eps
+    assert pooled_64.shape[-2:] == (2, 1) and pooled_8.shape[-2:] == (9, 3)
+    assert torch.allclose(pooled_64[0, 0, 0, 0], d_low[0, 0, :64, :].mean() / (1 + eps) ** 0.5)
+    assert torch.allclose(pooled_64[0, 0, 1, 0], d_low[0, 0, 64:, :].mean() / (1 + eps) ** 0.5)  # 6 rows only
+    assert torch.allclose(pooled_8[0, 0, 8, 2], d_low[0, 0, 64:, 16:].mean() / (1 + eps) ** 0.5)  # 6 x 4 pixels
 
 
 def test_upsampled_samples_equal_interpolation():
