@@ -1,18 +1,19 @@
 # The shipped default model: the whole network from scratch on the built-in scikit-image photos, sized to finish on
-# 2 CPU cores in about an hour (strong viewpoint, rotation, scale and illumination change).
+# 2 CPU cores in under an hour (viewpoint, rotation up to 30 degrees, scale 0.7-1.4 and illumination change).
 #   rdn-kornia fit --config conf/rdn_builtin.yaml
 # Why these sizes (benchmarks/training_step.py on 2 cores): mchan=1 steps ~2.5x faster than mchan=2 and ~5x faster
 # than mchan=4 at the same crop, so an hour buys ~4000 steps instead of ~1500 / ~800; 192-px crops in pairs of two
 # keep the 64-px HFFM cells meaningful while doubling the pairs seen per pixel computed; safe_radius=1 (one 8-px
 # grid cell, not D2-Net's 4) makes the descriptor separate neighbouring grid points, which is what mutual-NN
-# matching of two uniform grids has to do.
+# matching of two uniform grids has to do. Warps up to 45 degrees / scale 0.6-1.6 were tried first: the loss sank to
+# its margin (1.0) and validation precision stopped rising after 400 steps; at 30 degrees it kept rising.
 seed_everything: 0
 trainer:
   default_root_dir: runs/rdn_builtin
   accelerator: auto
   devices: 1
-  max_epochs: 40
-  max_time: "00:01:10:00"
+  max_epochs: 30
+  max_time: "00:00:50:00"
   log_every_n_steps: 20
   callbacks:
     - class_path: rdn_kornia.training.RunCheckpoint
@@ -42,7 +43,7 @@ data:
     batch_size: 2
     train_pairs: 200
     val_pairs: 24
-    max_angle_deg: 45.0
-    min_scale: 0.6
-    max_scale: 1.6
-    perspective: 0.3
+    max_angle_deg: 30.0
+    min_scale: 0.7
+    max_scale: 1.4
+    perspective: 0.2
