@@ -7,7 +7,7 @@
    grid + DenseSIFT baseline, and writes ``benchmark.md`` (the table the README quotes).
 2. Exports the network to ``rdn_kornia/pretrained/rdn_builtin.pt`` (refusing to replace it without
    ``--overwrite``) with the run's config, the commit, steps, training time, the benchmark numbers and the MMA@3 of
-   one fixed reference pair, and the same record as ``rdn_builtin.json`` beside it.
+   five fixed reference pairs, and the same record as ``rdn_builtin.json`` beside it.
 """
 
 from __future__ import annotations
@@ -82,7 +82,7 @@ def main() -> None:
         "commit": subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip(),
         "checkpoint": str(args.checkpoint),
         "benchmark": {label: dict(zip(COLUMNS, values)) for label, values in table.items()},
-        "reference_pair": {"photo": "coffee", "seed": 0, "crop_size": 256, "mma@3": reference},
+        "reference_pair": {"photo": "coffee", "seeds": 5, "crop_size": 256, "mma@3": reference},
     }
     path = export_checkpoint(args.checkpoint, args.weights, metadata, overwrite=args.overwrite)
     path.with_suffix(".json").write_text(json.dumps(weights_record(path), indent=2) + "\n")

@@ -50,11 +50,11 @@ def test_shipped_weights_are_small_and_documented():
 def test_shipped_weights_reproduce_their_recorded_accuracy():
     feature = RDNFeature.from_pretrained()
     reference = weights_record()["reference_pair"]
-    accuracy = reference_pair_accuracy(feature, reference["photo"], reference["seed"], reference["crop_size"])
+    accuracy = reference_pair_accuracy(feature, reference["photo"], reference["seeds"], reference["crop_size"])
     assert accuracy == pytest.approx(reference["mma@3"], abs=0.02)
     # and they are far from an untrained network of the same width
     untrained = RDNFeature(mchan=feature.descriptor.rdn.fen.mchan).eval()
-    assert accuracy > reference_pair_accuracy(untrained, reference["photo"], reference["seed"]) + 0.1
+    assert accuracy > reference_pair_accuracy(untrained, reference["photo"], reference["seeds"]) + 0.1
 
 
 def test_pretrained_descriptor_equals_optimized_from_pretrained():

@@ -404,15 +404,19 @@ def evaluate_relative_pose(
 
 
 def reference_pair_accuracy(
-    feature: torch.nn.Module, photo: str = "coffee", seed: int = 0, crop_size: int = 256, threshold: float = 3.0
+    feature: torch.nn.Module, photo: str = "coffee", seeds: int = 5, crop_size: int = 256, threshold: float = 3.0
 ) -> float:
-    """Mutual-NN matching accuracy at ``threshold`` px on one fixed built-in pair: a validation photo and its warp.
+    """Mean mutual-NN matching accuracy at ``threshold`` px on fixed built-in pairs: a validation photo and warps.
 
-    The shipped weights record this number, so a test can check that they load and behave as when they were made.
+    The pairs are ``sample_homography_pair(photo, crop_size, seeded_generator(seed))`` for ``seed < seeds``. The
+    shipped weights record this number, so a test can check that they load and behave as when they were made.
     """
-    image0, image1, H_0to1 = sample_homography_pair(
-        dict(builtin_images("val"))[photo], crop_size, seeded_generator(seed)
-    )
-    matches = match_pair(LocalFeatureMatcher(feature, DescriptorMatcher("mnn")), image0, image1)
-    truth = transform_points(H_0to1[None].double(), matches.points0.double()[None])[0]
-    return float(matching_accuracy(match_errors(matches.points1, truth), (threshold,))[0])
+    source = dict(builtin_images("val"))[photo]
+    matcher = LocalFeatureMatcher(feature, DescriptorMatcher("mnn"))
+    accuracies = []
+    for seed in range(seeds):
+        image0, image1, H_0to1 = sample_homography_pair(source, crop_size, seeded_generator(seed))
+        matches = match_pair(matcher, image0, image1)
+        truth = transform_points(H_0to1[None].double(), matches.points0.double()[None])[0]
+        accuracies.append(float(matching_accuracy(match_errors(matches.points1, truth), (threshold,))[0]))
+    return sum(accuracies) / seeds
