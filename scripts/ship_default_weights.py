@@ -4,7 +4,8 @@
 
 1. Runs the built-in benchmark (``rdn-kornia evaluate --dataset builtin``, mutual-NN, default settings) for the
    checkpoint with and without refinement, a randomly initialised RDN of the same width, kornia SIFTFeature and the
-   grid + DenseSIFT baseline, and writes ``benchmark.md`` (the table the README quotes).
+   grid + DenseSIFT baseline, and writes ``benchmark.md`` (the table the README quotes). A method whose folder
+   already holds a ``summary.json`` is reused, not evaluated again (``--overwrite`` redoes it).
 2. Exports the network to ``rdn_kornia/pretrained/rdn_builtin.pt`` (refusing to replace it without
    ``--overwrite``) with the run's config, the commit, steps, training time, the benchmark numbers and the MMA@3 of
    five fixed reference pairs, and the same record as ``rdn_builtin.json`` beside it.
@@ -63,7 +64,9 @@ def main() -> None:
     table = {}
     for name, (label, method) in runs.items():
         folder = args.output_dir / name
-        if evaluate([*common, *method, "--output", str(folder)]) != 0:
+        if (folder / "summary.json").exists() and not args.overwrite:
+            print(f"{label}: reusing {folder / 'summary.json'}")
+        elif evaluate([*common, *method, "--output", str(folder)]) != 0:
             raise SystemExit(f"evaluation of {label} failed")
         table[label] = row(folder)
     lines = ["| method | " + " | ".join(COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
