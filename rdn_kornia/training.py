@@ -68,6 +68,7 @@ class RDNTraining(L.LightningModule):
             self.rdn.fen.requires_grad_(False)
         self.loss = TripletMarginRankingLoss(margin, safe_radius, loss_stride, min_correspondences)
         self.val_precision = MatchingPrecision(precision_threshold)
+        self.test_precision = MatchingPrecision(precision_threshold)
 
     def train(self, mode: bool = True) -> RDNTraining:
         super().train(mode)
@@ -103,14 +104,32 @@ class RDNTraining(L.LightningModule):
         self.log("train/loss", loss, prog_bar=True, batch_size=batch["image0"].shape[0])
         return loss
 
-    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+    def _evaluate(self, batch: dict[str, torch.Tensor], stage: str, precision: MatchingPrecision) -> None:
+        """Loss and mutual-NN matching precision of the anchors against image 1's grid, logged as ``stage/...``."""
         loss, anchors, candidates1, grid = self._step(batch)
-        self.log("val/loss", loss, prog_bar=True, batch_size=batch["image0"].shape[0], sync_dist=True)
-        for b in range(anchors.shape[0]):
-            _, pairs = match_mnn(anchors[b], candidates1[b])
+        self.log(f"{stage}/loss", loss, prog_bar=True, batch_size=batch["image0"].shape[0], sync_dist=True)
+        for b, pairs in enumerate(self._matches(anchors, candidates1)):
             pairs = pairs[batch["valid"][b, pairs[:, 0]]]  # only matches whose anchor has a ground truth
-            self.val_precision.update(grid[pairs[:, 1]], batch["points1"][b, pairs[:, 0]])
-        self.log(f"val/precision@{self.hparams.precision_threshold:g}", self.val_precision, prog_bar=True)
+            precision.update(grid[pairs[:, 1]], batch["points1"][b, pairs[:, 0]])
+        self.log(f"{stage}/precision@{self.hparams.precision_threshold:g}", precision, prog_bar=True)
+
+    @staticmethod
+    def _matches(anchors: torch.Tensor, candidates1: torch.Tensor) -> list[torch.Tensor]:
+        return [match_mnn(anchors[b], candidates1[b])[1] for b in range(anchors.shape[0])]
+
+    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        self._evaluate(batch, "val", self.val_precision)
+
+    def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        self._evaluate(batch, "test", self.test_precision)
+
+    def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> list[dict[str, torch.Tensor]]:
+        """Mutual-NN matches of each pair: ``points0`` :math:`(K, 2)` and the matched grid points ``points1``."""
+        _, anchors, candidates1, grid = self._step(batch)
+        return [
+            {"points0": batch["points0"][b, pairs[:, 0]], "points1": grid[pairs[:, 1]]}
+            for b, pairs in enumerate(self._matches(anchors, candidates1))
+        ]
 
     def configure_optimizers(self):
         optimizer = torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=self.hparams.lr)

@@ -58,6 +58,12 @@ def quickstart(tmp_path: Path, *extra: str) -> list[str]:
     ]
 
 
+@pytest.mark.parametrize("command", ["validate", "test", "predict"])
+def test_other_lightning_commands_run_from_a_config(command, tmp_path):
+    args = quickstart(tmp_path)[1:]
+    main([command, *args, "--trainer.fast_dev_run=true"])
+
+
 def test_resume_from_last_continues_the_step_count(tmp_path):
     main(quickstart(tmp_path, "--trainer.max_epochs=1"))
     last = tmp_path / "run" / "checkpoints" / "last.ckpt"

@@ -102,6 +102,13 @@ class _PairDataModule(lightning.LightningDataModule):
             persistent_workers=False,
         )
 
+    def test_dataloader(self) -> DataLoader:
+        """The validation pairs: held-out images (or scenes), fixed draws."""
+        return self.val_dataloader()
+
+    def predict_dataloader(self) -> DataLoader:
+        return self.val_dataloader()
+
     def val_dataloader(self) -> DataLoader:
         return DataLoader(self.val_set, batch_size=self.batch_size, shuffle=False, num_workers=self.num_workers)
 
