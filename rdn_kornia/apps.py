@@ -13,6 +13,7 @@ from kornia.geometry.ransac import RANSAC
 from .data import BUILTIN_VAL, builtin_images, read_image, sample_homography_pair, seeded_generator
 from .evaluation.plots import plot_matches
 from .evaluation.protocol import CORRECT_THRESHOLD, MatchExample, match_pair
+from .export import resize_max_side
 from .feature import RDNFeature
 
 __all__ = ["add_demo_arguments", "add_match_arguments", "run_demo", "run_match"]
@@ -74,19 +75,13 @@ def run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load(path: str, max_size: int) -> torch.Tensor:
-    image = read_image(path)
-    scale = max_size / max(image.shape[-2:])
-    if scale < 1:
-        size = [max(1, round(side * scale)) for side in image.shape[-2:]]
-        image = torch.nn.functional.interpolate(image[None], size, mode="area")[0]
-    return image
-
-
 def run_match(args: argparse.Namespace) -> int:
     """Match two image files; RANSAC (fundamental matrix, 1 px) keeps the geometrically consistent matches."""
     output = _output(args)
-    image0, image1 = _load(args.image0, args.max_size), _load(args.image1, args.max_size)
+    image0, image1 = (
+        resize_max_side(read_image(args.image0), args.max_size),
+        resize_max_side(read_image(args.image1), args.max_size),
+    )
     matches = match_pair(_matcher(args), image0, image1)
     inliers = torch.zeros(len(matches.points0), dtype=torch.bool)
     if len(matches.points0) >= 8:
