@@ -76,11 +76,15 @@ class HFFM(nn.Module):
             for size, branch in zip(self.pool_sizes, self.branches)
         ]
 
-    def fuse(self, d_low: torch.Tensor, upsampled: list[torch.Tensor]) -> torch.Tensor:
-        """Pointwise fusion of ``d_low`` :math:`(B, C, *)` with branch values at the same positions, unit length."""
-        return F.normalize(self.fusion(torch.cat([d_low, *upsampled], dim=1)), dim=1)
+    def fuse(self, features: torch.Tensor) -> torch.Tensor:
+        r"""Unit ``d_high`` :math:`(B, D_{out}, H, W)` from ``concat(d_low, upsampled branches)`` at the same pixels.
+
+        ``features``: :math:`(B, D_{in} + 32 \cdot |pool\_sizes|, H, W)` for the default ``branch_dim``. The fusion
+        is pointwise, so ``H, W`` may be any arrangement of pixels (e.g. :math:`K \times 1` keypoints).
+        """
+        return F.normalize(self.fusion(features), dim=1)
 
     def forward(self, d_low: torch.Tensor) -> torch.Tensor:
         size = d_low.shape[-2:]
         upsampled = [F.interpolate(pooled, size, mode="bilinear", align_corners=False) for pooled in self.pool(d_low)]
-        return self.fuse(d_low, upsampled)
+        return self.fuse(torch.cat([d_low, *upsampled], dim=1))

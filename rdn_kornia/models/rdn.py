@@ -33,15 +33,16 @@ def sample_descriptors(dense: torch.Tensor, points: torch.Tensor) -> torch.Tenso
 
 
 def _gather_pixels(feature_map: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """Columns ``index`` :math:`(B, K)` (row-major pixel indices) of a map :math:`(B, C, H, W)`, as :math:`(B, C, K)`.
+    """Pixels ``index`` :math:`(B, K)` (row-major pixel indices) of a map :math:`(B, C, H, W)`, as :math:`(B, K, C)`.
 
-    Reads a channels-last map in its own layout, so neither layout is copied.
+    Reads a channels-last map in its own layout, without copying the map.
     """
     batch, channels = feature_map.shape[:2]
     if feature_map.is_contiguous(memory_format=torch.channels_last) and not feature_map.is_contiguous():
-        rows = feature_map.permute(0, 2, 3, 1).reshape(batch, -1, channels)
-        return torch.gather(rows, 1, index.unsqueeze(-1).expand(-1, -1, channels)).transpose(1, 2)
-    return torch.gather(feature_map.flatten(2), 2, index.unsqueeze(1).expand(-1, channels, -1))
+        rows = feature_map.permute(0, 2, 3, 1).reshape(-1, channels)
+        offsets = torch.arange(batch, device=index.device).unsqueeze(1) * (rows.shape[0] // batch)
+        return rows.index_select(0, (index + offsets).flatten()).view(batch, -1, channels)
+    return torch.gather(feature_map.flatten(2), 2, index.unsqueeze(1).expand(-1, channels, -1)).transpose(1, 2)
 
 
 class RDN(nn.Module):
@@ -126,25 +127,25 @@ class RDN(nn.Module):
         limit = points.new_tensor([width - 1, height - 1])
         points = torch.minimum(points.clamp(min=0), limit)
         corner0 = torch.minimum(points.floor(), limit)
-        weight = points - corner0
+        wx, wy = (points - corner0).unbind(-1)
         corner1 = torch.minimum(corner0 + 1, limit)
-        neighbours = torch.stack(
-            [
-                corner0,
-                torch.stack([corner1[..., 0], corner0[..., 1]], -1),
-                torch.stack([corner0[..., 0], corner1[..., 1]], -1),
-                corner1,
-            ],
-            dim=2,
-        ).reshape(batch, 4 * num_points, 2)
-        wx, wy = weight[..., 0], weight[..., 1]
+        x0, y0, x1, y1 = corner0[..., 0], corner0[..., 1], corner1[..., 0], corner1[..., 1]
+        neighbours = torch.stack([corner0, torch.stack([x1, y0], -1), torch.stack([x0, y1], -1), corner1], dim=2)
         weights = torch.stack([(1 - wx) * (1 - wy), wx * (1 - wy), (1 - wx) * wy, wx * wy], dim=2)
+        # a neighbour that weighs 0 for every point is skipped: grid points are integers and need only their pixel
+        used = weights.flatten(0, 1).ne(0).any(0)
+        neighbours, weights = neighbours[:, :, used], weights[:, :, used]
+        num_used = neighbours.shape[2]
+        neighbours = neighbours.reshape(batch, num_used * num_points, 2)
 
         index = neighbours[..., 1].long() * width + neighbours[..., 0].long()  # exact beyond float32's 2^24
-        d_low = _gather_pixels(d_low_map, index).unsqueeze(-1)  # (B, 128, 4N, 1)
+        d_low = _gather_pixels(d_low_map, index)  # (B, K, 128)
         pooled = self.hffm.pool(d_low_map) if pooled is None else pooled
-        branches = [sample_upsampled(cells, neighbours, height, width) for cells in pooled]
-        descriptors = F.normalize(torch.cat([d_low, self.hffm.fuse(d_low, branches)], dim=1), dim=1)
+        branches = [sample_upsampled(cells, neighbours, height, width).squeeze(-1).transpose(1, 2) for cells in pooled]
+        # rows (B, K, C) viewed as a channels-last (B, C, K, 1) map: the head runs without a layout copy
+        features = torch.cat([d_low, *branches], dim=-1).transpose(1, 2).unsqueeze(-1)
+        d_high = self.hffm.fuse(features).squeeze(-1).transpose(1, 2)
+        descriptors = F.normalize(torch.cat([d_low, d_high], dim=-1), dim=-1)
 
-        descriptors = descriptors.squeeze(-1).transpose(1, 2).reshape(batch, num_points, 4, self.descriptor_dim)
+        descriptors = descriptors.reshape(batch, num_points, num_used, self.descriptor_dim)
         return F.normalize((descriptors * weights.unsqueeze(-1)).sum(dim=2), dim=-1)
