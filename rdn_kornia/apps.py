@@ -14,14 +14,15 @@ from .data import BUILTIN_VAL, builtin_images, read_image, sample_homography_pai
 from .evaluation.plots import plot_matches
 from .evaluation.protocol import CORRECT_THRESHOLD, MatchExample, match_pair
 from .export import resize_max_side
-from .feature import RDNFeature
+from .feature import GRID_STRIDE, MAX_KEYPOINTS, RDNFeature
 
 __all__ = ["add_demo_arguments", "add_match_arguments", "run_demo", "run_match"]
 
 
 def _add_common(parser: argparse.ArgumentParser, default_output: str) -> None:
     parser.add_argument("--weights", help="an RDN checkpoint (.ckpt of a fit, or an exported .pt); default: shipped")
-    parser.add_argument("--stride", type=int, default=8, help="grid spacing in pixels")
+    parser.add_argument("--stride", type=int, default=GRID_STRIDE, help="grid spacing in pixels")
+    parser.add_argument("--max-keypoints", type=int, default=MAX_KEYPOINTS, help="widen the grid above this")
     parser.add_argument("--matcher", choices=("mnn", "smnn"), default="mnn")
     parser.add_argument("--threshold", type=float, default=0.9, help="ratio threshold of smnn")
     parser.add_argument("--output", default=default_output, help="PNG of the matches")
@@ -43,7 +44,7 @@ def add_match_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _matcher(args: argparse.Namespace) -> LocalFeatureMatcher:
-    feature = RDNFeature.from_pretrained(args.weights, stride=args.stride)
+    feature = RDNFeature.from_pretrained(args.weights, stride=args.stride, max_keypoints=args.max_keypoints)
     threshold = args.threshold if args.matcher == "smnn" else 0.8
     return LocalFeatureMatcher(feature, DescriptorMatcher(args.matcher, threshold))
 

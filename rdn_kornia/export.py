@@ -45,7 +45,7 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from .data import list_images, read_image
-from .feature import RDNFeature
+from .feature import GRID_STRIDE, MAX_KEYPOINTS, RDNFeature
 
 __all__ = [
     "FeatureExtraction",
@@ -292,8 +292,8 @@ class ShardedFeatureWriter(BasePredictionWriter):
 def build_feature(
     weights: str | Path | None = None,
     random_init: int | None = None,
-    stride: int = 8,
-    max_keypoints: int | None = None,
+    stride: int = GRID_STRIDE,
+    max_keypoints: int | None = MAX_KEYPOINTS,
 ) -> RDNFeature:
     """RDN with the shipped weights or a checkpoint's, or (``random_init=mchan``) an untrained one, seeded so that
     every process builds the same, with a printed warning."""
@@ -350,8 +350,8 @@ def extract_features(
     *,
     weights: str | Path | None = None,
     random_init: int | None = None,
-    stride: int = 8,
-    max_keypoints: int | None = None,
+    stride: int = GRID_STRIDE,
+    max_keypoints: int | None = MAX_KEYPOINTS,
     resize_max: int | None = 1024,
     float16: bool = False,
     overwrite: bool = False,
@@ -542,8 +542,10 @@ def add_extract_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--output", required=True, help="hloc features file (.h5) to write or complete")
     parser.add_argument("--weights", help="an RDN checkpoint (.ckpt of a fit, or an exported .pt); default: shipped")
     parser.add_argument("--random-init", type=int, metavar="MCHAN", help="an untrained RDN of this width instead")
-    parser.add_argument("--stride", type=int, default=8, help="grid spacing in pixels (of the resized image)")
-    parser.add_argument("--max-keypoints", type=int, help="at most this many keypoints per image (wider grid)")
+    parser.add_argument("--stride", type=int, default=GRID_STRIDE, help="grid spacing in pixels (of the resized image)")
+    parser.add_argument(
+        "--max-keypoints", type=int, default=MAX_KEYPOINTS, help="at most this many keypoints per image (wider grid)"
+    )
     parser.add_argument("--resize-max", type=int, default=1024, help="shrink the long side to this; 0 keeps sizes")
     parser.add_argument("--float16", action="store_true", help="store keypoints, descriptors, scores as float16")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --output instead of resuming")

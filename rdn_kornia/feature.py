@@ -14,7 +14,15 @@ from .geometry import grid_points, grid_shape
 from .models import RDN, optimize_for_inference
 from .weights import load_rdn
 
-__all__ = ["DenseGridDetector", "RDNDescriptor", "RDNFeature"]
+__all__ = ["GRID_STRIDE", "MAX_KEYPOINTS", "DenseGridDetector", "RDNDescriptor", "RDNFeature"]
+
+#: :class:`RDNFeature`'s grid spacing: the largest stride whose worst quantisation error, ``stride / sqrt(2)`` = 2.8 px,
+#: stays within the 3-px correctness threshold. On the built-in benchmark the shipped weights reach MMA@3 0.851 at
+#: stride 4 against 0.702 at stride 8 (README), above kornia SIFTFeature's 0.841.
+GRID_STRIDE = 4
+#: :class:`RDNFeature`'s cap on keypoints per image (the grid widens evenly above it): mutual-NN matching of two
+#: images then needs at most ``20000**2`` float32 distances (1.6 GB). A 480 x 640 image keeps its full stride-4 grid.
+MAX_KEYPOINTS = 20_000
 
 
 class DenseGridDetector(nn.Module):
@@ -152,9 +160,10 @@ class RDNFeature(LocalFeature):
     r"""RDN on a uniform grid as one kornia ``LocalFeature``: ``lafs, responses, descriptors = feature(image)``.
 
     Args:
-        stride: grid spacing in pixels.
+        stride: grid spacing in pixels (default :data:`GRID_STRIDE`).
         border: grid points closer than this to the edge are dropped.
-        max_keypoints: an upper bound on the keypoints per image (the grid is widened evenly).
+        max_keypoints: an upper bound on the keypoints per image, the grid is widened evenly above it (default
+            :data:`MAX_KEYPOINTS`); ``None`` keeps every grid point.
         mchan: FEN width multiplier.
         pool_sizes: HFFM's pooling cell sizes.
         weights: a checkpoint to load (see :class:`RDNDescriptor`).
@@ -170,9 +179,9 @@ class RDNFeature(LocalFeature):
 
     def __init__(
         self,
-        stride: int = 8,
+        stride: int = GRID_STRIDE,
         border: int = 0,
-        max_keypoints: int | None = None,
+        max_keypoints: int | None = MAX_KEYPOINTS,
         mchan: int = 4,
         pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
         weights: str | Path | None = None,

@@ -22,6 +22,7 @@ from pathlib import Path
 from rdn_kornia import RDNFeature
 from rdn_kornia.evaluation.command import main as evaluate
 from rdn_kornia.evaluation.protocol import reference_pair_accuracy
+from rdn_kornia.feature import GRID_STRIDE, MAX_KEYPOINTS
 from rdn_kornia.weights import DEFAULT_WEIGHTS, export_checkpoint, load_rdn, weights_record
 
 COLUMNS = ("MMA@1", "MMA@3", "MMA@5", "H acc@3", "keypoints", "matches", "correct@3", "flat correct@3", "coverage")
@@ -86,6 +87,7 @@ def main() -> None:
         "checkpoint": str(args.checkpoint),
         "benchmark": {label: dict(zip(COLUMNS, values)) for label, values in table.items()},
         "reference_pair": {"photo": "coffee", "seeds": 5, "crop_size": 256, "mma@3": reference},
+        "grid": {"stride": GRID_STRIDE, "max_keypoints": MAX_KEYPOINTS},
     }
     path = export_checkpoint(args.checkpoint, args.weights, metadata, overwrite=args.overwrite)
     path.with_suffix(".json").write_text(json.dumps(weights_record(path), indent=2) + "\n")

@@ -55,7 +55,7 @@ def images(tmp_path, photo) -> Path:
 
 
 def extract(images: Path, output: Path, weights: Path, **kwargs) -> Path:
-    return extract_features(images, output, weights=weights, **{"resize_max": None, **QUIET, **kwargs})
+    return extract_features(images, output, weights=weights, **{"resize_max": None, "stride": 8, **QUIET, **kwargs})
 
 
 def read(path: Path) -> dict[str, dict[str, np.ndarray]]:
@@ -98,7 +98,7 @@ def test_resize_max_maps_keypoints_back_to_original_pixel_centres(tmp_path, phot
     assert features["even.png"]["image_size"].tolist() == [128, 96]
     small = F.interpolate(image[None], size=(48, 64), mode="area")
     with torch.inference_mode():
-        _, _, expected = RDNFeature.from_pretrained(weights)(small)
+        _, _, expected = RDNFeature.from_pretrained(weights, stride=8)(small)
     np.testing.assert_allclose(features["even.png"]["descriptors"], expected[0].T.numpy(), atol=1e-6)
 
     grid_y, grid_x = np.meshgrid(np.arange(5) * 8 + 4, np.arange(8) * 8 + 4, indexing="ij")
@@ -250,7 +250,20 @@ def test_two_process_ddp_extraction_equals_one_process(images, tmp_path, photo, 
     single = read(extract(images, tmp_path / "single.h5", weights))
     ddp = tmp_path / "ddp.h5"
     args = ["extract", "--image-dir", str(images), "--output", str(ddp), "--weights", str(weights)]
-    args += ["--resize-max", "0", "--num-workers", "0", "--devices", "2", "--strategy", "ddp", "--accelerator", "cpu"]
+    args += [
+        "--stride",
+        "8",
+        "--resize-max",
+        "0",
+        "--num-workers",
+        "0",
+        "--devices",
+        "2",
+        "--strategy",
+        "ddp",
+        "--accelerator",
+        "cpu",
+    ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
 
     def run() -> str:

@@ -4,6 +4,7 @@ import torch
 from kornia.geometry.ransac import RANSAC
 
 from rdn_kornia import DenseGridDetector, RDNFeature, sample_descriptors
+from rdn_kornia.feature import GRID_STRIDE, MAX_KEYPOINTS
 
 
 @pytest.fixture(scope="module")
@@ -27,6 +28,17 @@ def test_border_and_max_keypoints():
     assert 80 <= lafs.shape[1] <= 100
     x = KF.get_laf_center(lafs)[0, :, 0].unique()
     assert torch.allclose(x.diff(), x.diff()[:1].expand_as(x.diff()))  # still evenly spaced
+
+
+def test_default_grid_is_within_three_pixels_of_any_point_and_capped():
+    detector = RDNFeature(mchan=1).detector
+    points = detector.keypoints(480, 640)
+    assert points.shape[0] == 120 * 160  # a VGA image keeps its full stride-4 grid
+    queries = torch.rand(2000, 2) * torch.tensor([639.0, 479.0])
+    inner = ((queries >= 2) & (queries <= torch.tensor([637.0, 477.0]))).all(-1)  # nearest grid point on all sides
+    assert torch.cdist(queries[inner], points).min(1).values.max() <= GRID_STRIDE / 2**0.5 < 3
+    large = detector.keypoints(1200, 1600)
+    assert MAX_KEYPOINTS * 0.8 < large.shape[0] <= MAX_KEYPOINTS
 
 
 def test_mask_zeroes_the_masked_slots():

@@ -19,6 +19,7 @@ import torch
 from kornia.feature import DescriptorMatcher, LocalFeatureMatcher
 from torch.utils.data import Dataset, Subset
 
+from ..feature import GRID_STRIDE
 from .datasets import HPatchesSequences, MegaDepth1500, write_builtin_benchmark
 from .methods import METHODS, RDN_METHODS, build_feature, build_refiner
 from .plots import plot_curves, plot_matches
@@ -55,7 +56,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
     parser.add_argument(
         "--mchan", type=_positive, default=4, help="width multiplier of an untrained RDN (a checkpoint has its own)"
     )
-    parser.add_argument("--stride", type=_positive, default=8, help="grid spacing of the grid methods")
+    parser.add_argument("--stride", type=_positive, default=GRID_STRIDE, help="grid spacing of the grid methods")
     parser.add_argument("--max-keypoints", type=_positive, help="at most this many keypoints per image")
     parser.add_argument("--bf16", action="store_true", help="RDN under bfloat16 autocast (descriptors in float32)")
     parser.add_argument("--matcher", choices=_MATCHERS, default="mnn", help="kornia DescriptorMatcher mode")

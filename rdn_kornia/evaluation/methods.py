@@ -25,7 +25,7 @@ from kornia.feature import DenseSIFTDescriptor, LocalFeature, SIFTFeature, get_l
 from torch import nn
 
 from ..checks import check_image
-from ..feature import DenseGridDetector, RDNFeature
+from ..feature import GRID_STRIDE, MAX_KEYPOINTS, DenseGridDetector, RDNFeature
 from ..models import sample_descriptors
 from ..refinement import GridMatchRefiner
 
@@ -124,7 +124,7 @@ def build_feature(
     weights: str | Path | None = None,
     random_init: bool = False,
     mchan: int = 4,
-    stride: int = 8,
+    stride: int = GRID_STRIDE,
     max_keypoints: int | None = None,
     bf16: bool = False,
 ) -> nn.Module:
@@ -136,26 +136,29 @@ def build_feature(
         random_init: an untrained RDN of width ``mchan`` (RDN methods only, seeded), the untrained baseline.
         mchan: FEN width multiplier of an untrained RDN.
         stride: grid spacing of the grid methods.
-        max_keypoints: at most this many keypoints per image; ``kornia_sift`` defaults to kornia's 8000.
+        max_keypoints: at most this many keypoints per image; ``None`` is kornia's 8000 for ``kornia_sift`` and
+            :data:`~rdn_kornia.feature.MAX_KEYPOINTS` for the grid methods.
         bf16: RDN under bfloat16 autocast (RDN methods only).
 
     Raises:
         ValueError: an unknown method, or weights for a method that takes none.
     """
+    grid_max_keypoints = MAX_KEYPOINTS if max_keypoints is None else max_keypoints
     if method in RDN_METHODS:
         if random_init:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(0)  # the same untrained network in every run
-                feature = RDNFeature(stride=stride, max_keypoints=max_keypoints, mchan=mchan).eval()
+                feature = RDNFeature(stride=stride, max_keypoints=grid_max_keypoints, mchan=mchan).eval()
             feature.descriptor.bf16 = bf16
             return feature
-        return RDNFeature.from_pretrained(weights, bf16=bf16, stride=stride, max_keypoints=max_keypoints)
+        return RDNFeature.from_pretrained(weights, bf16=bf16, stride=stride, max_keypoints=grid_max_keypoints)
     if weights is not None or random_init:
         raise ValueError(f"method {method!r} takes no weights; weights and random_init are for {RDN_METHODS}")
     if method == "kornia_sift":
         return GreyPerImage(SIFTFeature(8000 if max_keypoints is None else max_keypoints)).eval()
     if method == "grid_densesift":
-        return LocalFeature(DenseGridDetector(stride, max_keypoints=max_keypoints), DenseSIFTLAFDescriptor()).eval()
+        detector = DenseGridDetector(stride, max_keypoints=grid_max_keypoints)
+        return LocalFeature(detector, DenseSIFTLAFDescriptor()).eval()
     raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
 
 

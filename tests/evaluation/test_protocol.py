@@ -20,7 +20,7 @@ def _pair(image0: torch.Tensor, image1: torch.Tensor) -> HomographyPair:
 
 def test_identical_images_give_mma_one_at_every_threshold() -> None:
     image = _texture()
-    matcher = LocalFeatureMatcher(build_feature("grid_densesift"), DescriptorMatcher("mnn"))
+    matcher = LocalFeatureMatcher(build_feature("grid_densesift", stride=8), DescriptorMatcher("mnn"))
     result = evaluate_homography([_pair(image, image)], matcher, progress=False)
     assert result.summary["mma"]["all"] == {f"{t}": 1.0 for t in range(1, 11)}
     assert result.summary["mma"]["v"] == result.summary["mma"]["all"] and "i" not in result.summary["pairs"]

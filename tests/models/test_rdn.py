@@ -35,6 +35,11 @@ def test_at_points_equals_sampled_dense_map(rdn, size):
     # at an integer pixel the descriptor is exactly the dense map's
     index = integer[0].long()
     assert torch.allclose(sparse[0, 40:80], dense[0, :, index[:, 1], index[:, 0]].T, atol=1e-6)
+    # only the neighbours that carry weight are evaluated: 1 for integer points, 2 for points sub-pixel in x only
+    with torch.no_grad():
+        assert torch.allclose(rdn.at_points(image, integer), sparse[:, 40:80], atol=1e-6)
+        half = torch.stack([subpixel[..., 0], integer[..., 1]], dim=-1)
+        assert torch.allclose(rdn.at_points(image, half), sample_descriptors(dense, half), atol=1e-5)
 
 
 def test_subpixel_descriptor_differs_from_nearest_pixel(rdn):
