@@ -18,7 +18,8 @@ reset. Where ``clear_refs`` cannot be written, the script falls back to ``ru_max
 
 Configurations, all on the same image (scikit-image's ``astronaut`` resized to each size):
 
-- RDN (``RDNFeature(mchan=m, stride=8)``, random weights, eval) on the dense path (``descriptor.dense`` then
+- RDN (``RDNFeature(mchan=m)``: the default grid, stride 4 capped at 20,000 keypoints; random weights, eval) on
+  the dense path (``descriptor.dense`` then
   ``sample_descriptors`` at the grid) and the ``at_points`` path (``feature(image)``, the normal call); FEN tiles
   images with a side above ``FEN.tile_size`` (1024), so 1200x1600 runs in tiles;
 - kornia ``DISK()`` (random weights: timing only), ``n`` = RDN's grid size, zero-padded to multiples of 16;
@@ -28,7 +29,9 @@ Configurations, all on the same image (scikit-image's ``astronaut`` resized to e
 - with ``--huge``: RDN ``at_points`` on one ``--huge-size`` image, which FEN tiles (``FEN.tile_size``); a single
   call (no warm-up: it is the one that is timed and measured).
 
-- the shipped default, ``RDNFeature.from_pretrained()`` (its width, BatchNorm folded, channels-last), ``at_points``.
+- the shipped default, ``RDNFeature.from_pretrained()`` (its width, BatchNorm folded, channels-last, the default
+  grid), ``at_points``; and the same with ``compile=True`` (FEN compiled by inductor with frozen weights: its
+  compilation is part of the first call, so of its peak memory, not of its time).
 
 The ratio columns divide the reference, the shipped default, by each row: "RDN time / this" of 3 means RDN takes
 three times as long. Linux only (``/proc``).
@@ -58,11 +61,11 @@ from skimage import data as skimage_data
 
 from rdn_kornia import FEN, DenseGridDetector, RDNFeature, sample_descriptors
 from rdn_kornia.data.io import to_tensor
+from rdn_kornia.feature import GRID_STRIDE, MAX_KEYPOINTS
 
 BASELINES = ("disk", "kornia-sift", "opencv-sift")
 MATCHERS = ("match-mnn", "match-smnn")
 SMNN_THRESHOLD = 0.9
-GRID_STRIDE = 8
 
 
 @dataclass(frozen=True)
@@ -83,6 +86,7 @@ class Case:
             "rdn-dense": f"RDN m{self.mchan} dense",
             "rdn-points": f"RDN m{self.mchan} at_points",
             "rdn-shipped": "RDN shipped (from_pretrained) at_points",
+            "rdn-shipped-compiled": "RDN shipped, compile=True, at_points",
             "disk": "kornia DISK",
             "kornia-sift": "kornia SIFTFeature",
             "opencv-sift": "OpenCV SIFT",
@@ -133,8 +137,8 @@ def test_image(height: int, width: int) -> torch.Tensor:
 
 
 def grid_size(height: int, width: int) -> int:
-    """The number of RDN grid keypoints, the feature budget every extractor is given."""
-    return DenseGridDetector(stride=GRID_STRIDE).keypoints(height, width).shape[0]
+    """The number of keypoints of RDN's default grid, the feature budget every extractor is given."""
+    return DenseGridDetector(GRID_STRIDE, max_keypoints=MAX_KEYPOINTS).keypoints(height, width).shape[0]
 
 
 def prepare(case: Case, threads: int) -> Callable[[], int]:
@@ -149,11 +153,11 @@ def prepare(case: Case, threads: int) -> Callable[[], int]:
 
     image = test_image(case.height, case.width)
     budget = grid_size(case.height, case.width)
-    if case.method == "rdn-shipped":
-        shipped = RDNFeature.from_pretrained(stride=GRID_STRIDE)  # folded BatchNorm, channels-last
+    if case.method in ("rdn-shipped", "rdn-shipped-compiled"):
+        shipped = RDNFeature.from_pretrained(compile=case.method == "rdn-shipped-compiled")  # folded, channels-last
         return lambda: shipped(image)[2].shape[1]
     if case.method in ("rdn-dense", "rdn-points"):
-        feature = RDNFeature(mchan=case.mchan, stride=GRID_STRIDE).eval()
+        feature = RDNFeature(mchan=case.mchan).eval()
         if case.method == "rdn-points":
             return lambda: feature(image)[2].shape[1]
 
@@ -295,12 +299,13 @@ def parse_size(text: str) -> tuple[int, int]:
 def report_extraction(size: tuple[int, int], args: argparse.Namespace, have_opencv: bool) -> list[dict]:
     height, width = size
     rdn = [Case(method, height, width, mchan) for mchan in args.mchan for method in ("rdn-dense", "rdn-points")]
-    rdn.append(Case("rdn-shipped", height, width))
+    rdn += [Case("rdn-shipped", height, width), Case("rdn-shipped-compiled", height, width)]
     baselines = [Case(method, height, width) for method in BASELINES if method != "opencv-sift" or have_opencv]
     rows = [measure(case, args.threads, args.repeats) for case in rdn + baselines]
     reference = next(row for row in rows if row["method"] == "rdn-shipped")
     skipped = [] if have_opencv else [("OpenCV SIFT", "cv2 not installed (pip install opencv-python-headless)")]
-    print(f"\n### Extraction at {height}x{width} ({grid_size(height, width)} grid keypoints, stride {GRID_STRIDE})\n")
+    stride = DenseGridDetector(GRID_STRIDE, max_keypoints=MAX_KEYPOINTS).effective_stride(height, width)
+    print(f"\n### Extraction at {height}x{width} ({grid_size(height, width)} grid keypoints, stride {stride})\n")
     print("\n".join(extraction_table(rows, reference, skipped)))
     return rows
 

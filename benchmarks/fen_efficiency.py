@@ -24,7 +24,9 @@ Options (``--options``):
 - ``jit-freeze``: ``torch.jit.trace`` + ``torch.jit.freeze`` (folds conv + BN, constant weights);
   ``jit-inference``: ``torch.jit.optimize_for_inference`` (freeze + oneDNN layouts and fusions). A trace holds for
   the traced size only.
-- ``compile``: ``torch.compile`` (inductor); its compile time is the "setup" column.
+- ``compile``: ``torch.compile`` (inductor); its compile time is the "setup" column. ``bn-fold-cl-compile``:
+  ``optimize_for_inference(fen, compile=True)``, i.e. ``bn-fold-cl`` then ``torch.compile`` with inductor's weight
+  freezing (``RDNFeature.from_pretrained(compile=True)``).
 - ``bf16`` and ``bf16-cl``: ``torch.autocast("cpu", dtype=torch.bfloat16)``, plain and channels-last, when the CPU
   has native bf16 (``avx512_bf16`` or ``amx_bf16``) and oneDNN; otherwise reported as not supported.
 
@@ -65,6 +67,7 @@ OPTIONS = (
     "jit-freeze",
     "jit-inference",
     "compile",
+    "bn-fold-cl-compile",
     "bf16",
     "bf16-cl",
 )
@@ -155,6 +158,8 @@ def prepare(option: str, fen: FEN, image: torch.Tensor) -> Prepared:
         return Prepared(optimise(traced), image)
     if option == "compile":
         return Prepared(torch.compile(copy.deepcopy(fen)), image)
+    if option == "bn-fold-cl-compile":
+        return Prepared(optimize_for_inference(fen, compile=True), channels_last)
     if option in ("bf16", "bf16-cl"):
         autocast = functools.partial(torch.autocast, "cpu", dtype=torch.bfloat16)
         if option == "bf16":

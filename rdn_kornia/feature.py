@@ -192,7 +192,12 @@ class RDNFeature(LocalFeature):
 
     @classmethod
     def from_pretrained(
-        cls, weights: str | Path | None = None, optimize: bool = True, bf16: bool = False, **detector_kwargs
+        cls,
+        weights: str | Path | None = None,
+        optimize: bool = True,
+        bf16: bool = False,
+        compile: bool = False,
+        **detector_kwargs,
     ) -> RDNFeature:
         """RDN with the shipped default weights, or those of a local checkpoint file, in eval mode.
 
@@ -204,10 +209,14 @@ class RDNFeature(LocalFeature):
             optimize: fold BatchNorm into the convolutions and use channels-last memory
                 (:func:`~rdn_kornia.models.optimize_for_inference`): same descriptors, faster, inference only.
             bf16: bfloat16 autocast (see :class:`RDNDescriptor`).
+            compile: with ``optimize``, also compile FEN (``optimize_for_inference(..., compile=True)``): same
+                descriptors, faster after a compilation of seconds per image size.
             detector_kwargs: ``stride``, ``border``, ``max_keypoints`` of the grid.
         """
+        if compile and not optimize:
+            raise ValueError("compile=True needs optimize=True (it compiles the optimised network)")
         feature = cls(weights=weights, pretrained=True, **detector_kwargs).eval()
         feature.descriptor.bf16 = bf16
         if optimize:
-            feature.descriptor.rdn = optimize_for_inference(feature.descriptor.rdn)
+            feature.descriptor.rdn = optimize_for_inference(feature.descriptor.rdn, compile=compile)
         return feature

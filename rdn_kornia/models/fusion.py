@@ -1,4 +1,5 @@
-"""Inference speed-ups that keep the descriptors: BatchNorm folded into convolutions, channels-last memory."""
+"""Inference speed-ups that keep the descriptors: BatchNorm folded into convolutions, channels-last memory, and
+optionally FEN compiled by inductor with frozen weights."""
 
 from __future__ import annotations
 
@@ -6,6 +7,8 @@ import copy
 
 import torch
 from torch import nn
+
+from .fen import FEN
 
 __all__ = ["fold_batch_norm", "optimize_for_inference"]
 
@@ -37,10 +40,20 @@ def fold_batch_norm(module: nn.Module) -> nn.Module:
     return module
 
 
-def optimize_for_inference(module: nn.Module) -> nn.Module:
+def optimize_for_inference(module: nn.Module, compile: bool = False) -> nn.Module:
     """An eval-mode copy of ``module`` with BatchNorm folded and channels-last weights (faster oneDNN convolutions).
 
     Measured with ``benchmarks/fen_efficiency.py``; the descriptors stay equal to float tolerance (a test).
+
+    Args:
+        module: a network holding :class:`FEN` modules (or one itself), e.g. :class:`~rdn_kornia.models.RDN`.
+        compile: also compile every FEN with ``torch.compile`` and inductor's weight freezing (fused
+            convolution epilogues, prepacked weights). Each new image size compiles once (seconds; a C++ compiler
+            is needed); worth it when many images of few sizes follow. Takes effect under ``torch.no_grad()`` or
+            ``torch.inference_mode()``.
     """
-    optimized = fold_batch_norm(copy.deepcopy(module).eval())
-    return optimized.to(memory_format=torch.channels_last)
+    optimized = fold_batch_norm(copy.deepcopy(module).eval()).to(memory_format=torch.channels_last)
+    if compile:
+        for fen in [m for m in optimized.modules() if isinstance(m, FEN)]:
+            fen.compile(options={"freezing": True})
+    return optimized

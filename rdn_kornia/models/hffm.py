@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["HFFM", "sample_upsampled"]
+__all__ = ["HFFM", "cell_means", "sample_upsampled"]
 
 
 def sample_upsampled(pooled: torch.Tensor, points: torch.Tensor, height: int, width: int) -> torch.Tensor:
@@ -25,6 +25,34 @@ def sample_upsampled(pooled: torch.Tensor, points: torch.Tensor, height: int, wi
     scale = points.new_tensor([width, height])
     grid = (2.0 * (points + 0.5) / scale - 1.0).unsqueeze(2)
     return F.grid_sample(pooled, grid, mode="bilinear", padding_mode="border", align_corners=False)
+
+
+def cell_means(image: torch.Tensor, sizes: tuple[int, ...]) -> dict[int, torch.Tensor]:
+    r"""Averages over ``k x k`` cells anchored at the origin, for each ``k`` in ``sizes`` (a last partial cell
+    averages what it covers), :math:`(B, C, \lceil H / k \rceil, \lceil W / k \rceil)`.
+
+    Equals ``F.avg_pool2d(image, k, k, ceil_mode=True)`` for every size (to float rounding), but reads the
+    :math:`(B, C, H, W)` input only for the smallest size: a size that is a multiple of a smaller one pools that
+    one's cell sums.
+    """
+    height, width = image.shape[-2:]
+    means: dict[int, torch.Tensor] = {}
+    sums = counts = None
+    finer = 0
+    for size in sorted(set(sizes)):
+        if finer and size % finer == 0:
+            ratio = size // finer
+            sums = F.avg_pool2d(sums, ratio, ratio, ceil_mode=True, divisor_override=1)
+            counts = F.avg_pool2d(counts, ratio, ratio, ceil_mode=True, divisor_override=1)
+        else:
+            mean = F.avg_pool2d(image, size, size, ceil_mode=True)
+            rows = (height - torch.arange(0, height, size, device=image.device)).clamp(max=size)
+            columns = (width - torch.arange(0, width, size, device=image.device)).clamp(max=size)
+            counts = (rows[:, None] * columns[None, :]).to(image.dtype)[None, None]
+            sums = mean * counts
+        means[size] = sums / counts
+        finer = size
+    return means
 
 
 class _ConvBNReLU(nn.Sequential):
@@ -71,10 +99,8 @@ class HFFM(nn.Module):
 
     def pool(self, d_low: torch.Tensor) -> list[torch.Tensor]:
         """Branch maps at pooled resolution, :math:`(B, branch\\_dim, \\lceil H / k \\rceil, \\lceil W / k \\rceil)`."""
-        return [
-            branch(F.avg_pool2d(d_low, size, stride=size, ceil_mode=True))
-            for size, branch in zip(self.pool_sizes, self.branches)
-        ]
+        means = cell_means(d_low, self.pool_sizes)
+        return [branch(means[size]) for size, branch in zip(self.pool_sizes, self.branches)]
 
     def fuse(self, features: torch.Tensor) -> torch.Tensor:
         r"""Unit ``d_high`` :math:`(B, D_{out}, H, W)` from ``concat(d_low, upsampled branches)`` at the same pixels.

@@ -39,3 +39,17 @@ def test_fold_batch_norm_changes_the_output_if_statistics_are_ignored():
                 module.running_var.fill_(1.0)
         folded = fold_batch_norm(rdn)(image)
     assert not torch.allclose(folded, reference, atol=1e-3)
+
+
+def test_compiled_network_gives_the_same_descriptors():
+    rdn = trained_like(RDN(mchan=1))
+    image = torch.rand(1, 3, 40, 52)
+    points = torch.rand(1, 25, 2) * torch.tensor([51.0, 39.0])
+    compiled = optimize_for_inference(rdn, compile=True)
+    with torch.inference_mode():
+        reference = rdn.at_points(image, points)
+        assert torch.allclose(compiled.at_points(image, points), reference, atol=1e-5)
+        assert torch.allclose(
+            compiled.at_points(image.flip(-1), points), rdn.at_points(image.flip(-1), points), atol=1e-5
+        )
+    assert compiled.state_dict().keys() == optimize_for_inference(rdn).state_dict().keys()  # saves as the eager one

@@ -3,7 +3,7 @@ import torch
 import torch.nn.functional as F
 
 from rdn_kornia.models import HFFM
-from rdn_kornia.models.hffm import sample_upsampled
+from rdn_kornia.models.hffm import cell_means, sample_upsampled
 
 
 @pytest.mark.parametrize("size", [(1, 1), (7, 5), (63, 64), (65, 100), (130, 70)])
@@ -25,6 +25,15 @@ def test_partial_cells_average_what_they_cover():
     assert torch.allclose(pooled_64[0, 0, 0, 0], d_low[0, 0, :64, :].mean() / (1 + eps) ** 0.5)
     assert torch.allclose(pooled_64[0, 0, 1, 0], d_low[0, 0, 64:, :].mean() / (1 + eps) ** 0.5)  # 6 rows only
     assert torch.allclose(pooled_8[0, 0, 8, 2], d_low[0, 0, 64:, 16:].mean() / (1 + eps) ** 0.5)  # 6 x 4 pixels
+
+
+@pytest.mark.parametrize("size", [(1, 1), (70, 20), (129, 67), (480, 640)])
+def test_cell_means_from_finer_cells_equal_direct_pooling(size):
+    image = torch.rand(2, 3, *size)
+    sizes = (64, 32, 16, 8, 12)  # 12 is no multiple of 8: pooled from the image itself
+    means = cell_means(image, sizes)
+    for k in sizes:
+        assert torch.allclose(means[k], F.avg_pool2d(image, k, k, ceil_mode=True), atol=1e-6), k
 
 
 def test_upsampled_samples_equal_interpolation():
