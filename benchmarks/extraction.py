@@ -33,6 +33,11 @@ Configurations, all on the same image (scikit-image's ``astronaut`` resized to e
   grid), ``at_points``; and the same with ``compile=True`` (FEN compiled by inductor with frozen weights: its
   compilation is part of the first call, so of its peak memory, not of its time).
 
+The shipped rows run once more with ``THP_MEM_ALLOC_ENABLE=1``, PyTorch's switch for transparent huge pages in its
+CPU allocator (read when torch is imported, so it is a setting of the process, not of the library): every large
+tensor is fresh memory from the kernel, and with 4-kB pages its first touch costs about as much as a convolution
+layer of the small shipped network.
+
 The ratio columns divide the reference, the shipped default, by each row: "RDN time / this" of 3 means RDN takes
 three times as long. Linux only (``/proc``).
 """
@@ -42,6 +47,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import os
 import platform
 import resource
 import statistics
@@ -79,6 +85,7 @@ class Case:
     num: int = 0
     dim: int = 0
     warmup: bool = True
+    huge_pages: bool = False  # run with THP_MEM_ALLOC_ENABLE=1
 
     @property
     def label(self) -> str:
@@ -93,7 +100,7 @@ class Case:
             "match-mnn": "match_mnn",
             "match-smnn": f"match_smnn {SMNN_THRESHOLD}",
         }
-        return names[self.method]
+        return names[self.method] + (", THP_MEM_ALLOC_ENABLE=1" if self.huge_pages else "")
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -221,7 +228,8 @@ def measure(case: Case, threads: int, repeats: int) -> dict:
     print(f"  measuring {case.label} at {where}", file=sys.stderr, flush=True)
     command = [sys.executable, __file__, "--single", json.dumps(asdict(case))]
     command += ["--threads", str(threads), "--repeats", str(repeats)]
-    completed = subprocess.run(command, capture_output=True, text=True)
+    env = os.environ | ({"THP_MEM_ALLOC_ENABLE": "1"} if case.huge_pages else {})
+    completed = subprocess.run(command, capture_output=True, text=True, env=env)
     if completed.returncode < 0:
         return asdict(case) | {"label": case.label, "error": f"killed by signal {-completed.returncode} (memory?)"}
     if completed.returncode > 0:
@@ -299,10 +307,11 @@ def parse_size(text: str) -> tuple[int, int]:
 def report_extraction(size: tuple[int, int], args: argparse.Namespace, have_opencv: bool) -> list[dict]:
     height, width = size
     rdn = [Case(method, height, width, mchan) for mchan in args.mchan for method in ("rdn-dense", "rdn-points")]
-    rdn += [Case("rdn-shipped", height, width), Case("rdn-shipped-compiled", height, width)]
+    shipped = ("rdn-shipped", "rdn-shipped-compiled")
+    rdn += [Case(method, height, width, huge_pages=huge) for huge in (False, True) for method in shipped]
     baselines = [Case(method, height, width) for method in BASELINES if method != "opencv-sift" or have_opencv]
     rows = [measure(case, args.threads, args.repeats) for case in rdn + baselines]
-    reference = next(row for row in rows if row["method"] == "rdn-shipped")
+    reference = next(row for row in rows if row["method"] == "rdn-shipped" and not row["huge_pages"])
     skipped = [] if have_opencv else [("OpenCV SIFT", "cv2 not installed (pip install opencv-python-headless)")]
     stride = DenseGridDetector(GRID_STRIDE, max_keypoints=MAX_KEYPOINTS).effective_stride(height, width)
     print(f"\n### Extraction at {height}x{width} ({grid_size(height, width)} grid keypoints, stride {stride})\n")

@@ -56,11 +56,9 @@ def test_lr_is_halved_every_step_epochs():
     assert rates[0] == rates[9] == 1e-3 and rates[10] == rates[19] == 5e-4 and rates[20] == 2.5e-4
 
 
-def test_r2d2_initialisation(tmp_path):
-    from tests.models.test_fen import r2d2_state_dict
-
+def test_r2d2_initialisation(tmp_path, r2d2_state_dict):
     path = tmp_path / "r2d2.pt"
-    state = r2d2_state_dict()
+    state = r2d2_state_dict
     torch.save({"net": "Quad_L2Net_ConfCFS()", "state_dict": state}, path)
     module = RDNTraining(mchan=4, r2d2_weights=str(path), freeze_fen=True)
     assert torch.equal(module.rdn.fen.ops[0].weight, state["module.ops.0.weight"])

@@ -88,7 +88,11 @@ class FEN(nn.Module):
         return self._describe_tiled(image, self.tile_size)
 
     def _describe(self, image: torch.Tensor) -> torch.Tensor:
-        return F.normalize(self.ops((image - self.rgb_mean) / self.rgb_std), dim=1)
+        features = self.ops((image - self.rgb_mean) / self.rgb_std)
+        if features.requires_grad:
+            return F.normalize(features, dim=1)
+        # F.normalize's formula in place: no second full-resolution map to allocate (and page in) at inference
+        return features.div_(torch.linalg.vector_norm(features, dim=1, keepdim=True).clamp_min_(1e-12))
 
     def _describe_tiled(self, image: torch.Tensor, tile: int) -> torch.Tensor:
         # zero padding at a tile's edge reaches at most half the receptive field into the tile's output

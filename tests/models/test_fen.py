@@ -3,26 +3,6 @@ import torch
 
 from rdn_kornia.models import FEN, load_r2d2_weights
 
-# (conv index, in, out, kernel) of R2D2's Quad_L2Net at mchan=4, dim=128
-R2D2_CONVS = [(0, 3, 32, 3), (3, 32, 32, 3), (6, 32, 64, 3), (9, 64, 64, 3), (12, 64, 128, 3), (15, 128, 128, 3),
-              (18, 128, 128, 2), (20, 128, 128, 2), (22, 128, 128, 2)]  # fmt: skip
-R2D2_BNS = [(1, 32), (4, 32), (7, 64), (10, 64), (13, 128), (16, 128), (19, 128), (21, 128)]
-
-
-def r2d2_state_dict() -> dict[str, torch.Tensor]:
-    """A state dict in the exact key layout and shapes of R2D2's r2d2_WASF_N16.pt."""
-    state = {}
-    for index, cin, cout, kernel in R2D2_CONVS:
-        state[f"module.ops.{index}.weight"] = torch.randn(cout, cin, kernel, kernel)
-        state[f"module.ops.{index}.bias"] = torch.randn(cout)
-    for index, channels in R2D2_BNS:
-        state[f"module.ops.{index}.running_mean"] = torch.randn(channels)
-        state[f"module.ops.{index}.running_var"] = torch.rand(channels) + 0.5
-        state[f"module.ops.{index}.num_batches_tracked"] = torch.tensor(1000)
-    state["module.clf.weight"], state["module.clf.bias"] = torch.randn(2, 128, 1, 1), torch.randn(2)
-    state["module.sal.weight"], state["module.sal.bias"] = torch.randn(1, 128, 1, 1), torch.randn(1)
-    return state
-
 
 @pytest.mark.parametrize("size", [(1, 1), (17, 17), (32, 48), (33, 51), (64, 63)])
 def test_output_keeps_resolution(size):
@@ -31,8 +11,9 @@ def test_output_keeps_resolution(size):
     assert torch.allclose(out.norm(dim=1), torch.ones(2, *size), atol=1e-5)
 
 
-def test_parameter_count_equals_r2d2_layout():
-    expected = sum(cout * cin * k * k + cout for _, cin, cout, k in R2D2_CONVS)
+def test_parameter_count_equals_r2d2_layout(r2d2_state_dict):
+    parameters = [key for key in r2d2_state_dict if key.startswith("module.ops.") and key.endswith(("weight", "bias"))]
+    expected = sum(r2d2_state_dict[key].numel() for key in parameters)
     assert expected == 484000
     assert sum(p.numel() for p in FEN(mchan=4).parameters()) == expected
 
@@ -59,8 +40,8 @@ def test_receptive_field_is_51_pixels():
     assert rows.max() - rows.min() + 1 == FEN.receptive_field
 
 
-def test_load_r2d2_checkpoint_skips_heads(tmp_path):
-    state = r2d2_state_dict()
+def test_load_r2d2_checkpoint_skips_heads(tmp_path, r2d2_state_dict):
+    state = r2d2_state_dict
     path = tmp_path / "r2d2.pt"
     torch.save({"net": "Quad_L2Net_ConfCFS()", "state_dict": state}, path)
     fen = load_r2d2_weights(FEN(mchan=4), path)
@@ -76,8 +57,8 @@ def test_load_r2d2_checkpoint_skips_heads(tmp_path):
         (lambda s: s.update({"module.ops.12.weight": torch.zeros(64, 64, 3, 3)}), "ops.12.weight: file \\(64, 64"),
     ],
 )
-def test_load_r2d2_checkpoint_refuses_mismatch(tmp_path, edit, message):
-    state = r2d2_state_dict()
+def test_load_r2d2_checkpoint_refuses_mismatch(tmp_path, edit, message, r2d2_state_dict):
+    state = r2d2_state_dict
     edit(state)
     path = tmp_path / "r2d2.pt"
     torch.save({"net": "Quad_L2Net_ConfCFS()", "state_dict": state}, path)
@@ -85,9 +66,9 @@ def test_load_r2d2_checkpoint_refuses_mismatch(tmp_path, edit, message):
         load_r2d2_weights(FEN(mchan=4), path)
 
 
-def test_load_r2d2_refuses_other_width(tmp_path):
+def test_load_r2d2_refuses_other_width(tmp_path, r2d2_state_dict):
     path = tmp_path / "r2d2.pt"
-    torch.save({"net": "Quad_L2Net_ConfCFS()", "state_dict": r2d2_state_dict()}, path)
+    torch.save({"net": "Quad_L2Net_ConfCFS()", "state_dict": r2d2_state_dict}, path)
     with pytest.raises(ValueError, match="mchan=2"):
         load_r2d2_weights(FEN(mchan=2), path)
 
@@ -118,3 +99,14 @@ def test_training_mode_never_tiles():
     whole = FEN(mchan=1, tile_size=None).train()
     whole.load_state_dict(fen.state_dict())
     assert torch.allclose(fen(image), whole(image), atol=1e-6)
+
+
+def test_inference_normalises_in_place_to_the_same_descriptors():
+    fen = FEN(mchan=1).eval()
+    image = torch.rand(1, 3, 30, 41)
+    with torch.no_grad():
+        inference = fen(image)
+    training = fen(image)  # parameters require grad: F.normalize, differentiable
+    assert training.requires_grad and not inference.requires_grad
+    assert torch.allclose(inference, training, atol=1e-6)
+    assert torch.allclose(inference.norm(dim=1), torch.ones(1, 30, 41), atol=1e-5)
