@@ -6,6 +6,7 @@ import torch
 from torch import nn
 
 from .checks import check_image
+from .feature import GRID_STRIDE
 from .models import RDN
 
 __all__ = ["GridMatchRefiner"]
@@ -21,7 +22,8 @@ class GridMatchRefiner(nn.Module):
 
     Args:
         rdn: the network that described the images.
-        radius: the half-side of the search window in pixels (about half the grid stride).
+        radius: the half-side of the search window in pixels (about half the grid stride; the default is half of
+            :data:`~rdn_kornia.feature.GRID_STRIDE`).
         chunk_size: matches scored at once, which bounds the memory to ``chunk_size * (2 radius + 1)^2``
             descriptors.
 
@@ -36,7 +38,7 @@ class GridMatchRefiner(nn.Module):
         torch.Size([5, 2])
     """
 
-    def __init__(self, rdn: RDN, radius: int = 4, chunk_size: int = 256) -> None:
+    def __init__(self, rdn: RDN, radius: int = GRID_STRIDE // 2, chunk_size: int = 256) -> None:
         super().__init__()
         if radius < 1:
             raise ValueError(f"radius must be >= 1, got {radius}")
