@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 from .checks import check_image
-from .feature import GRID_STRIDE
+from .feature import GRID_STRIDE, DenseGridDetector
 from .models import RDN
 
 __all__ = ["GridMatchRefiner"]
@@ -24,6 +24,8 @@ class GridMatchRefiner(nn.Module):
         rdn: the network that described the images.
         radius: the half-side of the search window in pixels (about half the grid stride; the default is half of
             :data:`~rdn_kornia.feature.GRID_STRIDE`).
+        detector: the grid detector of image 1; when given, the radius is half the stride it used for image 1's
+            size (wider where ``max_keypoints`` thinned the grid), and ``radius`` is ignored.
         chunk_size: matches scored at once, which bounds the memory to ``chunk_size * (2 radius + 1)^2``
             descriptors.
 
@@ -38,16 +40,26 @@ class GridMatchRefiner(nn.Module):
         torch.Size([5, 2])
     """
 
-    def __init__(self, rdn: RDN, radius: int = GRID_STRIDE // 2, chunk_size: int = 256) -> None:
+    def __init__(
+        self,
+        rdn: RDN,
+        radius: int = GRID_STRIDE // 2,
+        chunk_size: int = 256,
+        detector: DenseGridDetector | None = None,
+    ) -> None:
         super().__init__()
         if radius < 1:
             raise ValueError(f"radius must be >= 1, got {radius}")
         self.rdn = rdn
         self.radius = radius
         self.chunk_size = chunk_size
-        side = torch.arange(-radius, radius + 1, dtype=torch.float32)
-        offsets = torch.stack(torch.meshgrid(side, side, indexing="xy"), dim=-1).reshape(-1, 2)
-        self.register_buffer("offsets", offsets, persistent=False)  # (K, 2), row-major over (y, x)
+        self.detector = detector
+
+    def radius_for(self, height: int, width: int) -> int:
+        """The window's half-side for an image 1 of ``height`` x ``width``."""
+        if self.detector is None:
+            return self.radius
+        return max(1, self.detector.effective_stride(height, width) // 2)
 
     @torch.inference_mode()
     def forward(
@@ -69,18 +81,21 @@ class GridMatchRefiner(nn.Module):
         pooled1 = self.rdn.hffm.pool(d_low1)
         height, width = image1.shape[-2:]
         limit = keypoints1.new_tensor([width - 1, height - 1])
+        radius = self.radius_for(height, width)
+        side = torch.arange(-radius, radius + 1, dtype=keypoints1.dtype, device=keypoints1.device)
+        offsets = torch.stack(torch.meshgrid(side, side, indexing="xy"), dim=-1).reshape(-1, 2)  # row-major (y, x)
         refined = []
         for start in range(0, keypoints0.shape[0], self.chunk_size):
             centres = keypoints1[start : start + self.chunk_size].round()
-            window = torch.minimum((centres[:, None] + self.offsets).clamp(min=0), limit)  # (m, K, 2)
+            window = torch.minimum((centres[:, None] + offsets).clamp(min=0), limit)  # (m, K, 2)
             candidates = self.rdn.describe(d_low1, window.reshape(1, -1, 2), pooled1).reshape(*window.shape[:2], -1)
             similarity = (candidates * queries[start : start + self.chunk_size, None]).sum(-1)
-            refined.append(self._peak(similarity, window))
+            refined.append(self._peak(similarity, window, 2 * radius + 1))
         return torch.cat(refined)
 
-    def _peak(self, similarity: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
-        """The sub-pixel maximum of each row's window scores :math:`(m, K)`, as a position :math:`(m, 2)`."""
-        side = 2 * self.radius + 1
+    @staticmethod
+    def _peak(similarity: torch.Tensor, window: torch.Tensor, side: int) -> torch.Tensor:
+        """The sub-pixel maximum of each row of scores :math:`(m, K)` over a ``side x side`` window, :math:`(m, 2)`."""
         best = similarity.argmax(dim=1)
         position = window[torch.arange(len(best)), best]
         scores = similarity.reshape(-1, side, side)

@@ -162,8 +162,8 @@ def build_feature(
     raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
 
 
-def build_refiner(method: str, feature: nn.Module, radius: int | None = None) -> GridMatchRefiner | None:
-    """The match refiner of ``method`` (``rdn_refined``: a window of about half the grid stride), else ``None``."""
+def build_refiner(method: str, feature: nn.Module) -> GridMatchRefiner | None:
+    """The match refiner of ``method`` (``rdn_refined``: a window of half the grid stride used), else ``None``."""
     if method != "rdn_refined":
         return None
-    return GridMatchRefiner(feature.descriptor.rdn, radius=radius or max(1, feature.detector.stride // 2))
+    return GridMatchRefiner(feature.descriptor.rdn, detector=feature.detector)
