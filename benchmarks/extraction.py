@@ -72,6 +72,7 @@ from rdn_kornia.feature import GRID_STRIDE, MAX_KEYPOINTS
 BASELINES = ("disk", "kornia-sift", "opencv-sift")
 MATCHERS = ("match-mnn", "match-smnn")
 SMNN_THRESHOLD = 0.9
+DEFAULT_GRID = DenseGridDetector(GRID_STRIDE, max_keypoints=MAX_KEYPOINTS)  # RDNFeature's grid
 
 
 @dataclass(frozen=True)
@@ -145,7 +146,7 @@ def test_image(height: int, width: int) -> torch.Tensor:
 
 def grid_size(height: int, width: int) -> int:
     """The number of keypoints of RDN's default grid, the feature budget every extractor is given."""
-    return DenseGridDetector(GRID_STRIDE, max_keypoints=MAX_KEYPOINTS).keypoints(height, width).shape[0]
+    return DEFAULT_GRID.keypoints(height, width).shape[0]
 
 
 def prepare(case: Case, threads: int) -> Callable[[], int]:
@@ -313,7 +314,7 @@ def report_extraction(size: tuple[int, int], args: argparse.Namespace, have_open
     rows = [measure(case, args.threads, args.repeats) for case in rdn + baselines]
     reference = next(row for row in rows if row["method"] == "rdn-shipped" and not row["huge_pages"])
     skipped = [] if have_opencv else [("OpenCV SIFT", "cv2 not installed (pip install opencv-python-headless)")]
-    stride = DenseGridDetector(GRID_STRIDE, max_keypoints=MAX_KEYPOINTS).effective_stride(height, width)
+    stride = DEFAULT_GRID.effective_stride(height, width)
     print(f"\n### Extraction at {height}x{width} ({grid_size(height, width)} grid keypoints, stride {stride})\n")
     print("\n".join(extraction_table(rows, reference, skipped)))
     return rows

@@ -44,13 +44,13 @@ def cell_means(image: torch.Tensor, sizes: tuple[int, ...]) -> dict[int, torch.T
             ratio = size // finer
             sums = F.avg_pool2d(sums, ratio, ratio, ceil_mode=True, divisor_override=1)
             counts = F.avg_pool2d(counts, ratio, ratio, ceil_mode=True, divisor_override=1)
+            means[size] = sums / counts
         else:
-            mean = F.avg_pool2d(image, size, size, ceil_mode=True)
+            means[size] = F.avg_pool2d(image, size, size, ceil_mode=True)
             rows = (height - torch.arange(0, height, size, device=image.device)).clamp(max=size)
             columns = (width - torch.arange(0, width, size, device=image.device)).clamp(max=size)
             counts = (rows[:, None] * columns[None, :]).to(image.dtype)[None, None]
-            sums = mean * counts
-        means[size] = sums / counts
+            sums = means[size] * counts
         finer = size
     return means
 
