@@ -30,13 +30,13 @@ Configurations, all on the same image (scikit-image's ``astronaut`` resized to e
   call (no warm-up: it is the one that is timed and measured).
 
 - the shipped default, ``RDNFeature.from_pretrained()`` (its width, BatchNorm folded, channels-last, the default
-  grid), ``at_points``; and the same with ``compile=True`` (FEN compiled by inductor with frozen weights: its
-  compilation is part of the first call, so of its peak memory, not of its time).
-
-The shipped rows run once more with ``THP_MEM_ALLOC_ENABLE=1``, PyTorch's switch for transparent huge pages in its
-CPU allocator (read when torch is imported, so it is a setting of the process, not of the library): every large
-tensor is fresh memory from the kernel, and with 4-kB pages its first touch costs about as much as a convolution
-layer of the small shipped network.
+  grid, glibc keeping freed memory for reuse: ``rdn_kornia.memory``), ``at_points``; the same with
+  ``compile=True`` (FEN compiled by inductor with frozen weights: its compilation is part of the first call, so of
+  its peak memory, not of its time);
+- the shipped default with ``keep_freed_memory=False``: every large tensor is then fresh memory from the kernel,
+  paged in 4 kB at a time on first touch, at a cost of about a convolution layer of the small shipped network. It
+  runs once more with ``THP_MEM_ALLOC_ENABLE=1``, PyTorch's switch for transparent huge pages in its CPU allocator
+  (read when torch is imported, so a setting of the process), the other way to page in less often.
 
 The ratio columns divide the reference, the shipped default, by each row: "RDN time / this" of 3 means RDN takes
 three times as long. Linux only (``/proc``).
@@ -86,6 +86,7 @@ class Case:
     num: int = 0
     dim: int = 0
     warmup: bool = True
+    keep_freed_memory: bool = True  # the shipped rows' from_pretrained(keep_freed_memory=...)
     huge_pages: bool = False  # run with THP_MEM_ALLOC_ENABLE=1
 
     @property
@@ -101,7 +102,8 @@ class Case:
             "match-mnn": "match_mnn",
             "match-smnn": f"match_smnn {SMNN_THRESHOLD}",
         }
-        return names[self.method] + (", THP_MEM_ALLOC_ENABLE=1" if self.huge_pages else "")
+        fresh_memory = ", keep_freed_memory=False" if not self.keep_freed_memory else ""
+        return names[self.method] + fresh_memory + (", THP_MEM_ALLOC_ENABLE=1" if self.huge_pages else "")
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -162,7 +164,8 @@ def prepare(case: Case, threads: int) -> Callable[[], int]:
     image = test_image(case.height, case.width)
     budget = grid_size(case.height, case.width)
     if case.method in ("rdn-shipped", "rdn-shipped-compiled"):
-        shipped = RDNFeature.from_pretrained(compile=case.method == "rdn-shipped-compiled")  # folded, channels-last
+        compile = case.method == "rdn-shipped-compiled"
+        shipped = RDNFeature.from_pretrained(compile=compile, keep_freed_memory=case.keep_freed_memory)
         return lambda: shipped(image)[2].shape[1]
     if case.method in ("rdn-dense", "rdn-points"):
         feature = RDNFeature(mchan=case.mchan).eval()
@@ -308,11 +311,11 @@ def parse_size(text: str) -> tuple[int, int]:
 def report_extraction(size: tuple[int, int], args: argparse.Namespace, have_opencv: bool) -> list[dict]:
     height, width = size
     rdn = [Case(method, height, width, mchan) for mchan in args.mchan for method in ("rdn-dense", "rdn-points")]
-    shipped = ("rdn-shipped", "rdn-shipped-compiled")
-    rdn += [Case(method, height, width, huge_pages=huge) for huge in (False, True) for method in shipped]
+    rdn += [Case("rdn-shipped", height, width), Case("rdn-shipped-compiled", height, width)]
+    rdn += [Case("rdn-shipped", height, width, keep_freed_memory=False, huge_pages=huge) for huge in (False, True)]
     baselines = [Case(method, height, width) for method in BASELINES if method != "opencv-sift" or have_opencv]
     rows = [measure(case, args.threads, args.repeats) for case in rdn + baselines]
-    reference = next(row for row in rows if row["method"] == "rdn-shipped" and not row["huge_pages"])
+    reference = next(row for row in rows if row["method"] == "rdn-shipped" and row["keep_freed_memory"])
     skipped = [] if have_opencv else [("OpenCV SIFT", "cv2 not installed (pip install opencv-python-headless)")]
     stride = DEFAULT_GRID.effective_stride(height, width)
     print(f"\n### Extraction at {height}x{width} ({grid_size(height, width)} grid keypoints, stride {stride})\n")

@@ -9,6 +9,7 @@ from kornia.core.check import KORNIA_CHECK_LAF
 from kornia.feature import LocalFeature, get_laf_center, laf_from_center_scale_ori
 from torch import nn
 
+from . import memory
 from .checks import check_image
 from .geometry import grid_points, grid_shape
 from .models import RDN, optimize_for_inference
@@ -197,6 +198,7 @@ class RDNFeature(LocalFeature):
         optimize: bool = True,
         bf16: bool = False,
         compile: bool = False,
+        keep_freed_memory: bool = True,
         **detector_kwargs,
     ) -> RDNFeature:
         """RDN with the shipped default weights, or those of a local checkpoint file, in eval mode.
@@ -211,6 +213,9 @@ class RDNFeature(LocalFeature):
             bf16: bfloat16 autocast (see :class:`RDNDescriptor`).
             compile: with ``optimize``, also compile FEN (``optimize_for_inference(..., compile=True)``): same
                 descriptors, faster after a compilation of seconds per image size.
+            keep_freed_memory: let glibc's ``malloc`` keep freed memory for the next extraction instead of paging
+                it in again (:func:`~rdn_kornia.memory.keep_freed_memory`; process-wide, Linux only): about 1.6x
+                faster at 480 x 640 on the CPU, resident memory stays near its peak.
             detector_kwargs: ``stride``, ``border``, ``max_keypoints`` of the grid.
         """
         if compile and not optimize:
@@ -219,4 +224,6 @@ class RDNFeature(LocalFeature):
         feature.descriptor.bf16 = bf16
         if optimize:
             feature.descriptor.rdn = optimize_for_inference(feature.descriptor.rdn, compile=compile)
+        if keep_freed_memory:
+            memory.keep_freed_memory()
         return feature

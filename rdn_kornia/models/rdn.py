@@ -133,9 +133,10 @@ class RDN(nn.Module):
         x0, y0, x1, y1 = corner0[..., 0], corner0[..., 1], corner1[..., 0], corner1[..., 1]
         neighbours = torch.stack([corner0, torch.stack([x1, y0], -1), torch.stack([x0, y1], -1), corner1], dim=2)
         weights = torch.stack([(1 - wx) * (1 - wy), wx * (1 - wy), (1 - wx) * wy, wx * wy], dim=2)
-        # a neighbour that weighs 0 for every point is skipped: grid points are integers and need only their pixel
-        used = weights.flatten(0, 1).ne(0).any(0)
-        neighbours, weights = neighbours[:, :, used], weights[:, :, used]
+        if points.device.type == "cpu":  # elsewhere the test would wait for the device; 4 neighbours are cheap there
+            # a neighbour that weighs 0 for every point is skipped: grid points are integers and need only their pixel
+            used = weights.flatten(0, 1).ne(0).any(0)
+            neighbours, weights = neighbours[:, :, used], weights[:, :, used]
         num_used = neighbours.shape[2]
         neighbours = neighbours.reshape(batch, num_used * num_points, 2)
 
@@ -147,6 +148,7 @@ class RDN(nn.Module):
         features = torch.cat([d_low, *branches], dim=-1).transpose(1, 2).unsqueeze(-1)
         d_high = self.hffm.fuse(features).squeeze(-1).transpose(1, 2)
         descriptors = F.normalize(torch.cat([d_low, d_high], dim=-1), dim=-1)
-
+        if num_used == 1:  # every point on its pixel (weight 1): nothing to interpolate
+            return descriptors
         descriptors = descriptors.reshape(batch, num_points, num_used, self.descriptor_dim)
         return F.normalize((descriptors * weights.unsqueeze(-1)).sum(dim=2), dim=-1)

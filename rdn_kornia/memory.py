@@ -1,0 +1,64 @@
+"""Host-memory reuse for CPU inference: glibc's ``malloc`` keeps the memory that freed tensors give back.
+
+By default glibc serves every allocation above 32 MB with a fresh ``mmap`` and returns it to the kernel when the
+tensor is freed, so each full-resolution activation of FEN is paged in (one fault and one zeroed 4-kB page at a
+time) on every call. At 480 x 640 that is about 89,000 page faults per extraction, a third of its time
+(``benchmarks/RESULTS.md``). Keeping freed memory in the heap, as inference runtimes keep an arena (ONNX Runtime's
+CPU arena, jemalloc / tcmalloc as PyTorch's tuning guide recommends), lets the next extraction reuse it.
+
+The setting is process-wide and glibc-only (Linux); elsewhere these functions do nothing and say so.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import functools
+import platform
+
+__all__ = ["keep_freed_memory", "release_freed_memory"]
+
+# mallopt parameters, from glibc's <malloc.h>
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_MAX = -4
+#: the most free memory at the top of the heap that :func:`keep_freed_memory` keeps (mallopt takes a C int)
+MAX_KEPT_BYTES = 2**31 - 1
+
+
+@functools.cache
+def _glibc() -> ctypes.CDLL | None:
+    if platform.libc_ver()[0] != "glibc":
+        return None
+    return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+
+
+def keep_freed_memory(max_bytes: int = MAX_KEPT_BYTES) -> bool:
+    """Make glibc's ``malloc`` keep freed memory for reuse instead of returning it to the kernel, process-wide.
+
+    Large allocations then come from the heap (``M_MMAP_MAX = 0``), and up to ``max_bytes`` of free memory at its
+    top is kept (``M_TRIM_THRESHOLD``). The process's resident memory stays near its peak, as with PyTorch's CUDA
+    caching allocator; :func:`release_freed_memory` hands the free part back. Same descriptors, faster repeated
+    extraction: :meth:`~rdn_kornia.RDNFeature.from_pretrained` calls it unless told not to.
+
+    Args:
+        max_bytes: the free memory kept at the top of the heap, at most :data:`MAX_KEPT_BYTES`.
+
+    Returns:
+        whether the setting took effect (``False`` where the C library is not glibc).
+    """
+    if not 0 <= max_bytes <= MAX_KEPT_BYTES:
+        raise ValueError(f"max_bytes must be in [0, {MAX_KEPT_BYTES}], got {max_bytes}")
+    libc = _glibc()
+    if libc is None:
+        return False
+    return bool(libc.mallopt(_M_MMAP_MAX, 0)) and bool(libc.mallopt(_M_TRIM_THRESHOLD, max_bytes))
+
+
+def release_freed_memory() -> bool:
+    """Return the heap's free memory to the kernel (glibc's ``malloc_trim(0)``), e.g. after a large image.
+
+    Returns:
+        whether any memory was returned (``False`` also where the C library is not glibc).
+    """
+    libc = _glibc()
+    return libc is not None and bool(libc.malloc_trim(0))
