@@ -3,6 +3,7 @@
     python benchmarks/fen_efficiency.py                       # 480x640, mchan 1 2 4, every option, 2 threads
     python benchmarks/fen_efficiency.py --options plain bn-fold channels-last --mchan 4
     python benchmarks/fen_efficiency.py --size 120x160 --repeats 1 --gemm-size 1024 --mchan 1   # a quick smoke test
+    python benchmarks/fen_efficiency.py --keep-freed-memory   # glibc keeps freed memory, as from_pretrained() does
 
 FEN's work is counted analytically from its modules: each ``Conv2d`` costs ``(2 Cin Cout kh kw / groups + bias) H W``
 FLOPs, its output being ``H x W`` like its input (FEN never downsamples); batch norm, ReLU and the normalisations are
@@ -56,6 +57,7 @@ from torch import nn
 
 from rdn_kornia import FEN
 from rdn_kornia.data.io import to_tensor
+from rdn_kornia.memory import keep_freed_memory
 from rdn_kornia.models import fold_batch_norm, optimize_for_inference
 
 TOLERANCE = 1e-4
@@ -204,12 +206,16 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=2, help="calls before timing, the first one included")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--gemm-size", type=int, default=4096, help="side of the square fp32 GEMM")
+    parser.add_argument(
+        "--keep-freed-memory", action="store_true", help="rdn_kornia.memory.keep_freed_memory() first, as shipped"
+    )
     args = parser.parse_args()
     if args.repeats < 1 or args.threads < 1 or args.warmup < 1:
         parser.error("--repeats, --warmup and --threads must be >= 1")
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    kept = args.keep_freed_memory and keep_freed_memory()
     height, width = args.size
     astronaut = to_tensor(skimage_data.astronaut())[None]
     image = F.interpolate(astronaut, (height, width), mode="bilinear", align_corners=False, antialias=True).clamp(0, 1)
@@ -221,7 +227,7 @@ def main() -> None:
         gemm = gemm_gflops(args.gemm_size, args.warmup, args.repeats)
     print(
         f"torch {torch.__version__}, {cpu_name()}, {args.threads} threads, FEN at {height}x{width}, median of "
-        f"{args.repeats} calls after {args.warmup} warm-up call(s)\n"
+        f"{args.repeats} calls after {args.warmup} warm-up call(s), freed memory kept: {'yes' if kept else 'no'}\n"
         f"fp32 GEMM {args.gemm_size}^3 (torch.mm): {gemm:.1f} GFLOP/s; native bf16: {'yes' if has_bf16 else 'no'}"
     )
     models = {mchan: calibrate_batch_norm(FEN(mchan=mchan), calibration) for mchan in args.mchan}

@@ -5,7 +5,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/setup_env.sh
-export THP_MEM_ALLOC_ENABLE="${THP_MEM_ALLOC_ENABLE:-1}"  # huge pages for torch's large tensors (README, Design notes)
 RUN=runs/quickstart-$(date +%Y%m%d-%H%M%S)
 BENCHMARK=data/builtin_benchmark  # written on first use (fixed seed), then reused
 rdn-kornia fit --config conf/quickstart.yaml --trainer.default_root_dir "$RUN"
