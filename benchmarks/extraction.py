@@ -348,7 +348,7 @@ def report_huge(args: argparse.Namespace) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", type=parse_size, nargs="*", default=[(480, 640), (1200, 1600)], help="HxW, or none")
-    parser.add_argument("--mchan", type=int, nargs="+", default=[1, 2, 4], help="RDN widths (random weights)")
+    parser.add_argument("--mchan", type=int, nargs="*", default=[1, 2, 4], help="RDN widths (random weights), or none")
     parser.add_argument("--repeats", type=int, default=5, help="timed calls after the warm-up (median reported)")
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads and cv2.setNumThreads")
     parser.add_argument("--match-sizes", type=int, nargs="*", default=[4000, 8000, 16000], help="N, or none")

@@ -98,15 +98,23 @@ class FEN(nn.Module):
         # zero padding at a tile's edge reaches at most half the receptive field into the tile's output
         margin = self.receptive_field // 2
         batch, _, height, width = image.shape
-        output = image.new_empty(batch, self.dim, height, width)
+        output = None
         for top in range(0, height, tile):
             for left in range(0, width, tile):
                 bottom, right = min(top + tile, height), min(left + tile, width)
                 y0, x0 = max(top - margin, 0), max(left - margin, 0)
                 y1, x1 = min(bottom + margin, height), min(right + margin, width)
                 features = self._describe(image[..., y0:y1, x0:x1])
+                if output is None:  # in the tiles' layout: a channels-last net copies rows, not strided pixels
+                    layout = {"dtype": features.dtype, "device": features.device, "memory_format": _layout(features)}
+                    output = torch.empty(batch, self.dim, height, width, **layout)
                 output[..., top:bottom, left:right] = features[..., top - y0 : bottom - y0, left - x0 : right - x0]
         return output
+
+
+def _layout(tensor: torch.Tensor) -> torch.memory_format:
+    channels_last = tensor.is_contiguous(memory_format=torch.channels_last) and not tensor.is_contiguous()
+    return torch.channels_last if channels_last else torch.contiguous_format
 
 
 def load_r2d2_weights(fen: FEN, path: str | Path) -> FEN:

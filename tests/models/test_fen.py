@@ -93,6 +93,18 @@ def test_tiled_output_equals_whole_image(tile_size):
     assert torch.allclose(tiled, whole, atol=1e-5)
 
 
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_tiled_output_keeps_the_networks_memory_layout(channels_last):
+    fen = FEN(mchan=1, tile_size=32).eval()
+    image = torch.rand(1, 3, 70, 50)
+    if channels_last:
+        fen, image = fen.to(memory_format=torch.channels_last), image.contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        tiled = fen(image)
+    assert tiled.is_contiguous(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+    assert tiled.is_contiguous() != channels_last
+
+
 def test_training_mode_never_tiles():
     fen = FEN(mchan=1, tile_size=16).train()
     image = torch.rand(2, 3, 40, 40)
