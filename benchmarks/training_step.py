@@ -1,6 +1,7 @@
 """Training step time and the data-loading share of it, at 256 x 256 on the built-in homography pairs.
 
     python benchmarks/training_step.py --mchan 1 2 4 --steps 10 --threads 2
+    python benchmarks/training_step.py --mchan 1 2 4 --steps 10 --keep-freed-memory   # as rdn-kornia fit runs
 
 Data loading is timed as the data loader delivering the next batch (``num_workers=0``, so it is all on the main
 thread and nothing hides it), the step as forward + loss + backward + Adam; peak memory is the process's maximum
@@ -18,6 +19,7 @@ import time
 import torch
 
 from rdn_kornia.data import HomographyDataModule
+from rdn_kornia.memory import keep_freed_memory
 from rdn_kornia.training import RDNTraining
 
 
@@ -52,11 +54,14 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--keep-freed-memory", action="store_true", help="keep_freed_memory() first, as rdn-kornia fit")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    kept = args.keep_freed_memory and keep_freed_memory()
     print(
         f"crop {args.crop_size}, batch {args.batch_size} pair(s), {args.threads} threads, median of {args.steps} steps"
+        f", freed memory kept: {'yes' if kept else 'no'}"
     )
     print("| mchan | step (s) | data loading (s) | data share | peak RSS (MB) |")
     print("|---|---|---|---|---|")

@@ -21,6 +21,7 @@ import lightning as L
 from lightning.pytorch.cli import LightningCLI
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
+from .memory import keep_freed_memory
 from .training import RDNTraining
 
 __all__ = ["RDNLightningCLI", "main"]
@@ -64,6 +65,9 @@ def lightning_main(args: Sequence[str]) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The ``rdn-kornia`` command. It owns its process, so glibc keeps freed memory for reuse throughout
+    (:func:`~rdn_kornia.memory.keep_freed_memory`: a training step at mchan 1 is about 20 % faster)."""
+    keep_freed_memory()
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in LIGHTNING_COMMANDS:
         lightning_main(argv)

@@ -20,10 +20,12 @@ def _page_faults_of_fresh_tensor(num_bytes: int) -> int:
 @glibc_only
 def test_kept_memory_is_reused_without_page_faults():
     assert memory.keep_freed_memory()
-    num_bytes = 64 * 2**20  # above glibc's largest mmap threshold (32 MB): mmap-ed afresh by default
-    _page_faults_of_fresh_tensor(num_bytes)
+    num_bytes = 64 * 2**20  # above glibc's largest mmap threshold (32 MB): mmap-ed and paged in afresh by default
     pages = num_bytes // resource.getpagesize()
-    assert _page_faults_of_fresh_tensor(num_bytes) < pages // 10
+    # small allocations in between may split a freed block (the next one then extends the heap) until the heap
+    # holds enough free blocks; by default every one of these allocations pages in all its pages
+    faults = [_page_faults_of_fresh_tensor(num_bytes) for _ in range(12)]
+    assert sum(faults[6:]) < 2 * pages, faults
 
 
 @glibc_only
