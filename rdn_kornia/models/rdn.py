@@ -49,9 +49,9 @@ class RDN(nn.Module):
     r"""FEN (low-level, 128-D) + HFFM (context, 128-D) -> 256-D unit descriptors.
 
     Two paths give the same descriptors: :meth:`forward` builds the dense map, :meth:`at_points` evaluates the
-    pointwise head only at the pixels around each keypoint that carry interpolation weight (one at an integer grid
-    point, four at a sub-pixel point) and interpolates, so it never materialises the :math:`H \times W \times 256`
-    map. At a keypoint both equal :func:`sample_descriptors` of the dense map.
+    pointwise head only at the pixels around each keypoint that carry interpolation weight (on the CPU one at an
+    integer grid point, four at a sub-pixel point; on other devices always four, which needs no sync) and
+    interpolates, so it never materialises the :math:`H \times W \times 256` map. At a keypoint both equal :func:`sample_descriptors` of the dense map.
 
     Args:
         mchan: FEN width multiplier (4 = R2D2 and the paper).
