@@ -214,7 +214,7 @@ class RDNFeature(LocalFeature):
             compile: with ``optimize``, also compile FEN (``optimize_for_inference(..., compile=True)``): same
                 descriptors, faster after a compilation of seconds per image size.
             keep_freed_memory: let glibc's ``malloc`` keep freed memory for the next extraction instead of paging
-                it in again (:func:`~rdn_kornia.memory.keep_freed_memory`; process-wide, Linux only): about 1.6x
+                it in again (:func:`~rdn_kornia.memory.keep_freed_memory`; process-wide, Linux only): 1.3-1.6x
                 faster at 480 x 640 on the CPU, resident memory stays near its peak.
             detector_kwargs: ``stride``, ``border``, ``max_keypoints`` of the grid.
         """
