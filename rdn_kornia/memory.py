@@ -12,7 +12,6 @@ The setting is process-wide and glibc-only (Linux); elsewhere these functions do
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import functools
 import platform
 
@@ -29,7 +28,7 @@ MAX_KEPT_BYTES = 2**31 - 1
 def _glibc() -> ctypes.CDLL | None:
     if platform.libc_ver()[0] != "glibc":
         return None
-    return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    return ctypes.CDLL("libc.so.6")  # glibc's soname on every Linux architecture it supports
 
 
 def keep_freed_memory(max_bytes: int = MAX_KEPT_BYTES) -> bool:

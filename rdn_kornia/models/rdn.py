@@ -51,7 +51,8 @@ class RDN(nn.Module):
     Two paths give the same descriptors: :meth:`forward` builds the dense map, :meth:`at_points` evaluates the
     pointwise head only at the pixels around each keypoint that carry interpolation weight (on the CPU one at an
     integer grid point, four at a sub-pixel point; on other devices always four, which needs no sync) and
-    interpolates, so it never materialises the :math:`H \times W \times 256` map. At a keypoint both equal :func:`sample_descriptors` of the dense map.
+    interpolates, so it never materialises the :math:`H \times W \times 256` map. At a keypoint both equal
+    :func:`sample_descriptors` of the dense map.
 
     Args:
         mchan: FEN width multiplier (4 = R2D2 and the paper).
