@@ -1,5 +1,7 @@
 import platform
 import resource
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -9,29 +11,40 @@ from rdn_kornia import memory
 glibc_only = pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="mallopt is glibc's")
 
 
-def _page_faults_of_fresh_tensor(num_bytes: int) -> int:
+_FAULTS_PER_ALLOCATION = """
+import resource, sys, torch
+from rdn_kornia import memory
+if sys.argv[1] == "keep":
+    assert memory.keep_freed_memory()
+def faults():
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    tensor = torch.ones(num_bytes // 4)  # writes every page
-    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
-    del tensor
-    return faults
+    tensor = torch.ones(2**24)  # 64 MB, above glibc's largest mmap threshold (32 MB); writes every page
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+print(*[faults() for _ in range(10)])
+"""
+
+
+def _faults_per_allocation(mode: str) -> list[int]:
+    """Minor page faults of 10 successive 64-MB tensors in a fresh process (a heap that earlier tests did not
+    fragment)."""
+    command = [sys.executable, "-c", _FAULTS_PER_ALLOCATION, mode]
+    return [int(count) for count in subprocess.run(command, capture_output=True, text=True, check=True).stdout.split()]
 
 
 @glibc_only
 def test_kept_memory_is_reused_without_page_faults():
-    assert memory.keep_freed_memory()
-    num_bytes = 64 * 2**20  # above glibc's largest mmap threshold (32 MB): mmap-ed and paged in afresh by default
-    pages = num_bytes // resource.getpagesize()
-    # small allocations in between may split a freed block (the next one then extends the heap) until the heap
-    # holds enough free blocks; by default every one of these allocations pages in all its pages
-    faults = [_page_faults_of_fresh_tensor(num_bytes) for _ in range(12)]
-    assert sum(faults[6:]) < 2 * pages, faults
+    pages = 2**26 // resource.getpagesize()
+    # by default each allocation is a fresh mmap, paged in again; kept memory is reused after the heap has grown
+    assert all(count > 0.9 * pages for count in _faults_per_allocation("default"))
+    kept = _faults_per_allocation("keep")
+    assert sum(kept[5:]) < 0.1 * pages, kept
 
 
 @glibc_only
 def test_release_returns_free_memory():
     memory.keep_freed_memory()
-    _page_faults_of_fresh_tensor(64 * 2**20)
+    tensor = torch.ones(2**24)
+    del tensor  # 64 MB now free in the heap
     assert memory.release_freed_memory()
 
 
