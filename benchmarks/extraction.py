@@ -48,7 +48,6 @@ import argparse
 import importlib.util
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -62,6 +61,7 @@ import kornia
 import kornia.feature as KF
 import torch
 import torch.nn.functional as F
+from bench_common import cpu_name, parse_size
 from kornia.color import rgb_to_grayscale
 from skimage import data as skimage_data
 
@@ -289,23 +289,6 @@ def matching_table(rows: list[dict]) -> list[str]:
             f"| {cell(mnn, 'peak_mb', '.0f')} | {cell(smnn, 'peak_mb', '.0f')} | {cell(smnn, 'count', 'd')} |"
         )
     return lines
-
-
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.machine()
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        height, width = (int(part) for part in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH such as 480x640, got {text!r}") from None
-    if height < 1 or width < 1:
-        raise argparse.ArgumentTypeError(f"sizes must be positive, got {text!r}")
-    return height, width
 
 
 def report_extraction(size: tuple[int, int], args: argparse.Namespace, have_opencv: bool) -> list[dict]:

@@ -41,7 +41,6 @@ from __future__ import annotations
 import argparse
 import copy
 import functools
-import platform
 import statistics
 import time
 import warnings
@@ -52,6 +51,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from bench_common import cpu_name, parse_size
 from skimage import data as skimage_data
 from torch import nn
 
@@ -104,13 +104,6 @@ def bf16_supported() -> bool:
         if line.startswith("flags"):
             flags.update(line.split(":", 1)[1].split())
     return torch.backends.mkldnn.is_available() and bool({"avx512_bf16", "amx_bf16"} & flags)
-
-
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.machine()
 
 
 def median_time(call: Callable[[], object], warmup: int, repeats: int) -> float:
@@ -187,14 +180,6 @@ def run_option(
     seconds = median_time(forward, max(warmup - 1, 0), repeats)
     deviation = 0.0 if reference is None else (output - reference).abs().max().item()
     return {"time_s": seconds, "setup_s": setup_s, "deviation": deviation, "output": output}
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        height, width = (int(part) for part in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH such as 480x640, got {text!r}") from None
-    return height, width
 
 
 def main() -> None:

@@ -1,0 +1,76 @@
+"""What keeping freed memory (``rdn_kornia.memory.keep_freed_memory``) gains and costs over a stream of images.
+
+    python benchmarks/memory_reuse.py                                   # 40 extractions, 4 sizes up to 600x800
+    python benchmarks/memory_reuse.py --sizes 480x640 --calls 20        # one size
+
+The shipped default (``RDNFeature.from_pretrained()``) extracts ``--calls`` random images, cycling through
+``--sizes``, once with ``keep_freed_memory=True`` (the default) and once with ``False``, each in a fresh process.
+Reported: the total time of the stream, and the process's resident memory (RSS) after every full cycle of sizes, so
+that growth would show.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+from bench_common import parse_size
+
+from rdn_kornia import RDNFeature
+
+
+def resident_mb() -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) // 1024
+    raise KeyError("VmRSS not in /proc/self/status")
+
+
+def run_stream(keep: bool, sizes: list[tuple[int, int]], calls: int, threads: int) -> dict:
+    """In this process: the time of ``calls`` extractions and the RSS after each cycle of ``sizes``."""
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    feature = RDNFeature.from_pretrained(keep_freed_memory=keep)
+    images = [torch.rand(1, 3, height, width) for height, width in sizes]
+    rss = []
+    start = time.perf_counter()
+    with torch.inference_mode():
+        for call in range(calls):
+            feature(images[call % len(images)])
+            if call % len(images) == len(images) - 1:
+                rss.append(resident_mb())
+    return {"seconds": time.perf_counter() - start, "rss_mb": rss}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    default_sizes = [(480, 640), (600, 800), (256, 256), (720, 540)]
+    parser.add_argument("--sizes", type=parse_size, nargs="+", default=default_sizes, help="HxW, cycled through")
+    parser.add_argument("--calls", type=int, default=40, help="extractions in the stream")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--single", choices=["keep", "fresh"], help=argparse.SUPPRESS)  # internal: one stream
+    args = parser.parse_args()
+    if args.calls < 1 or args.threads < 1:
+        parser.error("--calls and --threads must be >= 1")
+    if args.single is not None:
+        print(json.dumps(run_stream(args.single == "keep", args.sizes, args.calls, args.threads)))
+        return
+
+    sizes = [f"{height}x{width}" for height, width in args.sizes]
+    print(f"{args.calls} extractions cycling through {', '.join(sizes)}, {args.threads} threads, fresh processes\n")
+    print("| keep_freed_memory | stream time (s) | RSS after each cycle (MB) |\n|---|---|---|")
+    for mode in ("keep", "fresh"):
+        command = [sys.executable, __file__, "--single", mode, "--sizes", *sizes]
+        command += ["--calls", str(args.calls), "--threads", str(args.threads)]
+        result = json.loads(subprocess.run(command, capture_output=True, text=True, check=True).stdout.splitlines()[-1])
+        rss = ", ".join(str(mb) for mb in result["rss_mb"])
+        print(f"| {mode == 'keep'} | {result['seconds']:.1f} | {rss} |")
+
+
+if __name__ == "__main__":
+    main()
