@@ -61,7 +61,7 @@ import kornia
 import kornia.feature as KF
 import torch
 import torch.nn.functional as F
-from bench_common import cpu_name, parse_size
+from bench_common import cpu_name, parse_size, proc_status_mb
 from kornia.color import rgb_to_grayscale
 from skimage import data as skimage_data
 
@@ -110,18 +110,11 @@ class Case:
 # Memory
 
 
-def _proc_status_mb(field: str) -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(f"{field}:"):
-            return int(line.split()[1]) / 1024  # kB
-    raise KeyError(f"{field} not in /proc/self/status")
-
-
 class PeakMemory:
     """The peak RSS of this process above the RSS at :meth:`start`, in MB."""
 
     def start(self) -> None:
-        self.baseline_mb = _proc_status_mb("VmRSS")
+        self.baseline_mb = proc_status_mb("VmRSS")
         try:
             Path("/proc/self/clear_refs").write_text("5")  # resets VmHWM to the current RSS
             self.source = "VmHWM"
@@ -130,7 +123,7 @@ class PeakMemory:
 
     def peak_mb(self) -> float:
         if self.source == "VmHWM":
-            peak = _proc_status_mb("VmHWM")
+            peak = proc_status_mb("VmHWM")
         else:
             peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
         return peak - self.baseline_mb

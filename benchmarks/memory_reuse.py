@@ -16,19 +16,11 @@ import json
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import torch
-from bench_common import parse_size
+from bench_common import parse_size, proc_status_mb
 
 from rdn_kornia import RDNFeature
-
-
-def resident_mb() -> int:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) // 1024
-    raise KeyError("VmRSS not in /proc/self/status")
 
 
 def run_stream(keep: bool, sizes: list[tuple[int, int]], calls: int, threads: int) -> dict:
@@ -43,7 +35,7 @@ def run_stream(keep: bool, sizes: list[tuple[int, int]], calls: int, threads: in
         for call in range(calls):
             feature(images[call % len(images)])
             if call % len(images) == len(images) - 1:
-                rss.append(resident_mb())
+                rss.append(int(proc_status_mb("VmRSS")))
     return {"seconds": time.perf_counter() - start, "rss_mb": rss}
 
 

@@ -79,10 +79,7 @@ def run_demo(args: argparse.Namespace) -> int:
 def run_match(args: argparse.Namespace) -> int:
     """Match two image files; RANSAC (fundamental matrix, 1 px) keeps the geometrically consistent matches."""
     output = _output(args)
-    image0, image1 = (
-        resize_max_side(read_image(args.image0), args.max_size),
-        resize_max_side(read_image(args.image1), args.max_size),
-    )
+    image0, image1 = (resize_max_side(read_image(path), args.max_size) for path in (args.image0, args.image1))
     matches = match_pair(_matcher(args), image0, image1)
     inliers = torch.zeros(len(matches.points0), dtype=torch.bool)
     if len(matches.points0) >= 8:

@@ -15,7 +15,7 @@ import ctypes
 import functools
 import platform
 
-__all__ = ["keep_freed_memory", "release_freed_memory"]
+__all__ = ["MAX_KEPT_BYTES", "keep_freed_memory", "release_freed_memory"]
 
 # mallopt parameters, from glibc's <malloc.h>
 _M_TRIM_THRESHOLD = -1

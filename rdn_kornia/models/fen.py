@@ -106,15 +106,16 @@ class FEN(nn.Module):
                 y1, x1 = min(bottom + margin, height), min(right + margin, width)
                 features = self._describe(image[..., y0:y1, x0:x1])
                 if output is None:  # in the tiles' layout: a channels-last net copies rows, not strided pixels
-                    layout = {"dtype": features.dtype, "device": features.device, "memory_format": _layout(features)}
-                    output = torch.empty(batch, self.dim, height, width, **layout)
+                    layout = torch.channels_last if is_channels_last(features) else torch.contiguous_format
+                    like = {"dtype": features.dtype, "device": features.device}
+                    output = torch.empty(batch, self.dim, height, width, memory_format=layout, **like)
                 output[..., top:bottom, left:right] = features[..., top - y0 : bottom - y0, left - x0 : right - x0]
         return output
 
 
-def _layout(tensor: torch.Tensor) -> torch.memory_format:
-    channels_last = tensor.is_contiguous(memory_format=torch.channels_last) and not tensor.is_contiguous()
-    return torch.channels_last if channels_last else torch.contiguous_format
+def is_channels_last(tensor: torch.Tensor) -> bool:
+    """Whether a :math:`(B, C, H, W)` tensor is stored channels-last (and not also in the default layout)."""
+    return tensor.is_contiguous(memory_format=torch.channels_last) and not tensor.is_contiguous()
 
 
 def load_r2d2_weights(fen: FEN, path: str | Path) -> FEN:

@@ -7,7 +7,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..checks import check_image, check_points
-from .fen import FEN
+from .fen import FEN, is_channels_last
 from .hffm import HFFM, sample_upsampled
 
 __all__ = ["RDN", "sample_descriptors"]
@@ -38,7 +38,7 @@ def _gather_pixels(feature_map: torch.Tensor, index: torch.Tensor) -> torch.Tens
     Reads a channels-last map in its own layout, without copying the map.
     """
     batch, channels = feature_map.shape[:2]
-    if feature_map.is_contiguous(memory_format=torch.channels_last) and not feature_map.is_contiguous():
+    if is_channels_last(feature_map):
         rows = feature_map.permute(0, 2, 3, 1).reshape(-1, channels)
         offsets = torch.arange(batch, device=index.device).unsqueeze(1) * (rows.shape[0] // batch)
         return rows.index_select(0, (index + offsets).flatten()).view(batch, -1, channels)
