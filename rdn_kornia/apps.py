@@ -12,9 +12,10 @@ from kornia.geometry.ransac import RANSAC
 
 from .data import BUILTIN_VAL, builtin_images, read_image, sample_homography_pair, seeded_generator
 from .evaluation.plots import plot_matches
-from .evaluation.protocol import CORRECT_THRESHOLD, MatchExample, match_pair
+from .evaluation.protocol import CORRECT_THRESHOLD, MatchExample
 from .export import resize_max_side
 from .feature import GRID_STRIDE, MAX_KEYPOINTS, RDNFeature
+from .matching import match_pair
 
 __all__ = ["add_demo_arguments", "add_match_arguments", "run_demo", "run_match"]
 
@@ -62,7 +63,7 @@ def run_demo(args: argparse.Namespace) -> int:
     output = _output(args)
     photo = dict(builtin_images("val"))[args.photo]
     image0, image1, H_0to1 = sample_homography_pair(photo, args.crop_size, seeded_generator(args.seed), True)
-    matches = match_pair(_matcher(args), image0, image1)
+    matches = match_pair(_matcher(args), image0[None], image1[None])
     errors = (transform_points(H_0to1[None], matches.points0[None])[0] - matches.points1).norm(dim=-1)
     correct = errors <= CORRECT_THRESHOLD
     print(
@@ -80,7 +81,7 @@ def run_match(args: argparse.Namespace) -> int:
     """Match two image files; RANSAC (fundamental matrix, 1 px) keeps the geometrically consistent matches."""
     output = _output(args)
     image0, image1 = (resize_max_side(read_image(path), args.max_size) for path in (args.image0, args.image1))
-    matches = match_pair(_matcher(args), image0, image1)
+    matches = match_pair(_matcher(args), image0[None], image1[None])
     inliers = torch.zeros(len(matches.points0), dtype=torch.bool)
     if len(matches.points0) >= 8:
         _, inliers = RANSAC("fundamental", inl_th=1.0, seed=0)(matches.points0.double(), matches.points1.double())

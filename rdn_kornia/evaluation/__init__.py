@@ -5,6 +5,7 @@ and geometry (:mod:`~rdn_kornia.evaluation.protocol`) → :mod:`~rdn_kornia.eval
 command (:mod:`~rdn_kornia.evaluation.command`) writes the results and the plots.
 """
 
+from ..matching import match_pair
 from .command import add_evaluate_arguments, run_evaluate, write_comparison_table
 from .datasets import (
     HPATCHES_LARGE_SEQUENCES,
@@ -30,7 +31,6 @@ from .protocol import (
     estimate_relative_pose,
     evaluate_homography,
     evaluate_relative_pose,
-    match_pair,
 )
 
 __all__ = [

@@ -8,13 +8,12 @@ protocol (LoFTR's pose AUC) on :class:`~rdn_kornia.evaluation.datasets.PosePair`
 
 from __future__ import annotations
 
-import itertools
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import torch
-from kornia.feature import DescriptorMatcher, LocalFeatureMatcher, laf_is_filled
+from kornia.feature import DescriptorMatcher, LocalFeatureMatcher
 from kornia.geometry.epipolar import (
     essential_from_Rt,
     motion_from_essential_choose_solution,
@@ -27,6 +26,7 @@ from tqdm import tqdm
 
 from ..data.builtin import builtin_images
 from ..data.homography import sample_homography_pair, seeded_generator
+from ..matching import Matches, Refiner, match_pair
 from .datasets import HomographyPair, PosePair
 from .metrics import (
     MMA_THRESHOLDS,
@@ -48,10 +48,8 @@ from .metrics import (
 __all__ = [
     "CORRECT_THRESHOLD",
     "EPIPOLAR_THRESHOLD",
-    "Matches",
     "MatchExample",
     "EvaluationResult",
-    "match_pair",
     "reference_pair_accuracy",
     "estimate_homography",
     "estimate_relative_pose",
@@ -59,29 +57,10 @@ __all__ = [
     "evaluate_relative_pose",
 ]
 
-Refiner = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
-"""``refiner(image0 (1, 3, H, W), image1, keypoints0 (M, 2), keypoints1 (M, 2)) -> keypoints1 (M, 2)``."""
 CORRECT_THRESHOLD = 3.0
 """Pixels within which a homography match counts as correct (flat-region, coverage, visualisation)."""
 EPIPOLAR_THRESHOLD = 1e-4
 """Squared symmetric epipolar distance in normalised coordinates below which a pose match is correct (LoFTR)."""
-
-
-@dataclass(frozen=True)
-class Matches:
-    """The matches of one pair and the keypoint counts they came from.
-
-    Attributes:
-        points0: image-0 keypoints of the matches :math:`(M, 2)`.
-        points1: image-1 keypoints of the matches :math:`(M, 2)`.
-        num_keypoints0: keypoints detected in image 0 (padding excluded).
-        num_keypoints1: keypoints detected in image 1.
-    """
-
-    points0: torch.Tensor
-    points1: torch.Tensor
-    num_keypoints0: int
-    num_keypoints1: int
 
 
 @dataclass(frozen=True)
@@ -111,42 +90,6 @@ class EvaluationResult:
     rows: list[dict]
     curves: dict[str, tuple[list[float], list[float]]]
     examples: list[MatchExample] = field(default_factory=list)
-
-
-@torch.inference_mode()
-def match_pair(
-    matcher: LocalFeatureMatcher, image0: torch.Tensor, image1: torch.Tensor, refiner: Refiner | None = None
-) -> Matches:
-    """Detect, describe and match two images with a kornia ``LocalFeatureMatcher``.
-
-    Args:
-        matcher: ``LocalFeatureMatcher(feature, DescriptorMatcher(...))``; the feature takes RGB batches.
-        image0: :math:`(3, H_0, W_0)` in [0, 1].
-        image1: :math:`(3, H_1, W_1)` in [0, 1].
-        refiner: moves the image-1 keypoints of the matches, e.g. :class:`~rdn_kornia.refinement.GridMatchRefiner`.
-    """
-    device = next(itertools.chain(matcher.parameters(), matcher.buffers()), torch.empty(0)).device
-    batch0, batch1 = image0[None].to(device), image1[None].to(device)
-    features0, features1 = matcher.extract_features(batch0), matcher.extract_features(batch1)
-    output = matcher(
-        {
-            "image0": batch0,
-            "image1": batch1,
-            "lafs0": features0["lafs"],
-            "descriptors0": features0["descriptors"],
-            "lafs1": features1["lafs"],
-            "descriptors1": features1["descriptors"],
-        }
-    )
-    points1 = output["keypoints1"]
-    if refiner is not None:
-        points1 = refiner(batch0, batch1, output["keypoints0"], points1)
-    return Matches(
-        output["keypoints0"].float().cpu(),
-        points1.float().cpu(),
-        int(laf_is_filled(features0["lafs"]).sum()),
-        int(laf_is_filled(features1["lafs"]).sum()),
-    )
 
 
 def estimate_homography(
@@ -301,7 +244,7 @@ def evaluate_homography(
     splits = {"i": _HomographySplit(), "v": _HomographySplit(), "all": _HomographySplit()}
     rows, examples = [], []
     for pair in _progress(pairs, "pairs", progress):
-        matches = match_pair(matcher, pair.image0, pair.image1, refiner)
+        matches = match_pair(matcher, pair.image0[None], pair.image1[None], refiner)
         truth1 = transform_points(pair.H_0to1[None], matches.points0.double()[None])[0]
         H = estimate_homography(matches.points0, matches.points1, ransac_threshold)
         for split in (pair.kind, "all"):
@@ -358,7 +301,7 @@ def evaluate_relative_pose(
     precision, num_keypoints, num_matches = MeanMetric(), MeanMetric(), MeanMetric()
     rows, examples = [], []
     for pair in _progress(pairs, "pairs", progress):
-        matches = match_pair(matcher, pair.image0, pair.image1, refiner)
+        matches = match_pair(matcher, pair.image0[None], pair.image1[None], refiner)
         R_true, t_true = pair.T_0to1[:3, :3], pair.T_0to1[:3, 3]
         pose = estimate_relative_pose(matches.points0, matches.points1, pair.K0, pair.K1, ransac_threshold)
         auc.update(*(pose if pose is not None else (None, None)), R_true, t_true)
@@ -416,7 +359,7 @@ def reference_pair_accuracy(
     accuracies = []
     for seed in range(seeds):
         image0, image1, H_0to1 = sample_homography_pair(source, crop_size, seeded_generator(seed))
-        matches = match_pair(matcher, image0, image1)
+        matches = match_pair(matcher, image0[None], image1[None])
         truth = transform_points(H_0to1[None].double(), matches.points0.double()[None])[0]
         accuracies.append(float(matching_accuracy(match_errors(matches.points1, truth), (threshold,))[0]))
     return sum(accuracies) / seeds
