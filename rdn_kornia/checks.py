@@ -4,11 +4,24 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["check_image", "check_points"]
+__all__ = ["RANGE_TOLERANCE", "check_image", "check_points"]
+
+#: how far pixel values may stray outside [0, 1] (rounding, resampling) before an image is refused: one 8-bit level
+RANGE_TOLERANCE = 1.0 / 255.0
 
 
 def check_image(image: torch.Tensor, name: str = "image") -> None:
-    """Refuse anything but a finite float image batch :math:`(B, 1, H, W)` or :math:`(B, 3, H, W)` with H, W >= 1."""
+    """Refuse anything but a finite float image batch :math:`(B, 1, H, W)` or :math:`(B, 3, H, W)` in [0, 1].
+
+    kornia's contract is [0, 1]: an image in 0..255, [-1, 1] or ImageNet-normalised would run but match about half as
+    well, so values beyond :data:`RANGE_TOLERANCE` outside it are refused.
+
+    Example:
+        >>> check_image(torch.full((1, 3, 8, 8), 255.0))
+        Traceback (most recent call last):
+        ...
+        ValueError: image must hold values in [0, 1] (kornia's convention), got [255, 255]: divide 0..255 images by 255
+    """
     if not isinstance(image, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(image).__name__}")
     if image.ndim != 4:
@@ -19,13 +32,25 @@ def check_image(image: torch.Tensor, name: str = "image") -> None:
         raise TypeError(f"{name} must be a float tensor in [0, 1], got dtype {image.dtype}; divide uint8 images by 255")
     if image.numel() == 0:
         raise ValueError(f"{name} is empty: shape {tuple(image.shape)}")
-    if not torch.isfinite(image).all():
+    low, high = (float(value) for value in torch.aminmax(image))
+    if low != low or high != high or abs(low) == float("inf") or abs(high) == float("inf"):
         raise ValueError(f"{name} contains NaN or Inf pixels")
+    if low < -RANGE_TOLERANCE or high > 1.0 + RANGE_TOLERANCE:
+        hint = (
+            "divide 0..255 images by 255" if high > 2.0 else "undo any normalisation, or clamp(0, 1) after resampling"
+        )
+        raise ValueError(
+            f"{name} must hold values in [0, 1] (kornia's convention), got [{low:.4g}, {high:.4g}]: {hint}"
+        )
 
 
 def check_points(points: torch.Tensor, batch_size: int, name: str = "points") -> None:
-    """Refuse anything but float points :math:`(B, N, 2)` with the image's batch size."""
+    """Refuse anything but finite float points :math:`(B, N, 2)` with the image's batch size."""
+    if not isinstance(points, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(points).__name__}")
     if points.ndim != 3 or points.shape[-1] != 2 or points.shape[0] != batch_size:
         raise ValueError(f"{name} must have shape ({batch_size}, N, 2), got {tuple(points.shape)}")
     if not points.is_floating_point():
         raise TypeError(f"{name} must be a float tensor, got dtype {points.dtype}")
+    if points.numel() and not torch.isfinite(points).all():
+        raise ValueError(f"{name} contains NaN or Inf coordinates")

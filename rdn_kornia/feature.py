@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+from contextlib import nullcontext
 from pathlib import Path
 
 import torch
@@ -9,20 +11,18 @@ from kornia.core.check import KORNIA_CHECK_LAF
 from kornia.feature import LocalFeature, get_laf_center, laf_from_center_scale_ori
 from torch import nn
 
-from . import memory
-from .checks import check_image
+from .checks import check_image, check_points
 from .geometry import grid_points, grid_shape
-from .models import RDN, optimize_for_inference
-from .weights import load_rdn
+from .models import RDN, RDNMaps, optimize_for_inference
+from .weights import DEFAULT_WEIGHTS, load_rdn
 
 __all__ = ["GRID_STRIDE", "MAX_KEYPOINTS", "DenseGridDetector", "RDNDescriptor", "RDNFeature"]
 
 #: :class:`RDNFeature`'s grid spacing: the largest stride whose worst quantisation error, ``stride / sqrt(2)`` = 2.8 px,
-#: stays within the 3-px correctness threshold. On the built-in benchmark the shipped weights reach MMA@3 0.851 at
-#: stride 4 against 0.702 at stride 8 (README), above kornia SIFTFeature's 0.841.
+#: stays within the 3-px correctness threshold (README, "Why stride 4").
 GRID_STRIDE = 4
 #: :class:`RDNFeature`'s cap on keypoints per image (the grid widens evenly above it): mutual-NN matching of two
-#: images then needs at most ``20000**2`` float32 distances (1.6 GB). A 480 x 640 image keeps its full stride-4 grid.
+#: images then needs at most ``20000**2`` float32 distances. A 480 x 640 image keeps its full stride-4 grid.
 MAX_KEYPOINTS = 20_000
 
 
@@ -77,6 +77,8 @@ class DenseGridDetector(nn.Module):
         return points
 
     def forward(self, image: torch.Tensor, mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        if not isinstance(image, torch.Tensor):
+            raise TypeError(f"image must be a torch.Tensor, got {type(image).__name__}")
         if image.ndim != 4:
             raise ValueError(f"image must have shape (B, C, H, W), got {tuple(image.shape)}")
         batch, _, height, width = image.shape
@@ -103,22 +105,25 @@ def _count(shape: tuple[int, int]) -> int:
 class RDNDescriptor(nn.Module):
     r"""RDN descriptors at LAF centres (kornia's descriptor contract: ``descriptor(image, lafs)``).
 
-    Descriptors are computed on the ``at_points`` path: FEN's map plus HFFM's small pooled maps, never the full
+    Descriptors are computed in two stages that callers may also use directly: :meth:`encode` (FEN's map and HFFM's
+    pooled maps, once per image) and :meth:`describe` (the pointwise head at any points), never the full
     :math:`H \times W \times 256` map. :meth:`dense` gives that map for training and visualisation.
 
     Args:
-        mchan: FEN width multiplier (4 = R2D2 and the paper).
-        pool_sizes: HFFM's pooling cell sizes in pixels.
-        weights: a checkpoint of this library (exported or a Lightning ``.ckpt``) to load; its ``mchan`` and
-            ``pool_sizes`` override the arguments.
-        pretrained: load the shipped default weights (trained on the built-in photos, see
-            :func:`~rdn_kornia.weights.weights_record`) unless ``weights`` names another file.
-        bf16: compute under bfloat16 autocast (descriptors returned as float32): several times faster on CPUs with
-            AMX / AVX512-BF16, descriptors within about 2e-2 (see ``benchmarks/RESULTS.md`` for its matching cost).
+        weights: ``None`` for an untrained network of ``mchan`` / ``pool_sizes``; a name of
+            :data:`~rdn_kornia.weights.PRETRAINED` (``"builtin"``, the shipped default) or the path of a checkpoint
+            of this library (exported or a Lightning ``.ckpt``), whose own ``mchan`` and ``pool_sizes`` are used.
+        mchan: FEN width multiplier (4 = R2D2 and the paper); with ``weights`` it must match the file or be ``None``.
+        pool_sizes: HFFM's pooling cell sizes in pixels; with ``weights`` likewise.
+        bf16: compute under bfloat16 autocast (descriptors returned in the input's dtype): faster on CPUs with
+            AMX / AVX512-BF16, descriptors within about 2e-2 (``benchmarks/RESULTS.md`` has its matching cost).
+        optimize: inference only: fold BatchNorm into the convolutions and use channels-last memory
+            (:func:`~rdn_kornia.models.optimize_for_inference`): the same descriptors, faster.
+        compile: with ``optimize``, also compile FEN with inductor (seconds per new image size).
 
     Shape:
         - Input: image :math:`(B, 3, H, W)` RGB or :math:`(B, 1, H, W)` grey in [0, 1], LAFs :math:`(B, N, 2, 3)`.
-        - Output: :math:`(B, N, 256)`, unit length.
+        - Output: :math:`(B, N, 256)`, unit length, in the image's dtype (float64 is computed in float32).
 
     Example:
         >>> lafs, _ = DenseGridDetector(stride=16)(torch.rand(1, 3, 32, 32))
@@ -128,18 +133,44 @@ class RDNDescriptor(nn.Module):
 
     def __init__(
         self,
-        mchan: int = 4,
-        pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
         weights: str | Path | None = None,
-        pretrained: bool = False,
+        mchan: int | None = None,
+        pool_sizes: tuple[int, ...] | None = None,
         bf16: bool = False,
+        optimize: bool = False,
+        compile: bool = False,
     ) -> None:
         super().__init__()
-        self.bf16 = bf16
-        if weights is not None or pretrained:
-            self.rdn = load_rdn(weights)
+        if compile and not optimize:
+            raise ValueError("compile=True needs optimize=True (it compiles the optimised network)")
+        if weights is None:
+            rdn = RDN(
+                mchan=4 if mchan is None else mchan, pool_sizes=(64, 32, 16, 8) if pool_sizes is None else pool_sizes
+            )
         else:
-            self.rdn = RDN(mchan=mchan, pool_sizes=pool_sizes)
+            rdn = load_rdn(weights)
+            _refuse_mismatch(weights, "mchan", mchan, rdn.config["mchan"])
+            _refuse_mismatch(
+                weights, "pool_sizes", None if pool_sizes is None else list(pool_sizes), rdn.config["pool_sizes"]
+            )
+        self.config = rdn.config
+        self.weights_sha256 = _digest(rdn)
+        self.bf16 = bf16
+        self.rdn = optimize_for_inference(rdn, compile=compile) if optimize else rdn
+
+    def _autocast(self, device: torch.device):
+        return torch.autocast(device.type, dtype=torch.bfloat16) if self.bf16 else nullcontext()
+
+    def encode(self, image: torch.Tensor) -> RDNMaps:
+        """FEN's map and HFFM's pooled maps of an image batch :math:`(B, C, H, W)`, for :meth:`describe`."""
+        check_image(image)
+        with self._autocast(image.device):
+            return self.rdn.encode(image.float())
+
+    def describe(self, maps: RDNMaps, points: torch.Tensor) -> torch.Tensor:
+        """Descriptors :math:`(B, N, 256)` at sub-pixel points :math:`(B, N, 2)` from :meth:`encode`'s maps."""
+        with self._autocast(points.device):
+            return self.rdn.describe(maps, points.float()).to(points.dtype)
 
     def forward(self, image: torch.Tensor, lafs: torch.Tensor) -> torch.Tensor:
         check_image(image)
@@ -147,28 +178,45 @@ class RDNDescriptor(nn.Module):
         if lafs.shape[0] != image.shape[0]:
             raise ValueError(f"lafs batch size {lafs.shape[0]} differs from the image batch size {image.shape[0]}")
         points = get_laf_center(lafs).to(image.dtype)
-        if not self.bf16:
-            return self.rdn.at_points(image, points)
-        with torch.autocast(image.device.type, dtype=torch.bfloat16):
-            return self.rdn.at_points(image, points).float()
+        check_points(points, image.shape[0], "LAF centres")
+        if points.shape[1] == 0:
+            return image.new_zeros(image.shape[0], 0, RDN.descriptor_dim)
+        return self.describe(self.encode(image), points)
 
     def dense(self, image: torch.Tensor) -> torch.Tensor:
-        """Dense descriptors :math:`(B, 256, H, W)` of an image :math:`(B, C, H, W)`."""
-        return self.rdn(image)
+        """Dense descriptors :math:`(B, 256, H, W)` of an image :math:`(B, C, H, W)`, in the image's dtype."""
+        check_image(image)
+        with self._autocast(image.device):
+            return self.rdn(image.float()).to(image.dtype)
+
+
+def _refuse_mismatch(weights: str | Path, name: str, asked: object, stored: object) -> None:
+    if asked is not None and asked != stored:
+        raise ValueError(f"{name}={asked} was asked for, but the weights {weights} hold {name}={stored}: drop {name}")
+
+
+def _digest(rdn: RDN) -> str:
+    """SHA-256 of the network's float32 state dict before any folding: the same on every torch build."""
+    digest = hashlib.sha256()
+    for key, value in sorted(rdn.state_dict().items()):
+        digest.update(key.encode())
+        digest.update(value.detach().cpu().float().contiguous().numpy().tobytes())
+    return digest.hexdigest()
 
 
 class RDNFeature(LocalFeature):
     r"""RDN on a uniform grid as one kornia ``LocalFeature``: ``lafs, responses, descriptors = feature(image)``.
 
     Args:
+        weights: ``None`` (untrained), a shipped name (``"builtin"``) or a checkpoint path (see
+            :class:`RDNDescriptor`); :meth:`from_pretrained` is the usual way to load weights.
         stride: grid spacing in pixels (default :data:`GRID_STRIDE`).
         border: grid points closer than this to the edge are dropped.
         max_keypoints: an upper bound on the keypoints per image, the grid is widened evenly above it (default
             :data:`MAX_KEYPOINTS`); ``None`` keeps every grid point.
-        mchan: FEN width multiplier.
-        pool_sizes: HFFM's pooling cell sizes.
-        weights: a checkpoint to load (see :class:`RDNDescriptor`).
-        pretrained: load the shipped default weights (see :class:`RDNDescriptor`).
+        mchan: FEN width multiplier of an untrained network.
+        pool_sizes: HFFM's pooling cell sizes of an untrained network.
+        bf16, optimize, compile: see :class:`RDNDescriptor`.
 
     Example:
         >>> import kornia.feature as KF
@@ -180,50 +228,59 @@ class RDNFeature(LocalFeature):
 
     def __init__(
         self,
+        weights: str | Path | None = None,
         stride: int = GRID_STRIDE,
         border: int = 0,
         max_keypoints: int | None = MAX_KEYPOINTS,
-        mchan: int = 4,
-        pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
-        weights: str | Path | None = None,
-        pretrained: bool = False,
+        mchan: int | None = None,
+        pool_sizes: tuple[int, ...] | None = None,
+        bf16: bool = False,
+        optimize: bool = False,
+        compile: bool = False,
     ) -> None:
-        descriptor = RDNDescriptor(mchan, pool_sizes, weights, pretrained)
+        descriptor = RDNDescriptor(weights, mchan, pool_sizes, bf16=bf16, optimize=optimize, compile=compile)
         super().__init__(DenseGridDetector(stride, border, max_keypoints), descriptor)
+
+    def forward(
+        self, image: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """LAFs :math:`(B, N, 2, 3)`, responses :math:`(B, N)` and descriptors :math:`(B, N, 256)` of an image batch
+        :math:`(B, C, H, W)` in [0, 1] (``mask`` :math:`(B, 1, H, W)`: see :class:`DenseGridDetector`)."""
+        check_image(image)
+        return super().forward(image, mask)
 
     @classmethod
     def from_pretrained(
         cls,
-        weights: str | Path | None = None,
+        weights: str | Path = DEFAULT_WEIGHTS,
         optimize: bool = True,
         bf16: bool = False,
         compile: bool = False,
-        keep_freed_memory: bool = True,
         **detector_kwargs,
     ) -> RDNFeature:
-        """RDN with the shipped default weights, or those of a local checkpoint file, in eval mode.
+        """RDN with the shipped weights (default), or those of a local checkpoint file, in eval mode.
 
-        Nothing is downloaded: the default weights ship inside the package.
+        Nothing is downloaded: the shipped weights are inside the package. Nothing outside the module changes (the
+        ``rdn-kornia`` command also keeps freed memory for reuse: :func:`rdn_kornia.memory.keep_freed_memory`).
 
         Args:
-            weights: ``None`` for the shipped weights, or the path of a checkpoint written by this library
-                (exported or a Lightning ``.ckpt``).
-            optimize: fold BatchNorm into the convolutions and use channels-last memory
-                (:func:`~rdn_kornia.models.optimize_for_inference`): same descriptors, faster, inference only.
+            weights: a shipped name (``"builtin"``) or the path of a checkpoint written by this library.
+            optimize: fold BatchNorm and use channels-last memory (inference only; same descriptors, faster).
             bf16: bfloat16 autocast (see :class:`RDNDescriptor`).
-            compile: with ``optimize``, also compile FEN (``optimize_for_inference(..., compile=True)``): same
-                descriptors, faster after a compilation of seconds per image size.
-            keep_freed_memory: let glibc's ``malloc`` keep freed memory for the next extraction instead of paging
-                it in again (:func:`~rdn_kornia.memory.keep_freed_memory`; process-wide, Linux only): 1.3-1.6x
-                faster at 480 x 640 on the CPU, resident memory stays near its peak.
+            compile: with ``optimize``, also compile FEN.
             detector_kwargs: ``stride``, ``border``, ``max_keypoints`` of the grid.
         """
-        if compile and not optimize:
-            raise ValueError("compile=True needs optimize=True (it compiles the optimised network)")
-        feature = cls(weights=weights, pretrained=True, **detector_kwargs).eval()
-        feature.descriptor.bf16 = bf16
-        if optimize:
-            feature.descriptor.rdn = optimize_for_inference(feature.descriptor.rdn, compile=compile)
-        if keep_freed_memory:
-            memory.keep_freed_memory()
-        return feature
+        return cls(weights, optimize=optimize, bf16=bf16, compile=compile, **detector_kwargs).eval()
+
+    @property
+    def settings(self) -> dict:
+        """What the features depend on, JSON-ready and the same on every torch build: weights digest, network,
+        grid and bf16 (hloc export stores it so that a resumed run never mixes features)."""
+        return {
+            "weights_sha256": self.descriptor.weights_sha256,
+            "rdn": self.descriptor.config,
+            "stride": self.detector.stride,
+            "border": self.detector.border,
+            "max_keypoints": self.detector.max_keypoints,
+            "bf16": self.descriptor.bf16,
+        }

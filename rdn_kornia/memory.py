@@ -1,12 +1,13 @@
-"""Host-memory reuse for CPU inference: glibc's ``malloc`` keeps the memory that freed tensors give back.
+"""Host-memory reuse for CPU inference, an explicit opt-in: glibc's ``malloc`` keeps what freed tensors give back.
 
 By default glibc serves every allocation above 32 MB with a fresh ``mmap`` and returns it to the kernel when the
 tensor is freed, so each full-resolution activation of FEN is paged in (one fault and one zeroed 4-kB page at a
-time) on every call. At 480 x 640 that is about 89,000 page faults per extraction, a third of its time
-(``benchmarks/RESULTS.md``). Keeping freed memory in the heap, as inference runtimes keep an arena (ONNX Runtime's
-CPU arena, jemalloc / tcmalloc as PyTorch's tuning guide recommends), lets the next extraction reuse it.
+time) on every call (the cost is measured in ``benchmarks/RESULTS.md``). Keeping freed memory in the heap, as
+inference runtimes keep an arena (ONNX Runtime's CPU arena, jemalloc / tcmalloc as PyTorch's tuning guide
+recommends), lets the next extraction reuse it.
 
-The setting is process-wide and glibc-only (Linux); elsewhere these functions do nothing and say so.
+The setting is process-wide and glibc-only (Linux); elsewhere these functions do nothing and say so. No library
+call of rdn_kornia changes it: an application that owns its process opts in (the ``rdn-kornia`` command does).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ def keep_freed_memory(max_bytes: int = MAX_KEPT_BYTES) -> bool:
     Large allocations then come from the heap (``M_MMAP_MAX = 0``), and up to ``max_bytes`` of free memory at its
     top is kept (``M_TRIM_THRESHOLD``). The process's resident memory stays near its peak, as with PyTorch's CUDA
     caching allocator; :func:`release_freed_memory` hands the free part back. Same descriptors, faster repeated
-    extraction: :meth:`~rdn_kornia.RDNFeature.from_pretrained` calls it unless told not to.
+    extraction. It changes ``malloc`` for the whole process: call it only in a program that owns its process.
 
     Args:
         max_bytes: the free memory kept at the top of the heap, at most :data:`MAX_KEPT_BYTES`.

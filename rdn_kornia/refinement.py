@@ -6,8 +6,7 @@ import torch
 from torch import nn
 
 from .checks import check_image
-from .feature import GRID_STRIDE, DenseGridDetector
-from .models import RDN
+from .feature import GRID_STRIDE, DenseGridDetector, RDNDescriptor
 
 __all__ = ["GridMatchRefiner"]
 
@@ -21,7 +20,8 @@ class GridMatchRefiner(nn.Module):
     best pixel and fits a parabola through it and its neighbours in x and in y (sub-pixel, at most half a pixel).
 
     Args:
-        rdn: the network that described the images.
+        descriptor: the descriptor module that described the images (``feature.descriptor`` of an
+            :class:`~rdn_kornia.RDNFeature`).
         radius: the half-side of the search window in pixels (about half the grid stride; the default is half of
             :data:`~rdn_kornia.feature.GRID_STRIDE`).
         detector: the grid detector of image 1; when given, the radius is half the stride it used for image 1's
@@ -34,7 +34,7 @@ class GridMatchRefiner(nn.Module):
         - Output: refined keypoints1 :math:`(M, 2)`.
 
     Example:
-        >>> refiner = GridMatchRefiner(RDN(mchan=1).eval(), radius=2)
+        >>> refiner = GridMatchRefiner(RDNDescriptor(mchan=1).eval(), radius=2)
         >>> image0, image1 = torch.rand(1, 3, 32, 32), torch.rand(1, 3, 32, 32)
         >>> refiner(image0, image1, torch.rand(5, 2) * 31, torch.rand(5, 2) * 31).shape
         torch.Size([5, 2])
@@ -42,7 +42,7 @@ class GridMatchRefiner(nn.Module):
 
     def __init__(
         self,
-        rdn: RDN,
+        descriptor: RDNDescriptor,
         radius: int = GRID_STRIDE // 2,
         chunk_size: int = 256,
         detector: DenseGridDetector | None = None,
@@ -50,7 +50,7 @@ class GridMatchRefiner(nn.Module):
         super().__init__()
         if radius < 1:
             raise ValueError(f"radius must be >= 1, got {radius}")
-        self.rdn = rdn
+        self.descriptor = descriptor
         self.radius = radius
         self.chunk_size = chunk_size
         self.detector = detector
@@ -76,9 +76,8 @@ class GridMatchRefiner(nn.Module):
             )
         if keypoints0.shape[0] == 0:
             return keypoints1.clone()
-        queries = self.rdn.at_points(image0, keypoints0[None].to(image0.dtype))[0]
-        d_low1 = self.rdn.fen(image1)
-        pooled1 = self.rdn.hffm.pool(d_low1)
+        queries = self.descriptor.describe(self.descriptor.encode(image0), keypoints0[None].to(image0.dtype))[0]
+        maps1 = self.descriptor.encode(image1)
         height, width = image1.shape[-2:]
         limit = keypoints1.new_tensor([width - 1, height - 1])
         radius = self.radius_for(height, width)
@@ -88,7 +87,7 @@ class GridMatchRefiner(nn.Module):
         for start in range(0, keypoints0.shape[0], self.chunk_size):
             centres = keypoints1[start : start + self.chunk_size].round()
             window = torch.minimum((centres[:, None] + offsets).clamp(min=0), limit)  # (m, K, 2)
-            candidates = self.rdn.describe(d_low1, window.reshape(1, -1, 2), pooled1).reshape(*window.shape[:2], -1)
+            candidates = self.descriptor.describe(maps1, window.reshape(1, -1, 2)).reshape(*window.shape[:2], -1)
             similarity = (candidates * queries[start : start + self.chunk_size, None]).sum(-1)
             refined.append(self._peak(similarity, window, 2 * radius + 1))
         return torch.cat(refined)

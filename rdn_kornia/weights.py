@@ -2,17 +2,84 @@
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 
 import torch
 
+from .files import atomic_output
 from .models import RDN
 
-__all__ = ["DEFAULT_WEIGHTS", "weights_record", "export_checkpoint", "load_rdn", "save_rdn"]
+__all__ = [
+    "DEFAULT_WEIGHTS",
+    "PRETRAINED",
+    "export_checkpoint",
+    "load_rdn",
+    "read_checkpoint",
+    "resolve_weights",
+    "save_rdn",
+    "weights_record",
+]
 
 _LIGHTNING_PREFIX = "rdn."
-DEFAULT_WEIGHTS = Path(__file__).parent / "pretrained" / "rdn_builtin.pt"
-"""The shipped default: trained from scratch on the built-in photos with ``conf/rdn_builtin.yaml``."""
+_PRETRAINED_DIR = Path(__file__).parent / "pretrained"
+#: the weights that ship inside the package, by name (nothing is ever downloaded)
+PRETRAINED: dict[str, Path] = {"builtin": _PRETRAINED_DIR / "rdn_builtin.pt"}
+#: the name of the shipped default: trained from scratch on the built-in photos with ``conf/rdn_builtin.yaml``
+DEFAULT_WEIGHTS = "builtin"
+_ZIP_MAGIC, _PICKLE_MAGIC = b"PK\x03\x04", b"\x80"
+
+
+def resolve_weights(weights: str | Path) -> Path:
+    """The file of ``weights``: a name of :data:`PRETRAINED` (e.g. ``"builtin"``) or a path.
+
+    Raises:
+        FileNotFoundError: a path that does not exist, or shipped weights missing from this installation.
+    """
+    if isinstance(weights, str) and weights in PRETRAINED:
+        path = PRETRAINED[weights]
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"the shipped weights {path} are missing: this installation of rdn_kornia lacks them"
+            )
+        return path
+    path = Path(weights)
+    if not path.is_file():
+        names = ", ".join(repr(name) for name in PRETRAINED)
+        raise FileNotFoundError(f"RDN weights not found: {path} (not a file, nor a shipped name: {names})")
+    return path
+
+
+def read_checkpoint(path: str | Path, what: str = "RDN weights") -> dict:
+    """Load a checkpoint file with ``torch.load(weights_only=True)``: no code in it ever runs.
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        ValueError: the file is empty, not a PyTorch checkpoint, damaged, or holds objects other than tensors and
+            plain containers (refused for safety); the message names the file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    with path.open("rb") as file:
+        head = file.read(4)
+    if not head:
+        raise ValueError(f"cannot read {what} {path}: the file is empty (0 bytes), an interrupted download or copy?")
+    if not head.startswith((_ZIP_MAGIC, _PICKLE_MAGIC)):
+        raise ValueError(f"cannot read {what} {path}: not a PyTorch checkpoint (it starts with bytes {head!r})")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as error:
+        raise ValueError(
+            f"cannot read {what} {path}: it holds Python objects other than tensors and plain containers, which "
+            "rdn_kornia refuses to load because loading them could run code"
+        ) from error
+    except Exception as error:  # torch raises several types for damaged archives
+        reason = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise ValueError(f"cannot read {what} {path}: the file is damaged or truncated ({reason})") from error
+    if not isinstance(checkpoint, dict):
+        raise ValueError(f"{path} is not an RDN checkpoint: expected a dict, got {type(checkpoint).__name__}")
+    return checkpoint
 
 
 def save_rdn(rdn: RDN, path: str | Path, metadata: dict | None = None, overwrite: bool = False) -> Path:
@@ -22,24 +89,26 @@ def save_rdn(rdn: RDN, path: str | Path, metadata: dict | None = None, overwrite
         raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
     if not any(isinstance(module, torch.nn.BatchNorm2d) for module in rdn.modules()):
         raise ValueError("this RDN has its BatchNorm folded (optimize_for_inference): save the network before folding")
-    path.parent.mkdir(parents=True, exist_ok=True)
     state = {key: value.detach().cpu().clone() for key, value in rdn.state_dict().items()}
-    torch.save({"config": rdn.config, "state_dict": state, "metadata": metadata or {}}, path)
+    with atomic_output(path) as partial:
+        torch.save({"config": rdn.config, "state_dict": state, "metadata": metadata or {}}, partial)
     return path
 
 
-def load_rdn(path: str | Path | None = None) -> RDN:
+def load_rdn(weights: str | Path = DEFAULT_WEIGHTS) -> RDN:
     """Build an :class:`RDN` from a file written by :func:`save_rdn` or a Lightning checkpoint of ``RDNTraining``.
 
-    ``None`` loads the shipped default weights (:data:`DEFAULT_WEIGHTS`); nothing is ever downloaded.
+    Args:
+        weights: a name of :data:`PRETRAINED` (default: the shipped ``"builtin"``) or a file path; nothing is
+            ever downloaded.
 
     Raises:
-        FileNotFoundError: ``path`` does not exist.
+        FileNotFoundError: the file does not exist.
         ValueError: the file is unreadable or not an RDN checkpoint; the message names the file and the keys.
     """
-    path = DEFAULT_WEIGHTS if path is None else Path(path)
-    checkpoint = _read(path)
-    if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
+    path = resolve_weights(weights)
+    checkpoint = read_checkpoint(path)
+    if "state_dict" not in checkpoint or not isinstance(checkpoint["state_dict"], dict):
         raise ValueError(f"{path} is not an RDN checkpoint: expected a dict with a 'state_dict' entry")
     if "config" in checkpoint:
         config, state = checkpoint["config"], checkpoint["state_dict"]
@@ -64,20 +133,9 @@ def load_rdn(path: str | Path | None = None) -> RDN:
     return rdn
 
 
-def _read(path: Path) -> dict:
-    if path == DEFAULT_WEIGHTS and not path.is_file():
-        raise FileNotFoundError(f"the shipped weights {path} are missing: this installation of rdn_kornia lacks them")
-    if not path.is_file():
-        raise FileNotFoundError(f"RDN weights not found: {path}")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises several types for corrupt / non-tensor files
-        raise ValueError(f"cannot read RDN weights {path}: {error}") from error
-
-
-def weights_record(path: str | Path | None = None) -> dict:
+def weights_record(weights: str | Path = DEFAULT_WEIGHTS) -> dict:
     """How a weights file (default: the shipped one) was made: config, commit, steps, time, benchmark numbers."""
-    return _read(DEFAULT_WEIGHTS if path is None else Path(path)).get("metadata", {})
+    return read_checkpoint(resolve_weights(weights)).get("metadata", {})
 
 
 def export_checkpoint(checkpoint: str | Path, output: str | Path, metadata: dict, overwrite: bool = False) -> Path:
@@ -86,7 +144,7 @@ def export_checkpoint(checkpoint: str | Path, output: str | Path, metadata: dict
     The training step and time are read from the checkpoint and added to ``metadata`` as ``steps``, ``epochs`` and
     ``train_seconds`` (when a ``Timer`` ran, as it does with ``trainer.max_time``).
     """
-    state = _read(Path(checkpoint))
+    state = read_checkpoint(checkpoint, "Lightning checkpoint")
     timer = state.get("callbacks", {}).get("Timer", {}).get("time_elapsed", {})
     record = {"steps": state.get("global_step"), "epochs": state.get("epoch", -1) + 1, **metadata}
     if "train" in timer:

@@ -3,7 +3,7 @@ import pytest
 import torch
 from kornia.geometry.ransac import RANSAC
 
-from rdn_kornia import DenseGridDetector, RDNFeature, sample_descriptors
+from rdn_kornia import DenseGridDetector, RDNDescriptor, RDNFeature, sample_descriptors
 from rdn_kornia.feature import GRID_STRIDE, MAX_KEYPOINTS
 
 
@@ -136,12 +136,19 @@ def test_descriptor_dense_and_sample_agree(feature):
 def test_bf16_descriptors_are_close_and_float32(feature):
     image = torch.rand(1, 3, 48, 48)
     lafs, _ = feature.detector(image)
+    low_precision = RDNDescriptor(mchan=1, bf16=True).eval()
+    low_precision.load_state_dict(feature.descriptor.state_dict())
     with torch.no_grad():
         reference = feature.descriptor(image, lafs)
-        feature.descriptor.bf16 = True
-        try:
-            low = feature.descriptor(image, lafs)
-        finally:
-            feature.descriptor.bf16 = False
+        low = low_precision(image, lafs)
     assert low.dtype == torch.float32
     assert (low - reference).abs().max() < 0.05 and not torch.equal(low, reference)
+
+
+def test_float64_images_are_described_in_float32_and_returned_as_float64(feature):
+    image = torch.rand(1, 3, 32, 32)
+    with torch.no_grad():
+        single = feature(image)[2]
+        double = feature(image.double())[2]
+    assert double.dtype == torch.float64
+    assert torch.allclose(double.float(), single)

@@ -4,7 +4,6 @@ import subprocess
 import sys
 
 import pytest
-import torch
 
 from rdn_kornia import memory
 
@@ -40,12 +39,30 @@ def test_kept_memory_is_reused_without_page_faults():
     assert sum(kept[5:]) < 0.1 * pages, kept
 
 
+_RELEASE = """
+import torch
+from rdn_kornia import memory
+assert memory.keep_freed_memory()
+tensor = torch.ones(2**24)
+del tensor  # 64 MB now free in the heap
+print(memory.release_freed_memory())
+"""
+
+
 @glibc_only
 def test_release_returns_free_memory():
-    memory.keep_freed_memory()
-    tensor = torch.ones(2**24)
-    del tensor  # 64 MB now free in the heap
-    assert memory.release_freed_memory()
+    result = subprocess.run([sys.executable, "-c", _RELEASE], capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == "True"
+
+
+def test_building_a_feature_leaves_malloc_alone(monkeypatch):
+    """A library call never retunes the host process's allocator: only an explicit keep_freed_memory() does."""
+    calls = []
+    monkeypatch.setattr(memory, "_glibc", lambda: calls.append("libc") or None)
+    from rdn_kornia import RDNFeature
+
+    RDNFeature.from_pretrained()
+    assert calls == []
 
 
 def test_without_glibc_nothing_happens(monkeypatch):

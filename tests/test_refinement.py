@@ -27,7 +27,7 @@ def test_refinement_lowers_the_error_of_grid_matches(shifted_pair):
     errors = (keypoints1 - keypoints0 - SHIFT).norm(dim=-1)
     near = errors < 6.0  # the matches to the grid point nearest to the truth
     assert near.sum() > 100
-    refined = GridMatchRefiner(feature.descriptor.rdn, radius=4)(image0, image1, keypoints0, keypoints1)
+    refined = GridMatchRefiner(feature.descriptor, radius=4)(image0, image1, keypoints0, keypoints1)
     refined_errors = (refined - keypoints0 - SHIFT).norm(dim=-1)
     assert errors[near].min() > 1.0  # no grid match is within a pixel: the shift is off the grid
     assert refined_errors[near].mean() < 0.5 * errors[near].mean()
@@ -35,7 +35,7 @@ def test_refinement_lowers_the_error_of_grid_matches(shifted_pair):
 
 
 def test_refined_point_stays_in_the_window_and_in_the_image():
-    refiner = GridMatchRefiner(RDNFeature(mchan=1).descriptor.rdn.eval(), radius=2)
+    refiner = GridMatchRefiner(RDNFeature(mchan=1).eval().descriptor, radius=2)
     keypoints1 = torch.tensor([[0.0, 0.0], [30.0, 20.0], [15.0, 10.0]])
     refined = refiner(torch.rand(1, 3, 24, 32), torch.rand(1, 3, 24, 32), torch.rand(3, 2) * 20, keypoints1)
     assert ((refined - keypoints1).abs() <= 2.5).all()
@@ -43,7 +43,7 @@ def test_refined_point_stays_in_the_window_and_in_the_image():
 
 
 def test_no_matches_and_bad_shapes():
-    refiner = GridMatchRefiner(RDNFeature(mchan=1).descriptor.rdn.eval())
+    refiner = GridMatchRefiner(RDNFeature(mchan=1).eval().descriptor)
     image = torch.rand(1, 3, 16, 16)
     assert refiner(image, image, torch.zeros(0, 2), torch.zeros(0, 2)).shape == (0, 2)
     with pytest.raises(ValueError, match="keypoints0 and keypoints1"):

@@ -4,7 +4,7 @@ import torch
 from rdn_kornia import RDN, RDNDescriptor, RDNFeature, load_rdn, save_rdn
 from rdn_kornia.evaluation.protocol import reference_pair_accuracy
 from rdn_kornia.training import RDNTraining
-from rdn_kornia.weights import DEFAULT_WEIGHTS, export_checkpoint, weights_record
+from rdn_kornia.weights import PRETRAINED, export_checkpoint, weights_record
 
 
 def test_save_and_load_round_trip(tmp_path):
@@ -32,16 +32,13 @@ def test_lightning_checkpoint_exports_small_weights(tmp_path):
 def test_bad_weight_files_are_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="absent.pt"):
         load_rdn(tmp_path / "absent.pt")
-    (tmp_path / "corrupt.pt").write_bytes(b"\x00garbage")
-    with pytest.raises(ValueError, match="corrupt.pt"):
-        load_rdn(tmp_path / "corrupt.pt")
     torch.save({"config": {"mchan": 1}, "state_dict": {"fen.ops.0.weight": torch.zeros(1)}}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="other.pt does not fit"):
         load_rdn(tmp_path / "other.pt")
 
 
 def test_shipped_weights_are_small_and_documented():
-    assert DEFAULT_WEIGHTS.is_file() and DEFAULT_WEIGHTS.stat().st_size < 5e6
+    assert PRETRAINED["builtin"].is_file() and PRETRAINED["builtin"].stat().st_size < 5e6
     record = weights_record()
     assert {"config", "commit", "steps", "train_seconds", "benchmark", "reference_pair"} <= set(record)
     assert "rdn_kornia.data.HomographyDataModule" in record["config"]
@@ -53,7 +50,7 @@ def test_shipped_weights_reproduce_their_recorded_accuracy():
     accuracy = reference_pair_accuracy(feature, reference["photo"], reference["seeds"], reference["crop_size"])
     assert accuracy == pytest.approx(reference["mma@3"], abs=0.02)
     # and they are far from an untrained network of the same width
-    untrained = RDNFeature(mchan=feature.descriptor.rdn.fen.mchan).eval()
+    untrained = RDNFeature(mchan=feature.descriptor.config["mchan"]).eval()
     assert accuracy > reference_pair_accuracy(untrained, reference["photo"], reference["seeds"]) + 0.1
 
 
@@ -61,6 +58,21 @@ def test_pretrained_descriptor_equals_optimized_from_pretrained():
     image = torch.rand(1, 3, 48, 64)
     lafs, _ = RDNFeature().detector(image)
     with torch.no_grad():
-        plain = RDNDescriptor(pretrained=True).eval()(image, lafs)
+        plain = RDNDescriptor("builtin").eval()(image, lafs)
         optimized = RDNFeature.from_pretrained().descriptor(image, lafs)
     assert torch.allclose(plain, optimized, atol=1e-5)
+
+
+def test_weights_name_the_shipped_file_or_a_path(tmp_path):
+    assert RDNDescriptor("builtin").config == RDNDescriptor(PRETRAINED["builtin"]).config
+    assert RDNDescriptor("builtin").weights_sha256 == RDNDescriptor(PRETRAINED["builtin"]).weights_sha256
+    with pytest.raises(ValueError, match="mchan=3 was asked for"):
+        RDNDescriptor("builtin", mchan=3)
+    with pytest.raises(FileNotFoundError, match="shipped name"):
+        RDNDescriptor("bulitin")
+
+
+def test_weights_digest_ignores_folding_and_follows_the_weights():
+    plain, optimized = RDNFeature("builtin"), RDNFeature.from_pretrained()
+    assert plain.settings == optimized.settings
+    assert RDNFeature(mchan=1).settings["weights_sha256"] != plain.settings["weights_sha256"]

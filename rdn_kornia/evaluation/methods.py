@@ -28,6 +28,7 @@ from ..checks import check_image
 from ..feature import GRID_STRIDE, MAX_KEYPOINTS, DenseGridDetector, RDNFeature
 from ..models import sample_descriptors
 from ..refinement import GridMatchRefiner
+from ..weights import DEFAULT_WEIGHTS
 
 __all__ = ["METHODS", "RDN_METHODS", "GreyPerImage", "DenseSIFTLAFDescriptor", "build_feature", "build_refiner"]
 
@@ -121,7 +122,7 @@ class DenseSIFTLAFDescriptor(nn.Module):
 def build_feature(
     method: str,
     *,
-    weights: str | Path | None = None,
+    weights: str | Path = DEFAULT_WEIGHTS,
     random_init: bool = False,
     mchan: int = 4,
     stride: int = GRID_STRIDE,
@@ -132,7 +133,7 @@ def build_feature(
 
     Args:
         method: one of :data:`METHODS`.
-        weights: RDN checkpoint (RDN methods only); ``None`` is the shipped default.
+        weights: RDN weights (RDN methods only): a shipped name (default ``"builtin"``) or a checkpoint path.
         random_init: an untrained RDN of width ``mchan`` (RDN methods only, seeded), the untrained baseline.
         mchan: FEN width multiplier of an untrained RDN.
         stride: grid spacing of the grid methods.
@@ -145,14 +146,12 @@ def build_feature(
     """
     grid_max_keypoints = MAX_KEYPOINTS if max_keypoints is None else max_keypoints
     if method in RDN_METHODS:
-        if random_init:
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(0)  # the same untrained network in every run
-                feature = RDNFeature(stride=stride, max_keypoints=grid_max_keypoints, mchan=mchan).eval()
-            feature.descriptor.bf16 = bf16
-            return feature
-        return RDNFeature.from_pretrained(weights, bf16=bf16, stride=stride, max_keypoints=grid_max_keypoints)
-    if weights is not None or random_init:
+        if not random_init:
+            return RDNFeature.from_pretrained(weights, bf16=bf16, stride=stride, max_keypoints=grid_max_keypoints)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(0)  # the same untrained network in every run
+            return RDNFeature(stride=stride, max_keypoints=grid_max_keypoints, mchan=mchan, bf16=bf16).eval()
+    if weights != DEFAULT_WEIGHTS or random_init:
         raise ValueError(f"method {method!r} takes no weights; weights and random_init are for {RDN_METHODS}")
     if method == "kornia_sift":
         return GreyPerImage(SIFTFeature(8000 if max_keypoints is None else max_keypoints)).eval()
@@ -166,4 +165,4 @@ def build_refiner(method: str, feature: nn.Module) -> GridMatchRefiner | None:
     """The match refiner of ``method`` (``rdn_refined``: a window of half the grid stride used), else ``None``."""
     if method != "rdn_refined":
         return None
-    return GridMatchRefiner(feature.descriptor.rdn, detector=feature.detector)
+    return GridMatchRefiner(feature.descriptor, detector=feature.detector)

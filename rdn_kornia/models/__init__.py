@@ -3,6 +3,15 @@
 from .fen import FEN, load_r2d2_weights
 from .fusion import fold_batch_norm, optimize_for_inference
 from .hffm import HFFM
-from .rdn import RDN, sample_descriptors
+from .rdn import RDN, RDNMaps, sample_descriptors
 
-__all__ = ["FEN", "HFFM", "RDN", "fold_batch_norm", "load_r2d2_weights", "optimize_for_inference", "sample_descriptors"]
+__all__ = [
+    "FEN",
+    "HFFM",
+    "RDN",
+    "RDNMaps",
+    "fold_batch_norm",
+    "load_r2d2_weights",
+    "optimize_for_inference",
+    "sample_descriptors",
+]

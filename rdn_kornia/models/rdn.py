@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -10,7 +12,7 @@ from ..checks import check_image, check_points
 from .fen import FEN, is_channels_last
 from .hffm import HFFM, sample_upsampled
 
-__all__ = ["RDN", "sample_descriptors"]
+__all__ = ["RDN", "RDNMaps", "sample_descriptors"]
 
 
 def sample_descriptors(dense: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -45,14 +47,26 @@ def _gather_pixels(feature_map: torch.Tensor, index: torch.Tensor) -> torch.Tens
     return torch.gather(feature_map.flatten(2), 2, index.unsqueeze(1).expand(-1, channels, -1)).transpose(1, 2)
 
 
+class RDNMaps(NamedTuple):
+    r"""What :meth:`RDN.encode` computes once per image batch and :meth:`RDN.describe` reads at any points.
+
+    Attributes:
+        d_low: FEN's unit descriptors :math:`(B, 128, H, W)`.
+        pooled: HFFM's branch maps, one per pool size :math:`(B, 32, \lceil H / k \rceil, \lceil W / k \rceil)`.
+    """
+
+    d_low: torch.Tensor
+    pooled: tuple[torch.Tensor, ...]
+
+
 class RDN(nn.Module):
     r"""FEN (low-level, 128-D) + HFFM (context, 128-D) -> 256-D unit descriptors.
 
-    Two paths give the same descriptors: :meth:`forward` builds the dense map, :meth:`at_points` evaluates the
-    pointwise head only at the pixels around each keypoint that carry interpolation weight (on the CPU one at an
-    integer grid point, four at a sub-pixel point; on other devices always four, which needs no sync) and
-    interpolates, so it never materialises the :math:`H \times W \times 256` map. At a keypoint both equal
-    :func:`sample_descriptors` of the dense map.
+    Two paths give the same descriptors: :meth:`forward` builds the dense map; :meth:`encode` runs FEN and HFFM's
+    pooling once and :meth:`describe` evaluates the pointwise head only at the pixels around each point that carry
+    interpolation weight (on the CPU one at an integer grid point, four at a sub-pixel point; on other devices always
+    four, which needs no sync), so it never materialises the :math:`H \times W \times 256` map.
+    :meth:`at_points` is both in one call. At a point all equal :func:`sample_descriptors` of the dense map.
 
     Args:
         mchan: FEN width multiplier (4 = R2D2 and the paper).
@@ -65,6 +79,9 @@ class RDN(nn.Module):
         torch.Size([1, 256, 32, 48])
         >>> rdn.at_points(torch.rand(1, 3, 32, 48), torch.tensor([[[3.0, 4.5]]])).shape
         torch.Size([1, 1, 256])
+        >>> maps = rdn.encode(torch.rand(1, 3, 32, 48))  # once per image, then any points
+        >>> rdn.describe(maps, torch.tensor([[[3.0, 4.5], [10.0, 7.0]]])).shape
+        torch.Size([1, 2, 256])
     """
 
     descriptor_dim: int = 256
@@ -94,8 +111,21 @@ class RDN(nn.Module):
         d_low = self.fen(image)
         return F.normalize(torch.cat([d_low, self.hffm(d_low)], dim=1), dim=1)
 
+    def encode(self, image: torch.Tensor) -> RDNMaps:
+        """FEN's map and HFFM's pooled branches of an image batch, for :meth:`describe`.
+
+        Args:
+            image: :math:`(B, 3, H, W)` or :math:`(B, 1, H, W)`, float in [0, 1].
+        """
+        check_image(image)
+        return self._encode(image)
+
+    def _encode(self, image: torch.Tensor) -> RDNMaps:
+        d_low = self.fen(image)
+        return RDNMaps(d_low, tuple(self.hffm.pool(d_low)))
+
     def at_points(self, image: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-        """Descriptors at sub-pixel points, without the dense map.
+        """Descriptors at sub-pixel points, without the dense map: ``describe(encode(image), points)``.
 
         Args:
             image: :math:`(B, 3, H, W)` or :math:`(B, 1, H, W)`, float in [0, 1].
@@ -108,22 +138,23 @@ class RDN(nn.Module):
         check_points(points, image.shape[0])
         if points.shape[1] == 0:
             return image.new_zeros(image.shape[0], 0, self.descriptor_dim)
-        return self.describe(self.fen(image), points)
+        return self.describe(self._encode(image), points)
 
-    def describe(
-        self, d_low_map: torch.Tensor, points: torch.Tensor, pooled: list[torch.Tensor] | None = None
-    ) -> torch.Tensor:
-        """Descriptors at sub-pixel points from FEN's map, for callers that reuse one FEN pass.
+    def describe(self, maps: RDNMaps, points: torch.Tensor) -> torch.Tensor:
+        """Descriptors at sub-pixel points from :meth:`encode`'s maps (points outside take the border value).
 
         Args:
-            d_low_map: FEN's output :math:`(B, 128, H, W)`.
+            maps: ``self.encode(image)``.
             points: ``(x, y)`` in pixels, :math:`(B, N, 2)`.
-            pooled: ``self.hffm.pool(d_low_map)``, when the caller describes one map several times.
 
         Returns:
-            :math:`(B, N, 256)`.
+            :math:`(B, N, 256)`, unit length.
         """
+        d_low_map = maps.d_low
+        check_points(points, d_low_map.shape[0])
         batch, num_points = points.shape[:2]
+        if num_points == 0:
+            return d_low_map.new_zeros(batch, 0, self.descriptor_dim)
         height, width = d_low_map.shape[-2:]
         # the 4 integer neighbours of each point, clamped as grid_sample's border padding does
         limit = points.new_tensor([width - 1, height - 1])
@@ -143,8 +174,9 @@ class RDN(nn.Module):
 
         index = neighbours[..., 1].long() * width + neighbours[..., 0].long()  # exact beyond float32's 2^24
         d_low = _gather_pixels(d_low_map, index)  # (B, K, 128)
-        pooled = self.hffm.pool(d_low_map) if pooled is None else pooled
-        branches = [sample_upsampled(cells, neighbours, height, width).squeeze(-1).transpose(1, 2) for cells in pooled]
+        branches = [
+            sample_upsampled(cells, neighbours, height, width).squeeze(-1).transpose(1, 2) for cells in maps.pooled
+        ]
         # rows (B, K, C) viewed as a channels-last (B, C, K, 1) map: the head runs without a layout copy
         features = torch.cat([d_low, *branches], dim=-1).transpose(1, 2).unsqueeze(-1)
         d_high = self.hffm.fuse(features).squeeze(-1).transpose(1, 2)

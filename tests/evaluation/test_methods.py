@@ -78,7 +78,7 @@ def test_build_feature_refuses_bad_requests() -> None:
 def test_only_rdn_refined_gets_a_refiner() -> None:
     feature = build_feature("rdn_refined", random_init=True, mchan=1, stride=8)
     refiner = build_refiner("rdn_refined", feature)
-    assert refiner is not None and refiner.rdn is feature.descriptor.rdn
+    assert refiner is not None and refiner.descriptor is feature.descriptor
     assert refiner.radius_for(256, 256) == 4  # half the stride: 1024 grid points, under the default cap
     assert refiner.radius_for(2000, 2000) == 7  # thinned to stride 15 (133^2 <= 20000 points)
     assert build_refiner("rdn", feature) is None
