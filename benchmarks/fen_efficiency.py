@@ -3,7 +3,7 @@
     python benchmarks/fen_efficiency.py                       # 480x640, mchan 1 2 4, every option, 2 threads
     python benchmarks/fen_efficiency.py --options plain bn-fold channels-last --mchan 4
     python benchmarks/fen_efficiency.py --size 120x160 --repeats 1 --gemm-size 1024 --mchan 1   # a quick smoke test
-    python benchmarks/fen_efficiency.py --keep-freed-memory   # glibc keeps freed memory, as from_pretrained() does
+    python benchmarks/fen_efficiency.py --keep-freed-memory   # glibc keeps freed memory, as the rdn-kornia command
 
 FEN's work is counted analytically from its modules: each ``Conv2d`` costs ``(2 Cin Cout kh kw / groups + bias) H W``
 FLOPs, its output being ``H x W`` like its input (FEN never downsamples); batch norm, ReLU and the normalisations are
@@ -50,13 +50,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
-from bench_common import cpu_name, parse_size
-from skimage import data as skimage_data
+from bench_common import astronaut, cpu_name, parse_size
 from torch import nn
 
 from rdn_kornia import FEN
-from rdn_kornia.data.io import to_tensor
 from rdn_kornia.memory import keep_freed_memory
 from rdn_kornia.models import fold_batch_norm, optimize_for_inference
 
@@ -192,7 +189,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--gemm-size", type=int, default=4096, help="side of the square fp32 GEMM")
     parser.add_argument(
-        "--keep-freed-memory", action="store_true", help="rdn_kornia.memory.keep_freed_memory() first, as shipped"
+        "--keep-freed-memory", action="store_true", help="keep_freed_memory() first, as the rdn-kornia command"
     )
     args = parser.parse_args()
     if args.repeats < 1 or args.threads < 1 or args.warmup < 1:
@@ -202,9 +199,7 @@ def main() -> None:
     torch.manual_seed(0)
     kept = args.keep_freed_memory and keep_freed_memory()
     height, width = args.size
-    astronaut = to_tensor(skimage_data.astronaut())[None]
-    image = F.interpolate(astronaut, (height, width), mode="bilinear", align_corners=False, antialias=True).clamp(0, 1)
-    calibration = F.interpolate(astronaut, (128, 128), mode="bilinear", align_corners=False, antialias=True)
+    image, calibration = astronaut(height, width), astronaut(128, 128)
     options = ["plain"] + [option for option in args.options if option != "plain"]
     has_bf16 = bf16_supported()
 

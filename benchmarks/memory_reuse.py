@@ -4,30 +4,31 @@
     python benchmarks/memory_reuse.py --sizes 480x640 --calls 20        # one size
 
 The shipped default (``RDNFeature.from_pretrained()``) extracts ``--calls`` random images, cycling through
-``--sizes``, once with ``keep_freed_memory=True`` (the default) and once with ``False``, each in a fresh process.
-Reported: the total time of the stream, and the process's resident memory (RSS) after every full cycle of sizes, so
-that growth would show.
+``--sizes``, in two fresh processes: one that first calls ``keep_freed_memory()`` (as the ``rdn-kornia`` command
+does), and one that does not (the library's default: no library call changes ``malloc``). Reported: the total time
+of the stream, and the process's resident memory (RSS) after every full cycle of sizes, so that growth would show.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 import time
 
 import torch
-from bench_common import parse_size, proc_status_mb
+from bench_common import parse_size, proc_status_mb, run_fresh
 
 from rdn_kornia import RDNFeature
+from rdn_kornia.memory import keep_freed_memory
 
 
 def run_stream(keep: bool, sizes: list[tuple[int, int]], calls: int, threads: int) -> dict:
     """In this process: the time of ``calls`` extractions and the RSS after each cycle of ``sizes``."""
+    if keep and not keep_freed_memory():
+        raise RuntimeError("keep_freed_memory() is not available here (glibc only)")
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    feature = RDNFeature.from_pretrained(keep_freed_memory=keep)
+    feature = RDNFeature.from_pretrained()
     images = [torch.rand(1, 3, height, width) for height, width in sizes]
     rss = []
     start = time.perf_counter()
@@ -45,23 +46,25 @@ def main() -> None:
     parser.add_argument("--sizes", type=parse_size, nargs="+", default=default_sizes, help="HxW, cycled through")
     parser.add_argument("--calls", type=int, default=40, help="extractions in the stream")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--single", choices=["keep", "fresh"], help=argparse.SUPPRESS)  # internal: one stream
+    parser.add_argument("--single", help=argparse.SUPPRESS)  # internal: one stream, {"keep": bool} as JSON
     args = parser.parse_args()
     if args.calls < 1 or args.threads < 1:
         parser.error("--calls and --threads must be >= 1")
     if args.single is not None:
-        print(json.dumps(run_stream(args.single == "keep", args.sizes, args.calls, args.threads)))
+        print(json.dumps(run_stream(json.loads(args.single)["keep"], args.sizes, args.calls, args.threads)))
         return
 
     sizes = [f"{height}x{width}" for height, width in args.sizes]
     print(f"{args.calls} extractions cycling through {', '.join(sizes)}, {args.threads} threads, fresh processes\n")
-    print("| keep_freed_memory | stream time (s) | RSS after each cycle (MB) |\n|---|---|---|")
-    for mode in ("keep", "fresh"):
-        command = [sys.executable, __file__, "--single", mode, "--sizes", *sizes]
-        command += ["--calls", str(args.calls), "--threads", str(args.threads)]
-        result = json.loads(subprocess.run(command, capture_output=True, text=True, check=True).stdout.splitlines()[-1])
+    print("| process | stream time (s) | RSS after each cycle (MB) |\n|---|---|---|")
+    options = ["--sizes", *sizes, "--calls", str(args.calls), "--threads", str(args.threads)]
+    for keep, label in ((True, "calls keep_freed_memory() (the rdn-kornia command)"), (False, "library default")):
+        result = run_fresh(__file__, {"keep": keep}, options)
+        if "error" in result:
+            print(f"| {label} | failed: {result['error']} | |")
+            continue
         rss = ", ".join(str(mb) for mb in result["rss_mb"])
-        print(f"| {mode == 'keep'} | {result['seconds']:.1f} | {rss} |")
+        print(f"| {label} | {result['seconds']:.1f} | {rss} |")
 
 
 if __name__ == "__main__":

@@ -7,38 +7,20 @@
 # grid cell, not D2-Net's 4) makes the descriptor separate neighbouring grid points, which is what mutual-NN
 # matching of two uniform grids has to do. Warps up to 45 degrees / scale 0.6-1.6 were tried first: the loss sank to
 # its margin (1.0) and validation precision stopped rising after 400 steps; at 30 degrees it kept rising.
-seed_everything: 0
+# What every config shares (seed 0, Adam lr 1e-3, StepLR halving every 10 epochs, last.ckpt + best val/precision
+# checkpoints, learning-rate monitor) is set in rdn_kornia.training.RDNLightningCLI: add --print_config to see all.
 trainer:
   default_root_dir: runs/rdn_builtin
-  accelerator: auto
   devices: 1
   max_epochs: 30
   max_time: "00:00:50:00"
   log_every_n_steps: 20
-  callbacks:
-    - class_path: rdn_kornia.training.RunCheckpoint
-      init_args:
-        save_last: true
-        monitor: val/precision@3
-        mode: max
-    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
-      init_args:
-        logging_interval: epoch
-    - class_path: lightning.pytorch.callbacks.TQDMProgressBar
-      init_args:
-        refresh_rate: 20
 model:
   mchan: 1
-  lr: 1.0e-3
-  lr_step_epochs: 10
-  lr_gamma: 0.5
-  loss_stride: 8
   safe_radius: 1
-  min_correspondences: 128
 data:
   class_path: rdn_kornia.data.HomographyDataModule
   init_args:
-    image_dir: null
     crop_size: 192
     batch_size: 2
     train_pairs: 200

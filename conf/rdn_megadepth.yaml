@@ -2,35 +2,16 @@
 # not shipped), HFFM fine-tuned for 50 epochs with Adam, lr 1e-3 halved every 10 epochs, batch 1, 100 pairs per
 # scene and epoch, on MegaDepth as prepared by D2-Net.
 #   rdn-kornia fit --config conf/rdn_megadepth.yaml --model.r2d2_weights r2d2_WASF_N16.pt --data.init_args.root /data/megadepth
-seed_everything: 0
+# What every config shares (seed 0, Adam lr 1e-3, StepLR halving every 10 epochs, last.ckpt + best val/precision
+# checkpoints, learning-rate monitor) is set in rdn_kornia.training.RDNLightningCLI: add --print_config to see all.
 trainer:
   default_root_dir: runs/rdn_megadepth
-  accelerator: auto
-  devices: auto
   max_epochs: 50
   log_every_n_steps: 50
-  callbacks:
-    - class_path: rdn_kornia.training.RunCheckpoint
-      init_args:
-        save_last: true
-        monitor: val/precision@3
-        mode: max
-    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
-      init_args:
-        logging_interval: epoch
-    - class_path: lightning.pytorch.callbacks.TQDMProgressBar
-      init_args:
-        refresh_rate: 50
 model:
   mchan: 4
   r2d2_weights: null
   freeze_fen: true
-  lr: 1.0e-3
-  lr_step_epochs: 10
-  lr_gamma: 0.5
-  loss_stride: 8
-  safe_radius: 4
-  min_correspondences: 128
 data:
   class_path: rdn_kornia.data.MegaDepthDataModule
   init_args:

@@ -115,6 +115,8 @@ class RDNDescriptor(nn.Module):
             of this library (exported or a Lightning ``.ckpt``), whose own ``mchan`` and ``pool_sizes`` are used.
         mchan: FEN width multiplier (4 = R2D2 and the paper); with ``weights`` it must match the file or be ``None``.
         pool_sizes: HFFM's pooling cell sizes in pixels; with ``weights`` likewise.
+        lattice: HFFM pools FEN's stride-4 grid samples only, so that FEN runs on that grid alone (see
+            :class:`~rdn_kornia.models.RDN`); with ``weights`` likewise.
         bf16: compute under bfloat16 autocast (descriptors returned in the input's dtype): faster on CPUs with
             AMX / AVX512-BF16, descriptors within about 2e-2 (``benchmarks/RESULTS.md`` has its matching cost).
         optimize: inference only: fold BatchNorm into the convolutions and use channels-last memory
@@ -136,6 +138,7 @@ class RDNDescriptor(nn.Module):
         weights: str | Path | None = None,
         mchan: int | None = None,
         pool_sizes: tuple[int, ...] | None = None,
+        lattice: bool | None = None,
         bf16: bool = False,
         optimize: bool = False,
         compile: bool = False,
@@ -161,11 +164,12 @@ class RDNDescriptor(nn.Module):
     def _autocast(self, device: torch.device):
         return torch.autocast(device.type, dtype=torch.bfloat16) if self.bf16 else nullcontext()
 
-    def encode(self, image: torch.Tensor) -> RDNMaps:
-        """FEN's map and HFFM's pooled maps of an image batch :math:`(B, C, H, W)`, for :meth:`describe`."""
+    def encode(self, image: torch.Tensor, dense: bool = False) -> RDNMaps:
+        """FEN's map and HFFM's pooled maps of an image batch :math:`(B, C, H, W)`, for :meth:`describe`
+        (``dense``: FEN at every pixel even where only the grid is needed, for many points off the grid)."""
         check_image(image)
         with self._autocast(image.device):
-            return self.rdn.encode(image.float())
+            return self.rdn.encode(image.float(), dense)
 
     def describe(self, maps: RDNMaps, points: torch.Tensor) -> torch.Tensor:
         """Descriptors :math:`(B, N, 256)` at sub-pixel points :math:`(B, N, 2)` from :meth:`encode`'s maps."""
@@ -216,7 +220,7 @@ class RDNFeature(LocalFeature):
             :data:`MAX_KEYPOINTS`); ``None`` keeps every grid point.
         mchan: FEN width multiplier of an untrained network.
         pool_sizes: HFFM's pooling cell sizes of an untrained network.
-        bf16, optimize, compile: see :class:`RDNDescriptor`.
+        lattice, bf16, optimize, compile: see :class:`RDNDescriptor`.
 
     Example:
         >>> import kornia.feature as KF
@@ -234,11 +238,12 @@ class RDNFeature(LocalFeature):
         max_keypoints: int | None = MAX_KEYPOINTS,
         mchan: int | None = None,
         pool_sizes: tuple[int, ...] | None = None,
+        lattice: bool | None = None,
         bf16: bool = False,
         optimize: bool = False,
         compile: bool = False,
     ) -> None:
-        descriptor = RDNDescriptor(weights, mchan, pool_sizes, bf16=bf16, optimize=optimize, compile=compile)
+        descriptor = RDNDescriptor(weights, mchan, pool_sizes, lattice, bf16=bf16, optimize=optimize, compile=compile)
         super().__init__(DenseGridDetector(stride, border, max_keypoints), descriptor)
 
     def forward(

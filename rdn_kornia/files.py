@@ -24,8 +24,8 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
         >>> target = Path(tempfile.mkdtemp()) / "out.txt"
         >>> with atomic_output(target) as partial:
         ...     _ = partial.write_text("done")
-        >>> target.read_text()
-        'done'
+        >>> target.read_text(), oct(target.stat().st_mode & 0o777) == oct(0o666 & ~_umask())
+        ('done', True)
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -34,12 +34,19 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
     partial = Path(name)
     try:
         yield partial
+        os.chmod(partial, 0o666 & ~_umask())  # mkstemp makes it owner-only; an output gets the usual mode
         _fsync(partial)
         os.replace(partial, path)
         _fsync(path.parent)
     except BaseException:
         partial.unlink(missing_ok=True)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def _fsync(path: Path) -> None:

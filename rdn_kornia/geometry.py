@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["grid_points", "grid_shape", "from_pixel_corner", "to_pixel_corner"]
+__all__ = ["grid_points", "grid_shape", "from_pixel_corner", "scaling_homography", "to_pixel_corner"]
 
 
 def grid_shape(height: int, width: int, stride: int) -> tuple[int, int]:
@@ -45,3 +45,22 @@ def from_pixel_corner(points: torch.Tensor) -> torch.Tensor:
 def to_pixel_corner(points: torch.Tensor) -> torch.Tensor:
     """Kornia's pixel-centre coordinates to COLMAP / D2-Net coordinates (top-left pixel corner at 0)."""
     return points + 0.5
+
+
+def scaling_homography(scale: torch.Tensor) -> torch.Tensor:
+    """The pixel map :math:`(3, 3)` (float64) of resizing an image by ``scale = (s_x, s_y)``, shape :math:`(2,)`.
+
+    Resizing scales the image's corners, so in kornia's pixel-centre convention ``x' = s_x (x + 0.5) - 0.5``.
+
+    Example:
+        >>> scaling_homography(torch.tensor([0.5, 0.5]))
+        tensor([[ 0.5000,  0.0000, -0.2500],
+                [ 0.0000,  0.5000, -0.2500],
+                [ 0.0000,  0.0000,  1.0000]], dtype=torch.float64)
+    """
+    if scale.shape != (2,):
+        raise ValueError(f"scale must be (s_x, s_y) of shape (2,), got shape {tuple(scale.shape)}")
+    scale = scale.double()
+    matrix = torch.diag(torch.cat([scale, scale.new_ones(1)]))
+    matrix[:2, 2] = 0.5 * scale - 0.5
+    return matrix

@@ -28,6 +28,9 @@ class TripletMarginRankingLoss(nn.Module):
         loss_stride: the grid spacing in pixels (the unit of ``safe_radius``).
         min_correspondences: the minimum of valid correspondences for a pair to count.
 
+    Raises:
+        ValueError: ``margin <= 0``, ``safe_radius < 0``, ``loss_stride < 1`` or ``min_correspondences < 1``.
+
     Shape:
         - anchors, positives: :math:`(B, M, D)`, unit length; candidates0, candidates1: :math:`(B, G, D)`.
         - points0, points1: :math:`(B, M, 2)` pixel positions ``(x, y)``; grid: :math:`(G, 2)`; valid: :math:`(B, M)`.
@@ -37,6 +40,16 @@ class TripletMarginRankingLoss(nn.Module):
     def __init__(
         self, margin: float = 1.0, safe_radius: int = 4, loss_stride: int = 8, min_correspondences: int = 128
     ) -> None:
+        if not margin > 0:
+            raise ValueError(f"margin must be > 0, got {margin}")
+        minimums = {
+            "safe_radius": (safe_radius, 0),
+            "loss_stride": (loss_stride, 1),
+            "min_correspondences": (min_correspondences, 1),
+        }
+        for name, (value, minimum) in minimums.items():
+            if value < minimum:
+                raise ValueError(f"{name} must be >= {minimum}, got {value}")
         super().__init__()
         self.margin = margin
         self.safe_radius = safe_radius

@@ -77,7 +77,7 @@ class GridMatchRefiner(nn.Module):
         if keypoints0.shape[0] == 0:
             return keypoints1.clone()
         queries = self.descriptor.describe(self.descriptor.encode(image0), keypoints0[None].to(image0.dtype))[0]
-        maps1 = self.descriptor.encode(image1)
+        maps1 = self.descriptor.encode(image1, dense=True)  # the windows are mostly off the grid
         height, width = image1.shape[-2:]
         limit = keypoints1.new_tensor([width - 1, height - 1])
         radius = self.radius_for(height, width)

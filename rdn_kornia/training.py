@@ -1,22 +1,52 @@
-"""Training RDN with the triplet margin ranking loss, as a LightningModule."""
+"""Training RDN with the triplet margin ranking loss: the LightningModule, its checkpoints, and ``rdn-kornia fit``.
+
+``rdn-kornia fit / validate / test / predict`` run :class:`RDNLightningCLI`; its shared defaults (seed, checkpoints,
+learning-rate monitor, Adam and StepLR) are listed by ``rdn-kornia fit --print_config``, and each ``conf/*.yaml`` only
+says what differs.
+"""
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import sys
 import warnings
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import lightning as L
 import torch
 from kornia.feature import match_mnn
-from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, ProgressBar, TQDMProgressBar
+from lightning.pytorch.cli import LightningCLI, LRSchedulerTypeTuple, instantiate_class
+from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+from lightning.pytorch.plugins.io import TorchCheckpointIO
 
+from .data.datamodule import HomographyDataModule, MegaDepthDataModule
 from .evaluation.metrics import MatchingPrecision
+from .files import atomic_output
 from .geometry import grid_points
 from .losses import TripletMarginRankingLoss
 from .models import RDN, load_r2d2_weights
+from .weights import read_checkpoint
 
-__all__ = ["RDNTraining", "RunCheckpoint"]
+__all__ = [
+    "ADAM",
+    "STEP_LR",
+    "AtomicCheckpointIO",
+    "BadRunInput",
+    "RDNLightningCLI",
+    "RDNTraining",
+    "RunCheckpoint",
+    "lightning_main",
+]
+
+#: the default optimizer (the paper's): Adam at learning rate 1e-3
+ADAM = {"class_path": "torch.optim.Adam", "init_args": {"lr": 1e-3}}
+#: the default schedule (the paper's): the learning rate halves every 10 epochs
+STEP_LR = {"class_path": "torch.optim.lr_scheduler.StepLR", "init_args": {"step_size": 10, "gamma": 0.5}}
 
 
 class RDNTraining(L.LightningModule):
@@ -24,48 +54,60 @@ class RDNTraining(L.LightningModule):
 
     Batches follow the pair contract of :mod:`rdn_kornia.data`: ``image0``, ``image1`` :math:`(B, 3, S, S)`,
     ``points0``, ``points1`` :math:`(B, M, 2)` and ``valid`` :math:`(B, M)`. Logged: ``train/loss``, ``val/loss``
-    and ``val/precision@3`` (mutual-NN matching of the loss grids, a match being correct within
-    ``precision_threshold`` pixels).
+    and ``val/precision`` (mutual-NN matching of the loss grids, a match being correct within
+    ``precision_threshold`` pixels; ``test/...`` likewise).
 
     Args:
         mchan: FEN width multiplier (4 = R2D2 and the paper).
         pool_sizes: HFFM's pooling cell sizes.
+        lattice: HFFM pools FEN's stride-4 grid samples only, so that inference runs FEN on that grid alone
+            (:class:`~rdn_kornia.models.RDN`); training still runs FEN at every pixel.
         r2d2_weights: an R2D2 checkpoint to initialise FEN from (the paper's recipe).
         freeze_fen: train HFFM only; FEN also keeps its BatchNorm statistics.
-        lr: Adam's learning rate.
-        lr_step_epochs: the learning rate is multiplied by ``lr_gamma`` every this many epochs.
-        lr_gamma: the decay factor (the paper halves it every 10 epochs).
         margin: the triplet margin.
         safe_radius: negatives closer than this many loss-grid cells to the true match are ignored.
         loss_stride: the spacing of anchors and negative candidates in pixels.
         min_correspondences: pairs with fewer valid correspondences are skipped.
         precision_threshold: the correctness threshold of the validation matching precision, in pixels.
+        optimizer: ``{"class_path", "init_args"}`` of a ``torch.optim`` optimizer (default :data:`ADAM`); under
+            ``rdn-kornia fit`` it is the ``optimizer`` group of the config.
+        lr_scheduler: the same for a scheduler stepped every epoch (default :data:`STEP_LR`); the config's
+            ``lr_scheduler`` group.
+
+    Raises:
+        ValueError: an option out of its range, or an optimizer / scheduler that cannot be built (the message names
+            the option).
     """
 
     def __init__(
         self,
         mchan: int = 4,
         pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
+        lattice: bool = False,
         r2d2_weights: str | None = None,
         freeze_fen: bool = False,
-        lr: float = 1e-3,
-        lr_step_epochs: int = 10,
-        lr_gamma: float = 0.5,
         margin: float = 1.0,
         safe_radius: int = 4,
         loss_stride: int = 8,
         min_correspondences: int = 128,
         precision_threshold: float = 3.0,
+        optimizer: dict | None = None,
+        lr_scheduler: dict | None = None,
     ) -> None:
         super().__init__()
+        if mchan < 1:
+            raise ValueError(f"mchan must be >= 1, got {mchan}")
+        if not precision_threshold > 0:
+            raise ValueError(f"precision_threshold must be > 0 pixels, got {precision_threshold}")
+        _check_optimizer(optimizer or ADAM, lr_scheduler or STEP_LR)
         self.save_hyperparameters()
-        self.rdn = RDN(mchan=mchan, pool_sizes=tuple(pool_sizes))
+        self.rdn = RDN(mchan=mchan, pool_sizes=tuple(pool_sizes), lattice=lattice)
         if r2d2_weights is not None:
             load_r2d2_weights(self.rdn.fen, r2d2_weights)
         if freeze_fen:
             if r2d2_weights is None:
                 warnings.warn("freeze_fen=True without r2d2_weights freezes a randomly initialised FEN", stacklevel=2)
-            self.rdn.fen.requires_grad_(False)
+            self.rdn.fen.requires_grad_(False).eval()  # Lightning keeps the modes it finds when fit starts
         self.loss = TripletMarginRankingLoss(margin, safe_radius, loss_stride, min_correspondences)
         self.val_precision = MatchingPrecision(precision_threshold)
         self.test_precision = MatchingPrecision(precision_threshold)
@@ -111,7 +153,7 @@ class RDNTraining(L.LightningModule):
         for b, pairs in enumerate(self._matches(anchors, candidates1)):
             pairs = pairs[batch["valid"][b, pairs[:, 0]]]  # only matches whose anchor has a ground truth
             precision.update(grid[pairs[:, 1]], batch["points1"][b, pairs[:, 0]])
-        self.log(f"{stage}/precision@{self.hparams.precision_threshold:g}", precision, prog_bar=True)
+        self.log(f"{stage}/precision", precision, prog_bar=True)
 
     @staticmethod
     def _matches(anchors: torch.Tensor, candidates1: torch.Tensor) -> list[torch.Tensor]:
@@ -131,10 +173,44 @@ class RDNTraining(L.LightningModule):
             for b, pairs in enumerate(self._matches(anchors, candidates1))
         ]
 
-    def configure_optimizers(self):
-        optimizer = torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=self.hparams.lr)
-        scheduler = torch.optim.lr_scheduler.StepLR(optimizer, self.hparams.lr_step_epochs, self.hparams.lr_gamma)
+    def configure_optimizers(self) -> dict:
+        """``hparams.optimizer`` over the trainable parameters, ``hparams.lr_scheduler`` stepped every epoch."""
+        optimizer = instantiate_class([p for p in self.parameters() if p.requires_grad], self.hparams.optimizer or ADAM)
+        scheduler = instantiate_class(optimizer, self.hparams.lr_scheduler or STEP_LR)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
+
+
+def _check_optimizer(optimizer: dict, lr_scheduler: dict) -> None:
+    """Build both on a dummy parameter, so that a bad setting fails now with its option's name, not mid-``fit``."""
+    lr = optimizer.get("init_args", {}).get("lr")
+    if lr is not None and not lr > 0:
+        raise ValueError(f"optimizer lr must be > 0, got {lr}")
+    try:
+        built = instantiate_class([torch.nn.Parameter(torch.zeros(1))], optimizer)
+    except (ValueError, TypeError) as error:
+        raise ValueError(f"optimizer {optimizer.get('class_path')}: {error}") from error
+    try:
+        instantiate_class(built, lr_scheduler)
+    except (ValueError, TypeError) as error:
+        raise ValueError(f"lr_scheduler {lr_scheduler.get('class_path')}: {error}") from error
+    step_size = lr_scheduler.get("init_args", {}).get("step_size")
+    if step_size is not None and step_size < 1:
+        raise ValueError(f"lr_scheduler step_size must be >= 1 epoch, got {step_size}")
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """``torch.save`` to a temporary file beside the target, then ``os.replace``: a process killed while writing
+    ``last.ckpt`` leaves the previous ``last.ckpt`` whole (:func:`~rdn_kornia.files.atomic_output`).
+
+    ``rdn-kornia fit`` uses it unless the config names ``trainer.plugins``; elsewhere pass
+    ``Trainer(plugins=[AtomicCheckpointIO()])``. Local paths only.
+    """
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path: str | Path, storage_options: Any = None) -> None:
+        if storage_options is not None:
+            raise TypeError(f"{type(self).__name__} takes no storage_options, got {storage_options!r}")
+        with atomic_output(path) as partial:
+            torch.save(checkpoint, partial)
 
 
 class RunCheckpoint(ModelCheckpoint):
@@ -145,24 +221,195 @@ class RunCheckpoint(ModelCheckpoint):
     checkpoints is refused: resume it with ``--ckpt_path last`` or choose another ``--trainer.default_root_dir``.
     """
 
-    def _default_dirpath(self, trainer: L.Trainer) -> None:
+    def directory(self, trainer: L.Trainer) -> Path:
+        """The folder of this run's checkpoints (``dirpath``, or ``<default_root_dir>/checkpoints``)."""
         if self.dirpath is None:
             self.dirpath = os.path.realpath(os.path.join(trainer.default_root_dir, "checkpoints"))
+        return Path(self.dirpath)
 
-    def _find_last_checkpoints(self, trainer: L.Trainer) -> set[str]:
-        self._default_dirpath(trainer)
-        return super()._find_last_checkpoints(trainer)
+    def last_checkpoint(self, trainer: L.Trainer) -> Path | None:
+        """The newest ``last*.ckpt`` of :meth:`directory` (what ``--ckpt_path last`` resumes), or ``None``."""
+        candidates = [Path(path) for path in self._find_last_checkpoints(trainer) if Path(path).is_file()]
+        return max(candidates, key=lambda path: path.stat().st_mtime, default=None)
 
-    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
-        self._default_dirpath(trainer)
-        super().setup(trainer, pl_module, stage)
-
-    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        # here, unlike in setup, trainer.ckpt_path tells whether this fit resumes
-        earlier = sorted(Path(self.dirpath).glob("*.ckpt"))
-        if trainer.ckpt_path is None and earlier:
+    def refuse_earlier_run(self, trainer: L.Trainer, ckpt_path: str | Path | None) -> None:
+        """Raise ``FileExistsError`` when a fit that does not resume (``ckpt_path`` None) would write beside the
+        checkpoints of an earlier run."""
+        earlier = sorted(self.directory(trainer).glob("*.ckpt"))
+        if ckpt_path is None and earlier:
             raise FileExistsError(
                 f"{self.dirpath} already holds checkpoints of an earlier run ({earlier[0].name}, ...): resume it "
                 "with --ckpt_path last, or start a new run with another --trainer.default_root_dir"
             )
+
+    def _find_last_checkpoints(self, trainer: L.Trainer) -> set[str]:
+        self.directory(trainer)
+        return super()._find_last_checkpoints(trainer)
+
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        self.directory(trainer)
+        super().setup(trainer, pl_module, stage)
+
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        # here, unlike in setup, trainer.ckpt_path tells whether this fit resumes
+        self.refuse_earlier_run(trainer, trainer.ckpt_path)
         super().on_fit_start(trainer, pl_module)
+
+
+class BadRunInput(ValueError):
+    """An option, data folder, image or checkpoint that :class:`RDNLightningCLI` refused before the run started."""
+
+
+@contextmanager
+def _bad_input() -> Iterator[None]:
+    """Turn the ``OSError`` / ``ValueError`` of a check into :class:`BadRunInput`; a message of many lines (jsonargparse
+    wraps a constructor's one-line error in one) gives way to the error it was raised from."""
+    try:
+        yield
+    except (OSError, ValueError) as error:
+        cause = error
+        while "\n" in str(cause) and isinstance(cause.__cause__ or cause.__context__, (OSError, ValueError)):
+            cause = cause.__cause__ or cause.__context__
+        raise BadRunInput(" ".join(str(cause).split())) from error
+
+
+class RDNLightningCLI(LightningCLI):
+    """LightningCLI for :class:`RDNTraining` and any ``LightningDataModule`` (by class_path), with shared defaults.
+
+    What every config shares is set here, so a config says only what differs (``--print_config`` shows it all):
+
+    - ``seed_everything: 0``; the ``optimizer`` and ``lr_scheduler`` groups (default :data:`ADAM` and
+      :data:`STEP_LR`; e.g. ``--optimizer.lr 1e-4`` or ``--lr_scheduler.step_size 1``), handed to the model;
+    - the ``checkpoint`` group, a :class:`RunCheckpoint` keeping ``last.ckpt`` and the best by ``val/precision``;
+      the ``lr_monitor`` group (a ``LearningRateMonitor`` per epoch);
+    - checkpoints written crash-safely (:class:`AtomicCheckpointIO`); a progress bar refreshed every
+      ``trainer.log_every_n_steps``; without a ``trainer.logger``, CSV (and TensorBoard when installed) logs under
+      ``trainer.default_root_dir``, a new ``version_N`` folder per run.
+
+    The loss grid is one setting: ``model.loss_stride`` is linked to ``data.init_args.loss_stride``. Before a
+    subcommand runs, the options, the data (for this package's data modules) and ``--ckpt_path`` are checked; what
+    fails raises :class:`BadRunInput` naming the option or file.
+    """
+
+    def __init__(self, args: Sequence[str] | None = None, run: bool = True, **kwargs: Any) -> None:
+        kwargs = {
+            "subclass_mode_data": True,
+            "seed_everything_default": 0,
+            "save_config_kwargs": {"overwrite": False},
+            "auto_configure_optimizers": False,
+            **kwargs,
+        }
+        super().__init__(RDNTraining, L.LightningDataModule, args=args, run=run, **kwargs)
+
+    def add_arguments_to_parser(self, parser) -> None:
+        parser.link_arguments("model.loss_stride", "data.init_args.loss_stride")
+        parser.add_optimizer_args((torch.optim.Optimizer,), link_to="model.optimizer")
+        parser.add_lr_scheduler_args(LRSchedulerTypeTuple, link_to="model.lr_scheduler")
+        parser.add_lightning_class_args(RunCheckpoint, "checkpoint")
+        parser.add_lightning_class_args(LearningRateMonitor, "lr_monitor")
+        parser.set_defaults(
+            {
+                "optimizer": ADAM,
+                "lr_scheduler": STEP_LR,
+                "checkpoint.save_last": True,
+                "checkpoint.monitor": "val/precision",
+                "checkpoint.mode": "max",
+                "lr_monitor.logging_interval": "epoch",
+            }
+        )
+
+    def parse_arguments(self, parser, args) -> None:
+        super().parse_arguments(parser, args)
+        # before LightningCLI itself reads the hyperparameters in --ckpt_path
+        subcommand = self.config.get("subcommand")
+        ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
+        if ckpt_path not in (None, "best", "last", "hpc"):
+            with _bad_input():
+                _check_lightning_checkpoint(ckpt_path)
+
+    def instantiate_classes(self) -> None:
+        with _bad_input():
+            super().instantiate_classes()
+
+    def instantiate_trainer(self, **kwargs) -> L.Trainer:
+        config = self.config_init[self.subcommand] if self.subcommand else self.config_init
+        trainer_config = config.get("trainer", {})
+        if trainer_config.get("logger") in (None, True):
+            root = trainer_config.get("default_root_dir") or "."
+            loggers = [CSVLogger(root, name="csv")]
+            if importlib.util.find_spec("tensorboard") or importlib.util.find_spec("tensorboardX"):
+                loggers.append(TensorBoardLogger(root, name="tensorboard"))
+            kwargs.setdefault("logger", loggers)
+        if not trainer_config.get("plugins"):
+            kwargs.setdefault("plugins", [AtomicCheckpointIO()])
+        callbacks = list(trainer_config.get("callbacks") or [])
+        refresh = trainer_config.get("log_every_n_steps")
+        if refresh and trainer_config.get("enable_progress_bar") is not False:
+            if not any(isinstance(callback, ProgressBar) for callback in callbacks):
+                kwargs.setdefault("callbacks", [*callbacks, TQDMProgressBar(refresh_rate=refresh)])
+        return super().instantiate_trainer(**kwargs)
+
+    def before_fit(self) -> None:
+        self._check_run("fit")
+
+    def before_validate(self) -> None:
+        self._check_run("validate")
+
+    def before_test(self) -> None:
+        self._check_run("test")
+
+    def before_predict(self) -> None:
+        self._check_run("predict")
+
+    def _check_run(self, stage: str) -> None:
+        """Refuse a crop smaller than HFFM's largest cell, a new fit over an earlier run, ``--ckpt_path last``
+        with nothing to resume, and (for this package's data modules) a data folder or image that cannot be read."""
+        with _bad_input():
+            crop_size = getattr(self.datamodule, "hparams", {}).get("crop_size")
+            largest_cell = max(self.model.hparams.pool_sizes)
+            if crop_size is not None and crop_size < largest_cell:
+                raise ValueError(
+                    f"--data.init_args.crop_size {crop_size} is smaller than the largest pooling cell "
+                    f"(--model.pool_sizes {list(self.model.hparams.pool_sizes)}): give a crop of at least "
+                    f"{largest_cell} px or smaller cells"
+                )
+            ckpt_path = self.config[self.subcommand].get("ckpt_path")
+            checkpoint = self.trainer.checkpoint_callback
+            if isinstance(checkpoint, RunCheckpoint):
+                if stage == "fit":
+                    checkpoint.refuse_earlier_run(self.trainer, ckpt_path)
+                if ckpt_path == "last":
+                    ckpt_path = checkpoint.last_checkpoint(self.trainer)
+                    if ckpt_path is None:
+                        raise FileNotFoundError(
+                            f"--ckpt_path last: {checkpoint.directory(self.trainer)} holds no last.ckpt to resume "
+                            "(start a new run without --ckpt_path)"
+                        )
+            if isinstance(self.datamodule, (HomographyDataModule, MegaDepthDataModule)):
+                self.datamodule.setup(stage)
+
+
+def _check_lightning_checkpoint(path: str | Path) -> None:
+    """Refuse a ``--ckpt_path`` that is missing, not loadable with ``weights_only=True``, or not Lightning's."""
+    checkpoint = read_checkpoint(path, what="--ckpt_path checkpoint")
+    if "state_dict" not in checkpoint or "pytorch-lightning_version" not in checkpoint:
+        raise ValueError(
+            f"--ckpt_path {path} is not a Lightning checkpoint of a fit (exported RDN weights resume nothing; "
+            "give a checkpoints/*.ckpt file)"
+        )
+
+
+def lightning_main(args: Sequence[str]) -> None:
+    """Run a LightningCLI subcommand (``fit --config conf/quickstart.yaml`` ...).
+
+    A :class:`BadRunInput` becomes ``error: <message>`` on stderr and exit status 2; any other error keeps its
+    traceback.
+    """
+    with warnings.catch_warnings():
+        # the args below are the rdn-kornia command line itself, not a second set of arguments
+        warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
+        try:
+            RDNLightningCLI(args=list(args))
+        except BadRunInput as error:
+            print(f"error: {error}", file=sys.stderr)
+            raise SystemExit(2) from None

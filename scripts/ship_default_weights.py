@@ -3,9 +3,9 @@
     python scripts/ship_default_weights.py runs/rdn_builtin/checkpoints/last.ckpt --output-dir runs/rdn_builtin/ship
 
 1. Runs the built-in benchmark (``rdn-kornia evaluate --dataset builtin``, mutual-NN, default settings) for the
-   checkpoint with and without refinement, a randomly initialised RDN of the same width, kornia SIFTFeature and the
-   grid + DenseSIFT baseline, and writes ``benchmark.md`` (the table the README quotes). A method whose folder
-   already holds a ``summary.json`` is reused, not evaluated again (``--overwrite`` redoes it).
+   checkpoint with and without refinement, a randomly initialised RDN of the same width, XFeat, kornia SIFTFeature
+   and the grid + DenseSIFT baseline, and writes ``benchmark.md`` (the tables the README quotes, viewpoint and
+   illumination apart). Existing outputs are refused unless ``--overwrite``.
 2. Exports the network to ``rdn_kornia/pretrained/rdn_builtin.pt`` (refusing to replace it without
    ``--overwrite``) with the run's config, the commit, steps, training time, the benchmark numbers and the MMA@3 of
    five fixed reference pairs, and the same record as ``rdn_builtin.json`` beside it.
@@ -14,31 +14,28 @@
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import subprocess
 from pathlib import Path
 
 from rdn_kornia import RDNFeature
-from rdn_kornia.evaluation.command import main as evaluate
+from rdn_kornia.cli import main as cli
 from rdn_kornia.evaluation.protocol import reference_pair_accuracy
 from rdn_kornia.feature import GRID_STRIDE, MAX_KEYPOINTS
-from rdn_kornia.weights import DEFAULT_WEIGHTS, export_checkpoint, load_rdn, weights_record
+from rdn_kornia.weights import PRETRAINED, export_checkpoint, load_rdn, weights_record
 
-COLUMNS = ("MMA@1", "MMA@3", "MMA@5", "H acc@3", "keypoints", "matches", "correct@3", "flat correct@3", "coverage")
+SPLITS = ("v", "i", "all")
 
 
-def row(folder: Path) -> list[float]:
-    """The table's numbers from an evaluation folder (``summary.json`` and the per-pair ``pairs.csv``)."""
-    summary = json.loads((folder / "summary.json").read_text())
-    with (folder / "pairs.csv").open() as file:
-        pairs = list(csv.DictReader(file))
-    correct = sum(float(p["num_matches"]) * float(p["mma@3"]) for p in pairs) / len(pairs)
-    mma = summary["mma"]["all"]
-    return [
-        mma["1"], mma["3"], mma["5"], summary["homography"]["all"]["accuracy@3"], summary["num_keypoints"]["all"],
-        summary["num_matches"]["all"], correct, summary["flat_region_correct"]["all"], summary["coverage"]["all"],
-    ]  # fmt: skip
+def row(summary: dict, split: str) -> dict[str, float]:
+    """The README table's numbers of one split of a ``summary.json``."""
+    mma, homography = summary["mma"][split], summary["homography"][split]
+    return {
+        "MMA@1": mma["1"], "MMA@3": mma["3"], "MMA@5": mma["5"], "H acc@1": homography["accuracy@1"],
+        "H acc@3": homography["accuracy@3"], "keypoints": summary["num_keypoints"][split],
+        "matches": summary["num_matches"][split], "correct@3": summary["correct"][split],
+        "flat correct@3": summary["flat_region_correct"][split], "coverage": summary["coverage"][split],
+    }  # fmt: skip
 
 
 def main() -> None:
@@ -46,34 +43,43 @@ def main() -> None:
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("--output-dir", type=Path, required=True, help="benchmark outputs")
     parser.add_argument("--benchmark-root", type=Path, default=Path("data/builtin_benchmark"))
-    parser.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS, help="where to write the shipped weights")
+    parser.add_argument("--weights", type=Path, default=PRETRAINED["builtin"], help="where to write the weights")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
 
     if args.weights.exists() and not args.overwrite:  # before the benchmark, not after it
         raise SystemExit(f"{args.weights} exists; pass --overwrite to replace it")
-    mchan = load_rdn(args.checkpoint).fen.mchan
-    common = ["--dataset", "builtin", "--root", str(args.benchmark_root), "--no-progress"]
+    mchan = load_rdn(args.checkpoint).config["mchan"]
+    common = ["evaluate", "--dataset", "builtin", "--root", str(args.benchmark_root), "--no-progress"]
     common += ["--overwrite"] if args.overwrite else []
-    runs = {  # output folder: (table label, evaluate arguments)
-        "rdn": ("RDN (trained)", ["--method", "rdn", "--weights", str(args.checkpoint)]),
-        "rdn_refined": ("RDN (trained) + refinement", ["--method", "rdn_refined", "--weights", str(args.checkpoint)]),
-        "rdn_random": (f"RDN random init (mchan={mchan})", ["--method", "rdn", "--random-init", "--mchan", str(mchan)]),
-        "kornia_sift": ("kornia SIFTFeature", ["--method", "kornia_sift"]),
-        "grid_densesift": ("grid + DenseSIFT", ["--method", "grid_densesift"]),
-    }
-    table = {}
-    for name, (label, method) in runs.items():
+    runs = {  # output folder: (label of each method, evaluate arguments)
+        "trained": (
+            {"rdn": "RDN (trained)", "rdn_refined": "RDN (trained) + refinement", "xfeat": "XFeat",
+             "kornia_sift": "kornia SIFTFeature", "grid_densesift": "grid + DenseSIFT"},
+            ["--method", "rdn", "rdn_refined", "xfeat", "kornia_sift", "grid_densesift", "--weights",
+             str(args.checkpoint)],
+        ),
+        "random": ({"rdn": f"RDN random init (mchan={mchan})"}, ["--method", "rdn", "--random-init", str(mchan)]),
+    }  # fmt: skip
+    table: dict[str, dict[str, dict[str, float]]] = {}
+    for name, (labels, method) in runs.items():
         folder = args.output_dir / name
-        if (folder / "summary.json").exists() and not args.overwrite:
-            print(f"{label}: reusing {folder / 'summary.json'}")
-        elif evaluate([*common, *method, "--output", str(folder)]) != 0:
-            raise SystemExit(f"evaluation of {label} failed")
-        table[label] = row(folder)
-    lines = ["| method | " + " | ".join(COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
-    for label, values in table.items():
-        cells = [f"{v:.3f}" if i < 4 or i == 8 else f"{v:.1f}" for i, v in enumerate(values)]
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        if cli([*common, *method, "--output", str(folder)]) != 0:
+            raise SystemExit(f"evaluation of {', '.join(labels.values())} failed")
+        for method_name, label in labels.items():
+            path = folder / method_name / "summary.json" if len(labels) > 1 else folder / "summary.json"
+            summary = json.loads(path.read_text())
+            table[label] = {split: row(summary, split) for split in SPLITS}
+    lines = []
+    for split in SPLITS:
+        columns = list(next(iter(table.values()))[split])
+        lines += [f"\n{split}\n", "| method | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
+        for label, values in table.items():
+            cells = [
+                f"{v:.3f}" if k.startswith(("MMA", "H acc", "coverage")) else f"{v:.1f}"
+                for k, v in values[split].items()
+            ]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
     markdown = "\n".join(lines) + "\n"
     (args.output_dir / "benchmark.md").write_text(markdown)
     print(markdown)
@@ -85,7 +91,7 @@ def main() -> None:
         "config": config.read_text() if config else None,
         "commit": subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip(),
         "checkpoint": str(args.checkpoint),
-        "benchmark": {label: dict(zip(COLUMNS, values)) for label, values in table.items()},
+        "benchmark": table,
         "reference_pair": {"photo": "coffee", "seeds": 5, "crop_size": 256, "mma@3": reference},
         "grid": {"stride": GRID_STRIDE, "max_keypoints": MAX_KEYPOINTS},
     }

@@ -1,59 +1,44 @@
+"""RDNTraining through Lightning's public loop: it learns, freezes FEN on request, and refuses bad options."""
+
+import lightning as L
+import pytest
 import torch
-from kornia.feature import match_mnn
+from torch.utils.data import DataLoader
 
 from rdn_kornia.data import HomographyPairDataset
 from rdn_kornia.training import RDNTraining
 
 
-def precision_at_3px(module: RDNTraining, batch: dict) -> float:
-    with torch.no_grad():
-        _, anchors, candidates1, grid = module._step(batch)
-    _, pairs = match_mnn(anchors[0], candidates1[0])
-    pairs = pairs[batch["valid"][0, pairs[:, 0]]]
-    errors = (grid[pairs[:, 1]] - batch["points1"][0, pairs[:, 0]]).norm(dim=-1)
-    return float((errors <= 3.0).float().mean())
+def trainer(tmp_path, **kwargs) -> L.Trainer:
+    return L.Trainer(
+        accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False,
+        enable_model_summary=False, default_root_dir=tmp_path, **kwargs,
+    )  # fmt: skip
 
 
-def test_overfitting_one_pair_lowers_loss_and_raises_precision(photo):
-    """Measured in train mode (batch statistics): BatchNorm's running statistics lag behind 40 fast steps."""
-    dataset = HomographyPairDataset([photo[0]], crop_size=96, pairs_per_epoch=1, max_angle_deg=15.0)
-    batch = {key: value[None] for key, value in dataset[0].items()}
+def one_pair(photo, crop_size: int) -> DataLoader:
+    return DataLoader(HomographyPairDataset([photo[0]], crop_size=crop_size, pairs_per_epoch=1, max_angle_deg=15.0))
+
+
+@pytest.mark.slow
+def test_overfitting_one_pair_lowers_loss_and_raises_precision(photo, tmp_path):
+    """Measured by ``validate`` (eval mode): BatchNorm's running statistics lag behind 40 fast steps."""
+    pair = one_pair(photo, 96)
     module = RDNTraining(mchan=1, min_correspondences=32, safe_radius=1)
-    optimizer = torch.optim.Adam(module.parameters(), lr=1e-3)
-    with torch.no_grad():
-        loss_before = float(module._step(batch)[0])
-    precision_before = precision_at_3px(module, batch)
-    for _ in range(40):
-        loss = module._step(batch)[0]
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    with torch.no_grad():
-        loss_after = float(module._step(batch)[0])
-    precision_after = precision_at_3px(module, batch)
-    assert loss_after < 0.3 * loss_before
-    assert precision_after > precision_before + 0.2
+    before = trainer(tmp_path).validate(module, pair, verbose=False)[0]
+    trainer(tmp_path, max_steps=40, limit_val_batches=0).fit(module, pair)
+    after = trainer(tmp_path).validate(module, pair, verbose=False)[0]
+    assert after["val/loss"] < 0.8 * before["val/loss"]
+    assert after["val/precision"] > before["val/precision"] + 0.15
 
 
-def test_freeze_fen_trains_hffm_only(tmp_path):
-    module = RDNTraining(mchan=1, freeze_fen=True)
-    optimizer = module.configure_optimizers()["optimizer"]
-    trained = {id(p) for group in optimizer.param_groups for p in group["params"]}
-    assert all(id(p) not in trained for p in module.rdn.fen.parameters())
-    assert all(id(p) in trained for p in module.rdn.hffm.parameters())
-    module.train()
-    assert not module.rdn.fen.training and module.rdn.hffm.training
-
-
-def test_lr_is_halved_every_step_epochs():
-    module = RDNTraining(mchan=1, lr=1e-3, lr_step_epochs=10, lr_gamma=0.5)
-    scheduler = module.configure_optimizers()["lr_scheduler"]["scheduler"]
-    rates = []
-    for _ in range(25):
-        rates.append(scheduler.get_last_lr()[0])
-        scheduler.optimizer.step()
-        scheduler.step()
-    assert rates[0] == rates[9] == 1e-3 and rates[10] == rates[19] == 5e-4 and rates[20] == 2.5e-4
+def test_freeze_fen_trains_hffm_only(photo, tmp_path):
+    module = RDNTraining(mchan=1, min_correspondences=8, freeze_fen=True)
+    fen = {key: value.clone() for key, value in module.rdn.fen.state_dict().items()}  # BatchNorm statistics too
+    hffm = {key: value.clone() for key, value in module.rdn.hffm.state_dict().items()}
+    trainer(tmp_path, max_steps=2, limit_val_batches=0).fit(module, one_pair(photo, 64))
+    assert all(torch.equal(value, fen[key]) for key, value in module.rdn.fen.state_dict().items())
+    assert not all(torch.equal(value, hffm[key]) for key, value in module.rdn.hffm.state_dict().items())
 
 
 def test_r2d2_initialisation(tmp_path, r2d2_state_dict):
@@ -62,3 +47,23 @@ def test_r2d2_initialisation(tmp_path, r2d2_state_dict):
     torch.save({"net": "Quad_L2Net_ConfCFS()", "state_dict": state}, path)
     module = RDNTraining(mchan=4, r2d2_weights=str(path), freeze_fen=True)
     assert torch.equal(module.rdn.fen.ops[0].weight, state["module.ops.0.weight"])
+
+
+@pytest.mark.parametrize(
+    ("options", "named"),
+    [
+        ({"mchan": 0}, "mchan"),
+        ({"margin": 0.0}, "margin"),
+        ({"safe_radius": -1}, "safe_radius"),
+        ({"loss_stride": 0}, "loss_stride"),
+        ({"min_correspondences": 0}, "min_correspondences"),
+        ({"precision_threshold": 0.0}, "precision_threshold"),
+        ({"pool_sizes": (64, 0)}, "pool_sizes"),
+        ({"optimizer": {"class_path": "torch.optim.Adam", "init_args": {"lr": 0.0}}}, "lr"),
+        ({"optimizer": {"class_path": "torch.optim.Adam", "init_args": {"lr": 1e-3, "betas": (2.0, 0.9)}}}, "Adam"),
+        ({"lr_scheduler": {"class_path": "torch.optim.lr_scheduler.StepLR", "init_args": {"step_size": 0}}}, "step"),
+    ],
+)
+def test_bad_options_are_refused_at_construction(options, named):
+    with pytest.raises(ValueError, match=named):
+        RDNTraining(**{"mchan": 1, **options})

@@ -1,4 +1,4 @@
-"""Training and evaluation data: image files, the built-in photos, homography pairs, MegaDepth, data modules."""
+"""Training and evaluation data: the built-in photos, homography pairs, MegaDepth, data modules."""
 
 from .builtin import BUILTIN_TRAIN, BUILTIN_VAL, builtin_images
 from .datamodule import EpochSampler, HomographyDataModule, MegaDepthDataModule
@@ -11,13 +11,12 @@ from .homography import (
     sample_homography_pair,
     seeded_generator,
 )
-from .io import IMAGE_SUFFIXES, read_image, to_tensor
 from .megadepth import MegaDepthPairDataset, depth_correspondences, interpolate_depth, read_depth, read_scene_list
+from .scene_info import read_scene_info
 
 __all__ = [
     "BUILTIN_TRAIN",
     "BUILTIN_VAL",
-    "IMAGE_SUFFIXES",
     "EpochSampler",
     "HomographyDataModule",
     "HomographyPairDataset",
@@ -31,9 +30,8 @@ __all__ = [
     "photometric_augmentation",
     "random_homography",
     "read_depth",
-    "read_image",
+    "read_scene_info",
     "read_scene_list",
     "sample_homography_pair",
     "seeded_generator",
-    "to_tensor",
 ]

@@ -14,7 +14,7 @@ from typing import Literal
 import torch
 from skimage import data as skimage_data
 
-from .io import to_tensor
+from ..image import to_tensor
 
 __all__ = ["BUILTIN_TRAIN", "BUILTIN_VAL", "builtin_images"]
 
@@ -38,7 +38,7 @@ BUILTIN_TRAIN: tuple[str, ...] = (
 @lru_cache(maxsize=None)
 def _load(name: str) -> torch.Tensor:
     # Decoding once per process keeps per-sample cost at the crop and the warp, not at PNG decoding.
-    return to_tensor(getattr(skimage_data, name)())
+    return to_tensor(getattr(skimage_data, name)())[0]
 
 
 def builtin_images(split: Literal["train", "val", "all"] = "train") -> list[tuple[str, torch.Tensor]]:

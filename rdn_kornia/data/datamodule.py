@@ -13,12 +13,14 @@ every validation.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import lightning
 import numpy as np
 import torch.distributed
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
+from ..image import image_size
 from .builtin import builtin_images
 from .homography import HomographyPairDataset, list_images
 from .megadepth import MegaDepthPairDataset
@@ -54,16 +56,16 @@ class EpochSampler(DistributedSampler):
         self.dataset.set_epoch(epoch)
 
 
-def _split_evenly(paths: list, val_fraction: float) -> tuple[list, list]:
+def _split_evenly(paths: list, val_fraction: float, folder: str) -> tuple[list, list]:
     """Disjoint (train, val) lists: ``val_fraction`` of ``paths``, evenly spaced over the sorted list, validate.
 
     The split depends only on the file list, not on any seed, so runs with different seeds never validate on an
     image that another run trained on; even spacing spreads validation over the subfolders.
     """
-    if not 0 < val_fraction < 1:
-        raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
     if len(paths) < 2:
-        raise ValueError(f"need at least 2 images to split into train and validation, got {len(paths)}")
+        raise ValueError(
+            f"{folder} holds {len(paths)} image: need at least 2 images to split into train and validation"
+        )
     count = min(len(paths) - 1, max(1, round(val_fraction * len(paths))))
     val_index = set(np.linspace(0, len(paths) - 1, count).round().astype(int).tolist())
     train = [path for index, path in enumerate(paths) if index not in val_index]
@@ -71,10 +73,27 @@ def _split_evenly(paths: list, val_fraction: float) -> tuple[list, list]:
     return train, val
 
 
+def _check_at_least(**options: tuple[float, float]) -> None:
+    """Raise ``ValueError`` naming the first option whose value is below its minimum: ``name=(value, minimum)``."""
+    for name, (value, minimum) in options.items():
+        if value < minimum:
+            raise ValueError(f"{name} must be >= {minimum:g}, got {value}")
+
+
+def _check_images(paths: list) -> None:
+    """Read the header of every image file, so that one that cannot be read fails now, by name, not mid-epoch."""
+    for path in paths:
+        image_size(path)
+
+
 class _PairDataModule(lightning.LightningDataModule):
     """The loaders both data modules share; subclasses say what their two datasets are in :meth:`datasets`."""
 
-    def __init__(self, batch_size: int, num_workers: int, seed: int) -> None:
+    def __init__(self, crop_size: int, loss_stride: int, batch_size: int, num_workers: int, seed: int) -> None:
+        _check_at_least(
+            crop_size=(crop_size, loss_stride), loss_stride=(loss_stride, 1), batch_size=(batch_size, 1),
+            num_workers=(num_workers, 0),
+        )  # fmt: skip
         super().__init__()
         self.batch_size = batch_size
         self.num_workers = num_workers
@@ -158,7 +177,10 @@ class HomographyDataModule(_PairDataModule):
         max_corner_shift: float = 0.05,
         max_translation: float = 0.1,
     ) -> None:
-        super().__init__(batch_size, num_workers, seed)
+        super().__init__(crop_size, loss_stride, batch_size, num_workers, seed)
+        _check_at_least(train_pairs=(train_pairs, 1), val_pairs=(val_pairs, 1))
+        if not 0 < val_fraction < 1:
+            raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
         self.save_hyperparameters()
 
     def datasets(self) -> tuple[HomographyPairDataset, HomographyPairDataset]:
@@ -167,7 +189,9 @@ class HomographyDataModule(_PairDataModule):
             train_images = [image for _, image in builtin_images("train")]
             val_images = [image for _, image in builtin_images("val")]
         else:
-            train_images, val_images = _split_evenly(list_images(hp.image_dir), hp.val_fraction)
+            paths = list_images(hp.image_dir)
+            _check_images(paths)
+            train_images, val_images = _split_evenly(paths, hp.val_fraction, hp.image_dir)
 
         def dataset(images: list, pairs: int) -> HomographyPairDataset:
             return HomographyPairDataset(
@@ -228,7 +252,10 @@ class MegaDepthDataModule(_PairDataModule):
         seed: int = 0,
         skip_missing: bool = False,
     ) -> None:
-        super().__init__(batch_size, num_workers, seed)
+        super().__init__(crop_size, loss_stride, batch_size, num_workers, seed)
+        _check_at_least(pairs_per_scene=(pairs_per_scene, 1), val_pairs_per_scene=(val_pairs_per_scene, 1))
+        if not Path(root).is_dir():
+            raise FileNotFoundError(f"MegaDepth root folder not found: {root}")
         self.save_hyperparameters()
 
     def datasets(self) -> tuple[MegaDepthPairDataset, MegaDepthPairDataset]:

@@ -21,8 +21,8 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from ..geometry import grid_points
+from ..image import IMAGE_SUFFIXES, read_image
 from .builtin import builtin_images
-from .io import IMAGE_SUFFIXES, read_image
 
 __all__ = [
     "HomographyPairDataset",
@@ -206,7 +206,7 @@ def homography_correspondences(
 
 
 def list_images(folder: str | Path) -> list[Path]:
-    """All image files under ``folder``, recursively, sorted (suffixes :data:`~rdn_kornia.data.io.IMAGE_SUFFIXES`).
+    """All image files under ``folder``, recursively, sorted (suffixes :data:`~rdn_kornia.image.IMAGE_SUFFIXES`).
 
     Raises:
         FileNotFoundError: ``folder`` does not exist.
@@ -316,7 +316,7 @@ class HomographyPairDataset(Dataset):
             raise IndexError(f"index {index} out of range for {len(self)} pairs")
         image = self.images[index % len(self.images)]
         if isinstance(image, Path):
-            image = read_image(image)
+            image = read_image(image)[0]
         generator = seeded_generator(self.seed, self.epoch, index)
         image0, image1, H_0to1 = sample_homography_pair(
             image, self.crop_size, generator, self.photometric, **self.homography

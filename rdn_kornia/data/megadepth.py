@@ -8,6 +8,8 @@ On-disk layout (D2-Net's preprocessing; all paths inside a scene info are relati
     <root>/Undistorted_SfM/<scene>/images/<name>.jpg
     <root>/phoenix/S6/zl548/MegaDepth_v1/<scene>/dense0/depths/<name>.h5     dataset /depth, 0 = unknown
 
+Scene infos are read with :func:`~rdn_kornia.data.scene_info.read_scene_info`, which runs no code from them.
+
 Pixel conventions: the intrinsics come from COLMAP, whose pixel coordinates put the top-left pixel *corner* at
 ``(0, 0)`` (D2-Net writes ``u = col + crop_offset + 0.5``). Inside the library, the top-left pixel *centre* is
 ``(0, 0)``; :func:`depth_correspondences` converts with :func:`~rdn_kornia.geometry.to_pixel_corner` right before
@@ -18,9 +20,7 @@ maps are indexed by pixel, so their sample positions are pixel centres, in our c
 from __future__ import annotations
 
 import math
-import pickle
 import warnings
-import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,8 +31,9 @@ import torch
 from torch.utils.data import Dataset
 
 from ..geometry import from_pixel_corner, grid_points, to_pixel_corner
+from ..image import read_image
 from .homography import seeded_generator
-from .io import read_image
+from .scene_info import read_scene_info
 
 __all__ = ["MegaDepthPairDataset", "depth_correspondences", "interpolate_depth", "read_depth", "read_scene_list"]
 
@@ -126,7 +127,7 @@ def read_depth(path: str | Path) -> torch.Tensor:
     try:
         with h5py.File(path, "r") as file:
             depth = np.asarray(file["depth"], dtype=np.float32)
-    except (OSError, KeyError, TypeError) as error:
+    except (OSError, KeyError, TypeError, ValueError) as error:
         raise ValueError(f"cannot read depth map {path}: {error}") from error
     if depth.ndim != 2:
         raise ValueError(f"depth map {path} must be 2-D, got shape {depth.shape}")
@@ -147,22 +148,6 @@ def read_scene_list(scene_list: str | Path | Sequence[str]) -> list[str]:
     if not names:
         raise ValueError("scene_list is empty")
     return names
-
-
-def _read_scene_info(path: Path) -> dict[str, np.ndarray]:
-    """The arrays of a D2-Net scene info that pair selection and geometry need, with errors that name the file."""
-    if not path.is_file():
-        raise FileNotFoundError(f"scene info not found: {path}")
-    try:
-        # Only these keys are read: points3D_id_to_2D of a real scene is a large pickled object.
-        with np.load(path, allow_pickle=True) as info:
-            missing = [key for key in _SCENE_INFO_KEYS if key not in info.files]
-            arrays = {key: info[key] for key in _SCENE_INFO_KEYS if key not in missing}
-    except (OSError, EOFError, ValueError, zipfile.BadZipFile, pickle.UnpicklingError) as error:
-        raise ValueError(f"cannot read scene info {path}: {error}") from error
-    if missing:
-        raise ValueError(f"scene info {path} lacks the keys {missing}")
-    return arrays
 
 
 @dataclass
@@ -276,7 +261,8 @@ class MegaDepthPairDataset(Dataset):
 
     def _load_scene(self, name: str) -> _Scene | None:
         try:
-            arrays = _read_scene_info(self.scene_info_dir / f"{name}.npz")
+            # only the keys that pair selection and geometry need: points3D_id_to_2D of a real scene is large
+            arrays = read_scene_info(self.scene_info_dir / f"{name}.npz", _SCENE_INFO_KEYS)
         except (OSError, ValueError) as error:
             self._skip_or_raise(error)
             return None
@@ -330,7 +316,7 @@ class MegaDepthPairDataset(Dataset):
     def _read_view(self, scene: _Scene, index: int) -> tuple[torch.Tensor, torch.Tensor]:
         image_path = self.root / str(scene.image_paths[index])
         depth_path = self.root / str(scene.depth_paths[index])
-        image, depth = read_image(image_path), read_depth(depth_path)
+        image, depth = read_image(image_path)[0], read_depth(depth_path)
         if image.shape[-2:] != depth.shape:
             raise ValueError(
                 f"depth map {depth_path} is {tuple(depth.shape)} but image {image_path} is {tuple(image.shape[-2:])}"

@@ -1,12 +1,13 @@
-"""Benchmarks of local features: HPatches, MegaDepth-1500 and the built-in homography set, with torchmetrics metrics.
+"""Benchmarks of local features: HPatches, MegaDepth-1500 and the built-in homography set.
 
-The data path is dataset reader → :mod:`~rdn_kornia.evaluation.methods` (a kornia local feature) → kornia matcher
-and geometry (:mod:`~rdn_kornia.evaluation.protocol`) → :mod:`~rdn_kornia.evaluation.metrics`; the ``evaluate``
-command (:mod:`~rdn_kornia.evaluation.command`) writes the results and the plots.
+The data path is dataset reader → :mod:`~rdn_kornia.evaluation.methods` (a kornia local feature) →
+:func:`~rdn_kornia.matching.match_pair` → per-pair scores (:mod:`~rdn_kornia.evaluation.protocol`, with the
+functions of :mod:`~rdn_kornia.evaluation.metrics`) → summary; :func:`evaluate_methods`
+(:mod:`~rdn_kornia.evaluation.command`) writes the results and the plots.
 """
 
 from ..matching import match_pair
-from .command import add_evaluate_arguments, run_evaluate, write_comparison_table
+from .command import PROTOCOLS, comparison_markdown, evaluate_methods, headline, output_folders, write_comparison_table
 from .datasets import (
     HPATCHES_LARGE_SEQUENCES,
     HomographyPair,
@@ -16,49 +17,55 @@ from .datasets import (
     write_builtin_benchmark,
 )
 from .methods import METHODS, DenseSIFTLAFDescriptor, GreyPerImage, build_feature
-from .metrics import (
-    FlatRegionCorrectMatches,
-    HomographyAccuracy,
-    MatchCoverage,
-    MatchingPrecision,
-    MeanMatchingAccuracy,
-    RelativePoseAUC,
-)
-from .plots import plot_curves, plot_matches
+from .metrics import MatchingPrecision
+from .plots import plot_curve_panels, plot_curves, plot_matches
 from .protocol import (
     EvaluationResult,
+    HomographyPairScores,
+    MatchExample,
+    PosePairScores,
     estimate_homography,
     estimate_relative_pose,
     evaluate_homography,
     evaluate_relative_pose,
+    score_homography_pair,
+    score_relative_pose_pair,
+    summarise_homography,
+    summarise_relative_pose,
 )
 
 __all__ = [
     "HPATCHES_LARGE_SEQUENCES",
     "METHODS",
+    "PROTOCOLS",
     "DenseSIFTLAFDescriptor",
     "EvaluationResult",
-    "FlatRegionCorrectMatches",
     "GreyPerImage",
     "HPatchesSequences",
-    "HomographyAccuracy",
     "HomographyPair",
-    "MatchCoverage",
+    "HomographyPairScores",
+    "MatchExample",
     "MatchingPrecision",
-    "MeanMatchingAccuracy",
     "MegaDepth1500",
     "PosePair",
-    "RelativePoseAUC",
-    "add_evaluate_arguments",
+    "PosePairScores",
     "build_feature",
+    "comparison_markdown",
     "estimate_homography",
     "estimate_relative_pose",
     "evaluate_homography",
+    "evaluate_methods",
     "evaluate_relative_pose",
+    "headline",
     "match_pair",
+    "output_folders",
+    "plot_curve_panels",
     "plot_curves",
     "plot_matches",
-    "run_evaluate",
+    "score_homography_pair",
+    "score_relative_pose_pair",
+    "summarise_homography",
+    "summarise_relative_pose",
     "write_builtin_benchmark",
     "write_comparison_table",
 ]

@@ -1,8 +1,8 @@
 """Benchmark readers (HPatches sequences, MegaDepth-1500) and the writer of the built-in HPatches-style benchmark.
 
-All pairs come out in the library's conventions: float RGB images :math:`(3, H, W)` in [0, 1], pixel-centre
-coordinates, and ground truth (homographies, intrinsics) expressed in the pixels of the images as returned, i.e.
-after any resizing.
+All pairs come out in the library's conventions: float RGB images :math:`(1, 3, H, W)` in [0, 1] from
+:func:`~rdn_kornia.image.read_image`, pixel-centre coordinates, and ground truth (homographies, intrinsics) expressed
+in the pixels of the images as returned, i.e. after any shrinking to ``max_size``.
 """
 
 from __future__ import annotations
@@ -16,13 +16,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from PIL import Image
 from torch.utils.data import Dataset
 
 from ..data.builtin import BUILTIN_VAL, builtin_images
 from ..data.homography import sample_homography_pair, seeded_generator
-from ..data.io import read_image
+from ..data.scene_info import read_scene_info
+from ..geometry import from_pixel_corner, scaling_homography
+from ..image import image_size, read_image
 
 __all__ = [
     "HPATCHES_LARGE_SEQUENCES",
@@ -30,7 +31,7 @@ __all__ = [
     "PosePair",
     "HPatchesSequences",
     "MegaDepth1500",
-    "resize_long_side",
+    "save_ppm",
     "write_builtin_benchmark",
 ]
 
@@ -58,8 +59,8 @@ class HomographyPair:
         name: ``"<sequence>/1_<k>"``.
         sequence: the sequence folder name.
         kind: ``"i"`` (illumination) or ``"v"`` (viewpoint), from the sequence name.
-        image0: the reference view :math:`(3, H_0, W_0)`.
-        image1: the other view :math:`(3, H_1, W_1)`.
+        image0: the reference view :math:`(1, 3, H_0, W_0)`.
+        image1: the other view :math:`(1, 3, H_1, W_1)`.
         H_0to1: homography from image-0 to image-1 pixels :math:`(3, 3)`, float64.
     """
 
@@ -78,8 +79,8 @@ class PosePair:
     Attributes:
         name: ``"<scene>/<pair index>"``.
         scene: the scene-info file stem, e.g. ``"0015_0.1_0.3"``.
-        image0: first view :math:`(3, H_0, W_0)`.
-        image1: second view :math:`(3, H_1, W_1)`.
+        image0: first view :math:`(1, 3, H_0, W_0)`.
+        image1: second view :math:`(1, 3, H_1, W_1)`.
         K0: intrinsics of ``image0`` in its (resized) pixel-centre coordinates :math:`(3, 3)`, float64.
         K1: intrinsics of ``image1`` :math:`(3, 3)`, float64.
         T_0to1: camera-0 to camera-1 transform, :math:`X_1 = R X_0 + t`, :math:`(4, 4)`, float64.
@@ -94,39 +95,19 @@ class PosePair:
     T_0to1: torch.Tensor
 
 
-def resize_long_side(image: torch.Tensor, long_side: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Resize an image so that its longer side is ``long_side`` pixels (LoFTR's rounding), antialiased.
-
-    Args:
-        image: :math:`(C, H, W)`.
-        long_side: the new length of the longer side.
-
-    Returns:
-        The resized image :math:`(C, H', W')` and the pixel-centre scaling :math:`(3, 3)` (float64) that maps
-        coordinates of ``image`` to those of the result: :math:`x' = s_x (x + 0.5) - 0.5`.
-    """
-    height, width = image.shape[-2:]
-    factor = long_side / max(height, width)
-    new_height, new_width = max(1, round(height * factor)), max(1, round(width * factor))
-    resized = F.interpolate(
-        image[None], size=(new_height, new_width), mode="bilinear", align_corners=False, antialias=True
-    )[0].clamp(0.0, 1.0)
-    sx, sy = new_width / width, new_height / height
-    scaling = torch.tensor([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
-    return resized, scaling
-
-
-def _shrink(image: torch.Tensor, max_size: int | None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Downscale to at most ``max_size`` on the longer side; never upscale."""
-    if max_size is None or max(image.shape[-2:]) <= max_size:
-        return image, torch.eye(3, dtype=torch.float64)
-    return resize_long_side(image, max_size)
+def _read_view(path: Path, max_size: int | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """An image :math:`(1, 3, H', W')` read with ``max_size``, and the map :math:`(3, 3)` from file to its pixels."""
+    width, height = image_size(path)
+    image = read_image(path, max_size)
+    scale = torch.tensor([image.shape[-1] / width, image.shape[-2] / height], dtype=torch.float64)
+    return image, scaling_homography(scale)
 
 
 def _read_homography(path: Path) -> torch.Tensor:
     try:
-        matrix = np.loadtxt(path, dtype=np.float64)
-    except (OSError, ValueError) as error:
+        rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
+        matrix = np.array(rows, dtype=np.float64)
+    except (OSError, ValueError) as error:  # unreadable, not text, not numbers, or rows of unequal length
         raise ValueError(f"cannot read homography {path}: {error}") from error
     if matrix.shape != (3, 3) or not np.isfinite(matrix).all():
         raise ValueError(f"homography file {path} must hold a finite 3x3 matrix, got shape {matrix.shape}")
@@ -141,7 +122,8 @@ class HPatchesSequences(Dataset):
 
     Args:
         root: the ``hpatches-sequences-release`` folder (or a folder in its layout, like the built-in benchmark).
-        max_size: downscale each image whose longer side exceeds this (homographies follow); None keeps them.
+        max_size: shrink each image whose longer side exceeds this (:func:`~rdn_kornia.image.read_image`; the
+            homographies follow); ``None`` keeps the sizes.
         exclude: sequences to leave out; by default the 8 large ones, leaving 540 pairs of the real set.
 
     Raises:
@@ -177,8 +159,8 @@ class HPatchesSequences(Dataset):
         sequence = self.sequences[index // len(_HPATCHES_VIEWS)]
         view = _HPATCHES_VIEWS[index % len(_HPATCHES_VIEWS)]
         folder = self.root / sequence
-        image0, scaling0 = _shrink(read_image(folder / "1.ppm"), self.max_size)
-        image1, scaling1 = _shrink(read_image(folder / f"{view}.ppm"), self.max_size)
+        image0, scaling0 = _read_view(folder / "1.ppm", self.max_size)
+        image1, scaling1 = _read_view(folder / f"{view}.ppm", self.max_size)
         H = scaling1 @ _read_homography(folder / f"H_1_{view}") @ torch.linalg.inv(scaling0)
         return HomographyPair(f"{sequence}/1_{view}", sequence, sequence[0], image0, image1, H / H[2, 2])
 
@@ -189,31 +171,10 @@ class HPatchesSequences(Dataset):
 _SCENE_KEYS = ("image_paths", "intrinsics", "poses", "pair_infos")
 
 
-def _load_scene_info(path: Path) -> dict:
-    """A LoFTR scene-info file (``np.savez`` of a dict, or a pickled dict) as a dict with :data:`_SCENE_KEYS`."""
-    try:
-        loaded = np.load(path, allow_pickle=True)
-    except (OSError, ValueError, EOFError) as error:
-        raise ValueError(f"cannot read MegaDepth scene info {path}: {error}") from error
-    if isinstance(loaded, np.lib.npyio.NpzFile):
-        with loaded:
-            info = {key: loaded[key] for key in loaded.files}
-    elif isinstance(loaded, np.ndarray) and loaded.dtype == object and loaded.ndim == 0:
-        info = loaded.item()
-    else:
-        info = loaded
-    if not isinstance(info, dict):
-        raise ValueError(f"MegaDepth scene info {path} is not a dict of arrays but {type(info).__name__}")
-    missing = [key for key in _SCENE_KEYS if key not in info]
-    if missing:
-        raise ValueError(f"MegaDepth scene info {path} lacks {missing}; found {sorted(info)}")
-    return info
-
-
 def _colmap_to_centre(K: np.ndarray) -> torch.Tensor:
     """COLMAP intrinsics (top-left pixel corner at 0) to kornia's pixel-centre convention."""
     K = torch.as_tensor(np.asarray(K, dtype=np.float64).reshape(3, 3)).clone()
-    K[:2, 2] -= 0.5
+    K[:2, 2] = from_pixel_corner(K[:2, 2])
     return K
 
 
@@ -223,23 +184,25 @@ class MegaDepth1500(Dataset):
     Layout (LoFTR's): ``scene_info`` holds one file per scene subset, ``<scene>.npz`` (or a pickled dict), with
     ``image_paths`` (relative to ``root``), ``intrinsics`` (3 x 3 per image, COLMAP convention), ``poses``
     (4 x 4 world-to-camera per image) and ``pair_infos`` (entries ``((i0, i1), overlap, central_matches)``), and
-    optionally ``megadepth_test_1500.txt`` listing the files to use (all ``*.npz`` otherwise). Images are resized to
-    ``long_side`` on the longer side as LoFTR does (without its crop to multiples of 8, which only its coarse grid
-    needs) and the intrinsics follow, in pixel-centre convention.
+    optionally ``megadepth_test_1500.txt`` listing the files to use (all ``*.npz`` otherwise). Scene-info files are
+    read with :func:`~rdn_kornia.data.scene_info.read_scene_info`, which runs no code from them. Images whose longer
+    side exceeds ``max_size`` are shrunk to it (:func:`~rdn_kornia.image.read_image`; LoFTR's size rule, without
+    its crop to multiples of 8, which only its coarse grid needs) and the intrinsics follow, in pixel-centre
+    convention.
 
     Args:
         root: the MegaDepth test root that the ``image_paths`` are relative to (holding ``Undistorted_SfM``).
         scene_info: the scene-info folder; default ``root/megadepth_test_1500_scene_info``.
-        long_side: length of the resized longer side, 840 or 1600 in LoFTR's papers.
+        max_size: the largest longer side, 840 or 1600 in LoFTR's papers; ``None`` keeps the sizes.
 
     Raises:
         FileNotFoundError: a folder, a listed scene-info file or an image is missing; the message names the path.
         ValueError: a scene-info file is unreadable or lacks a key; the message names the file.
     """
 
-    def __init__(self, root: str | Path, scene_info: str | Path | None = None, long_side: int = 840) -> None:
+    def __init__(self, root: str | Path, scene_info: str | Path | None = None, max_size: int | None = 840) -> None:
         self.root = Path(root)
-        self.long_side = long_side
+        self.max_size = max_size
         info_dir = Path(scene_info) if scene_info is not None else self.root / "megadepth_test_1500_scene_info"
         if not self.root.is_dir():
             raise FileNotFoundError(f"MegaDepth root is not a folder: {self.root}")
@@ -258,7 +221,7 @@ class MegaDepth1500(Dataset):
         for path in files:
             if not path.is_file():
                 raise FileNotFoundError(f"MegaDepth-1500 scene-info file listed in {listing} not found: {path}")
-            info = _load_scene_info(path)
+            info = read_scene_info(path, _SCENE_KEYS)
             self.scenes[path.stem] = info
             for pair_index, (indices, *_) in enumerate(info["pair_infos"]):
                 for image_index in indices:
@@ -271,7 +234,7 @@ class MegaDepth1500(Dataset):
         return len(self.pairs)
 
     def _view(self, info: dict, index: int) -> tuple[torch.Tensor, torch.Tensor]:
-        image, scaling = resize_long_side(read_image(self.root / str(info["image_paths"][index])), self.long_side)
+        image, scaling = _read_view(self.root / str(info["image_paths"][index]), self.max_size)
         return image, scaling @ _colmap_to_centre(info["intrinsics"][index])
 
     def __getitem__(self, index: int) -> PosePair:
@@ -299,7 +262,8 @@ _IDENTITY_GEOMETRY = {
 }
 
 
-def _save_ppm(image: torch.Tensor, path: Path) -> None:
+def save_ppm(image: torch.Tensor, path: Path) -> None:
+    """Write an image :math:`(3, H, W)` in [0, 1] as 8-bit PPM (HPatches' format)."""
     array = (image.clamp(0.0, 1.0) * 255.0).round().to(torch.uint8).permute(1, 2, 0).numpy()
     Image.fromarray(np.ascontiguousarray(array)).save(path)
 
@@ -308,12 +272,12 @@ def _write_sequence(folder: Path, photo: torch.Tensor, crop_size: int, generator
     """One HPatches-style sequence: a clean crop as ``1.ppm`` and five changed views of it with their ``H_1_k``."""
     reference, _, _ = sample_homography_pair(photo, crop_size, generator, photometric=False)
     folder.mkdir()
-    _save_ppm(reference, folder / "1.ppm")
+    save_ppm(reference, folder / "1.ppm")
     geometry = _IDENTITY_GEOMETRY if kind == "i" else {}
     for view in _HPATCHES_VIEWS:
         # the reference is exactly crop_size, so the crop is the reference itself and only the view changes
         _, image, H = sample_homography_pair(reference, crop_size, generator, photometric=True, **geometry)
-        _save_ppm(image, folder / f"{view}.ppm")
+        save_ppm(image, folder / f"{view}.ppm")
         np.savetxt(folder / f"H_1_{view}", (H / H[2, 2]).double().numpy(), fmt="%.17g")
 
 

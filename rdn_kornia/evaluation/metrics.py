@@ -1,8 +1,8 @@
-"""Matching, homography and relative-pose metrics as :class:`torchmetrics.Metric` classes.
+"""Per-pair matching, homography and relative-pose metrics as plain functions, and the training's matching precision.
 
-Every metric is updated once per image pair and averages over pairs; its states are sums (or, for the pose AUC, the
-list of per-pair errors), so that :meth:`~torchmetrics.Metric.compute` gives the same value on one process and on
-several synchronised ones. The per-pair values are also exposed as plain functions, which the per-pair tables use.
+The functions score one image pair; :mod:`~rdn_kornia.evaluation.protocol` calls each once per pair and averages
+the scores in plain code. :class:`MatchingPrecision` is a :class:`torchmetrics.Metric` because training's validation
+runs it under DDP, where its sums are synchronised across processes.
 
 Point conventions follow the library (kornia's: the centre of the top-left pixel is ``(0, 0)``, points are
 ``(x, y)``). A match is *correct* at threshold ``t`` when its keypoint in image 1 lies within ``t`` pixels of where
@@ -19,7 +19,6 @@ from kornia.color import rgb_to_grayscale
 from kornia.filters import box_blur
 from kornia.geometry.linalg import transform_points
 from torchmetrics import Metric
-from torchmetrics.utilities import dim_zero_cat
 
 __all__ = [
     "MMA_THRESHOLDS",
@@ -33,12 +32,7 @@ __all__ = [
     "corner_error",
     "relative_pose_error",
     "pose_auc",
-    "MeanMatchingAccuracy",
     "MatchingPrecision",
-    "FlatRegionCorrectMatches",
-    "MatchCoverage",
-    "HomographyAccuracy",
-    "RelativePoseAUC",
 ]
 
 MMA_THRESHOLDS: tuple[float, ...] = tuple(float(t) for t in range(1, 11))
@@ -94,22 +88,28 @@ def flat_region_mask(image: torch.Tensor, window: int = 9, std_threshold: float 
     """Pixels whose grey ``window`` x ``window`` neighbourhood has a standard deviation below ``std_threshold``.
 
     Args:
-        image: an RGB or grey image in [0, 1], :math:`(3, H, W)` or :math:`(1, H, W)`.
+        image: RGB or grey images in [0, 1], :math:`(B, 3, H, W)` or :math:`(B, 1, H, W)`.
         window: side of the square neighbourhood (odd), reflected at the image border.
         std_threshold: standard deviation of the grey values in [0, 1] below which a pixel is flat.
 
     Returns:
-        Boolean mask :math:`(H, W)`.
+        Boolean mask :math:`(B, H, W)`.
+
+    Example:
+        >>> image = torch.zeros(1, 3, 16, 16)
+        >>> image[..., 8:] = 1.0  # a vertical edge between two flat halves
+        >>> flat_region_mask(image)[0, 0].tolist()[2:14]
+        [True, True, False, False, False, False, False, False, False, False, True, True]
     """
-    if image.ndim != 3 or image.shape[0] not in (1, 3):
-        raise ValueError(f"image must have shape (1, H, W) or (3, H, W), got {tuple(image.shape)}")
-    grey = (rgb_to_grayscale(image) if image.shape[0] == 3 else image)[None].double()
+    if image.ndim != 4 or image.shape[1] not in (1, 3):
+        raise ValueError(f"image must have shape (B, 1, H, W) or (B, 3, H, W), got {tuple(image.shape)}")
+    grey = (rgb_to_grayscale(image) if image.shape[1] == 3 else image).double()
     # reflect padding needs a border narrower than the image; replicate covers tiny images
     border = "reflect" if min(grey.shape[-2:]) > window // 2 else "replicate"
     mean = box_blur(grey, window, border_type=border)
     mean_of_squares = box_blur(grey * grey, window, border_type=border)
     variance = (mean_of_squares - mean * mean).clamp(min=0.0)
-    return (variance.sqrt() < std_threshold)[0, 0]
+    return (variance.sqrt() < std_threshold)[:, 0]
 
 
 def _pixel_indices(points: torch.Tensor, height: int, width: int, cell: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
@@ -221,71 +221,15 @@ def pose_auc(errors: torch.Tensor, thresholds: Sequence[float] = POSE_THRESHOLDS
     return torch.stack(aucs)
 
 
-class _PairAverage(Metric):
-    """Mean over image pairs of a per-pair value of fixed size; counts failed pairs (no usable match)."""
-
-    is_differentiable = False
-    higher_is_better = True
-    full_state_update = False
-
-    def __init__(self, size: int, **kwargs) -> None:
-        super().__init__(**kwargs)
-        self.add_state("total", torch.zeros(size, dtype=torch.float64), dist_reduce_fx="sum")
-        self.add_state("pairs", torch.zeros((), dtype=torch.long), dist_reduce_fx="sum")
-        self.add_state("failures", torch.zeros((), dtype=torch.long), dist_reduce_fx="sum")
-
-    def _add_pair(self, value: torch.Tensor, failed: bool) -> None:
-        self.total += value.to(self.total)
-        self.pairs += 1
-        self.failures += int(failed)
-
-    def compute(self) -> torch.Tensor:
-        return self.total / self.pairs.clamp(min=1)
-
-
-class MeanMatchingAccuracy(_PairAverage):
-    """Mean matching accuracy (D2-Net's HPatches protocol): per pair, the fraction of matches with error at most ``t``
-    pixels for each threshold ``t``, averaged over pairs.
-
-    A pair without any (valid) match contributes 0 at every threshold and is counted in :attr:`failures`.
-
-    Args:
-        thresholds: thresholds in pixels, 1 to 10 by default.
-        kwargs: passed to :class:`torchmetrics.Metric`.
-
-    Example:
-        >>> mma = MeanMatchingAccuracy(thresholds=(1.0, 3.0))
-        >>> mma.update(torch.tensor([[0.0, 0.0], [10.0, 0.0]]), torch.tensor([[0.0, 0.5], [12.0, 0.0]]))
-        >>> mma.compute()
-        tensor([0.5000, 1.0000], dtype=torch.float64)
-    """
-
-    def __init__(self, thresholds: Sequence[float] = MMA_THRESHOLDS, **kwargs) -> None:
-        super().__init__(len(thresholds), **kwargs)
-        self.thresholds = tuple(float(t) for t in thresholds)
-
-    def update(
-        self, points1_matched: torch.Tensor, points1_true: torch.Tensor, valid: torch.Tensor | None = None
-    ) -> None:
-        """Add one image pair.
-
-        Args:
-            points1_matched: the image-1 keypoint of each match :math:`(N, 2)`.
-            points1_true: the true image-1 position of each match's image-0 keypoint :math:`(N, 2)`.
-            valid: optional mask of matches with a ground truth :math:`(N,)`; the others (and any with a
-                non-finite position) are dropped before averaging.
-        """
-        errors = match_errors(points1_matched, points1_true, valid)
-        errors = errors[torch.isfinite(errors)]
-        self._add_pair(matching_accuracy(errors, self.thresholds), failed=errors.numel() == 0)
-
-
-class MatchingPrecision(MeanMatchingAccuracy):
+class MatchingPrecision(Metric):
     """Fraction of matches within ``threshold`` pixels of the truth, averaged over pairs (one MMA threshold).
 
     Used for ``val/precision@3`` during training. Update once per pair with
     ``update(points1_matched (N, 2), points1_true (N, 2), valid (N,) | None)``: the image-1 keypoint each
-    (mutual-nearest-neighbour) match chose, and where the ground truth sends its image-0 keypoint.
+    (mutual-nearest-neighbour) match chose, and where the ground truth sends its image-0 keypoint. Matches without
+    ground truth (``valid`` False, or a non-finite position) are dropped; a pair left without matches counts 0 and
+    is counted in :attr:`failures`. The states are sums, so the value is the same on one process and on several
+    synchronised ones.
 
     Args:
         threshold: threshold in pixels.
@@ -298,192 +242,27 @@ class MatchingPrecision(MeanMatchingAccuracy):
         0.5
     """
 
-    def __init__(self, threshold: float = 3.0, **kwargs) -> None:
-        super().__init__((threshold,), **kwargs)
-
-    def compute(self) -> torch.Tensor:
-        return super().compute()[0]
-
-
-class FlatRegionCorrectMatches(_PairAverage):
-    """Mean number per pair of correct matches whose image-0 keypoint lies in a flat region of image 0.
-
-    A pixel is flat when the standard deviation of the grey image (in [0, 1]) over its ``window`` x ``window``
-    neighbourhood is below ``std_threshold`` (:func:`flat_region_mask`); a match is correct when its error is at most
-    ``threshold`` pixels.
-
-    Args:
-        threshold: correctness threshold in pixels.
-        window: side of the neighbourhood in pixels.
-        std_threshold: flatness threshold on the local standard deviation.
-        kwargs: passed to :class:`torchmetrics.Metric`.
-    """
-
-    def __init__(self, threshold: float = 3.0, window: int = 9, std_threshold: float = 0.03, **kwargs) -> None:
-        super().__init__(1, **kwargs)
-        self.threshold, self.window, self.std_threshold = float(threshold), window, float(std_threshold)
-
-    def update(
-        self,
-        image0: torch.Tensor,
-        points0: torch.Tensor,
-        points1_matched: torch.Tensor,
-        points1_true: torch.Tensor,
-        valid: torch.Tensor | None = None,
-    ) -> None:
-        """Add one image pair.
-
-        Args:
-            image0: image 0 in [0, 1] :math:`(3, H, W)` or :math:`(1, H, W)`.
-            points0: the image-0 keypoint of each match :math:`(N, 2)`.
-            points1_matched: the image-1 keypoint of each match :math:`(N, 2)`.
-            points1_true: the true image-1 position of each match's image-0 keypoint :math:`(N, 2)`.
-            valid: optional mask of matches with a ground truth :math:`(N,)`.
-        """
-        correct = match_errors(points1_matched, points1_true, valid) <= self.threshold
-        count = count_flat_region_correct(points0, correct, flat_region_mask(image0, self.window, self.std_threshold))
-        self._add_pair(torch.tensor([float(count)]), failed=points0.shape[0] == 0)
-
-    def compute(self) -> torch.Tensor:
-        return super().compute()[0]
-
-
-class MatchCoverage(_PairAverage):
-    """Mean fraction per pair of the ``cell_size`` x ``cell_size`` cells of image 0 holding at least one correct match.
-
-    Args:
-        threshold: correctness threshold in pixels.
-        cell_size: side of a cell in pixels.
-        kwargs: passed to :class:`torchmetrics.Metric`.
-    """
-
-    def __init__(self, threshold: float = 3.0, cell_size: int = 32, **kwargs) -> None:
-        super().__init__(1, **kwargs)
-        self.threshold, self.cell_size = float(threshold), cell_size
-
-    def update(
-        self,
-        points0: torch.Tensor,
-        points1_matched: torch.Tensor,
-        points1_true: torch.Tensor,
-        image_size: tuple[int, int],
-        valid: torch.Tensor | None = None,
-    ) -> None:
-        """Add one image pair.
-
-        Args:
-            points0: the image-0 keypoint of each match :math:`(N, 2)`.
-            points1_matched: the image-1 keypoint of each match :math:`(N, 2)`.
-            points1_true: the true image-1 position of each match's image-0 keypoint :math:`(N, 2)`.
-            image_size: ``(H, W)`` of image 0.
-            valid: optional mask of matches with a ground truth :math:`(N,)`.
-        """
-        correct = match_errors(points1_matched, points1_true, valid) <= self.threshold
-        value = match_coverage(points0, correct, image_size, self.cell_size)
-        self._add_pair(torch.tensor([value]), failed=points0.shape[0] == 0)
-
-    def compute(self) -> torch.Tensor:
-        return super().compute()[0]
-
-
-class HomographyAccuracy(Metric):
-    """Homography estimation accuracy: mean corner error and the fraction of pairs with corner error at most ``t``.
-
-    Update once per pair with the estimated homography, or ``None`` when the estimation failed (for instance too few
-    matches); a failed pair counts as incorrect at every threshold and is left out of the mean corner error.
-
-    Args:
-        thresholds: corner-error thresholds in pixels, 1, 3 and 5 by default.
-        kwargs: passed to :class:`torchmetrics.Metric`.
-
-    Example:
-        >>> metric = HomographyAccuracy()
-        >>> metric.update(torch.eye(3), torch.eye(3), (48, 64))
-        >>> metric.update(None, torch.eye(3), (48, 64))
-        >>> {name: value.tolist() for name, value in metric.compute().items()}
-        {'corner_error': 0.0, 'accuracy': [0.5, 0.5, 0.5], 'failures': 1}
-    """
-
     is_differentiable = False
     higher_is_better = True
     full_state_update = False
 
-    def __init__(self, thresholds: Sequence[float] = HOMOGRAPHY_THRESHOLDS, **kwargs) -> None:
+    def __init__(self, threshold: float = 3.0, **kwargs) -> None:
         super().__init__(**kwargs)
-        self.thresholds = tuple(float(t) for t in thresholds)
-        self.add_state("error_sum", torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
-        self.add_state("correct", torch.zeros(len(self.thresholds), dtype=torch.float64), dist_reduce_fx="sum")
+        self.threshold = float(threshold)
+        self.add_state("total", torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("pairs", torch.zeros((), dtype=torch.long), dist_reduce_fx="sum")
         self.add_state("failures", torch.zeros((), dtype=torch.long), dist_reduce_fx="sum")
 
-    def update(self, H_estimated: torch.Tensor | None, H_true: torch.Tensor, image_size: tuple[int, int]) -> None:
-        """Add one image pair.
-
-        Args:
-            H_estimated: estimated homography from image 0 to image 1 :math:`(3, 3)`, or ``None`` if it failed.
-            H_true: true homography :math:`(3, 3)`.
-            image_size: ``(H, W)`` of image 0.
-        """
-        self.pairs += 1
-        if H_estimated is None:
-            self.failures += 1
-            return
-        error = corner_error(H_estimated, H_true, image_size)
-        self.error_sum += error
-        self.correct += (error <= torch.tensor(self.thresholds, dtype=torch.float64)).to(self.correct)
-
-    def compute(self) -> dict[str, torch.Tensor]:
-        """Return ``corner_error`` (mean over the estimated pairs, NaN if none), ``accuracy`` :math:`(T,)` and
-        ``failures``."""
-        estimated = self.pairs - self.failures
-        corner = self.error_sum / estimated if estimated > 0 else torch.tensor(math.nan, dtype=torch.float64)
-        return {"corner_error": corner, "accuracy": self.correct / self.pairs.clamp(min=1), "failures": self.failures}
-
-
-class RelativePoseAUC(Metric):
-    """AUC of the relative-pose error at 5, 10 and 20 degrees (LoFTR's MegaDepth-1500 protocol).
-
-    The pose error of a pair is the larger of its rotation and translation-direction errors
-    (:func:`relative_pose_error`); a failed pair (no pose estimated) has an infinite error.
-
-    Args:
-        thresholds: thresholds in degrees.
-        kwargs: passed to :class:`torchmetrics.Metric`.
-    """
-
-    is_differentiable = False
-    higher_is_better = True
-    full_state_update = False
-
-    def __init__(self, thresholds: Sequence[float] = POSE_THRESHOLDS, **kwargs) -> None:
-        super().__init__(**kwargs)
-        self.thresholds = tuple(float(t) for t in thresholds)
-        self.add_state("errors", [], dist_reduce_fx="cat")
-        self.add_state("failures", torch.zeros((), dtype=torch.long), dist_reduce_fx="sum")
-
     def update(
-        self,
-        R_estimated: torch.Tensor | None,
-        t_estimated: torch.Tensor | None,
-        R_true: torch.Tensor,
-        t_true: torch.Tensor,
+        self, points1_matched: torch.Tensor, points1_true: torch.Tensor, valid: torch.Tensor | None = None
     ) -> None:
-        """Add one image pair; pass ``None`` for both estimates when the estimation failed.
-
-        Args:
-            R_estimated: estimated rotation from camera 0 to camera 1 :math:`(3, 3)`, or ``None``.
-            t_estimated: estimated translation :math:`(3,)` or :math:`(3, 1)`, or ``None``.
-            R_true: true rotation :math:`(3, 3)`.
-            t_true: true translation :math:`(3,)` or :math:`(3, 1)`.
-        """
-        if R_estimated is None or t_estimated is None:
-            self.failures += 1
-            error = math.inf
-        else:
-            error = max(relative_pose_error(R_estimated, t_estimated, R_true, t_true))
-        self.errors.append(torch.tensor([error], dtype=torch.float64, device=self.failures.device))
+        """Add one image pair (shapes as in :func:`match_errors`)."""
+        errors = match_errors(points1_matched, points1_true, valid)
+        errors = errors[torch.isfinite(errors)]
+        self.total += matching_accuracy(errors, (self.threshold,))[0].to(self.total)
+        self.pairs += 1
+        self.failures += int(errors.numel() == 0)
 
     def compute(self) -> torch.Tensor:
-        """Return the AUCs :math:`(T,)`."""
-        errors = dim_zero_cat(self.errors) if len(self.errors) else torch.zeros(0, dtype=torch.float64)
-        return pose_auc(errors, self.thresholds)
+        """The mean precision over the pairs, a float64 scalar (0 before any update)."""
+        return self.total / self.pairs.clamp(min=1)

@@ -1,4 +1,8 @@
-"""PNG figures of an evaluation: metric curves (MMA per split, pose accuracy) and match visualisations."""
+"""PNG figures of an evaluation: metric curves (MMA per split, pose accuracy) and match visualisations.
+
+Every figure is drawn on a bare matplotlib ``Figure`` (no pyplot, so no backend is chosen for or taken from the
+caller) and written through :func:`~rdn_kornia.files.atomic_output`.
+"""
 
 from __future__ import annotations
 
@@ -9,38 +13,54 @@ import torch
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 
+from ..files import atomic_output
 from .protocol import MatchExample
 
-__all__ = ["plot_curves", "plot_matches"]
+__all__ = ["Curves", "plot_curves", "plot_curve_panels", "plot_matches"]
+
+Curves = Mapping[str, tuple[Sequence[float], Sequence[float]]]
+"""label → ``(x, y)`` of one line."""
 
 
-def plot_curves(
-    curves: Mapping[str, tuple[Sequence[float], Sequence[float]]],
-    path: str | Path,
-    xlabel: str,
-    ylabel: str,
-    title: str = "",
-) -> Path:
-    """One line per entry of ``curves`` (label → ``(x, y)``), y in [0, 1], written to ``path`` as PNG.
+def _save(figure: Figure, path: str | Path) -> Path:
+    path = Path(path)
+    with atomic_output(path) as partial:
+        figure.savefig(partial, dpi=100, format="png")
+    return path
+
+
+def plot_curve_panels(panels: Mapping[str, Curves], path: str | Path, xlabel: str, ylabel: str) -> Path:
+    """One panel per entry of ``panels`` (title → curves), side by side, y in [0, 1], written to ``path`` as PNG.
 
     Example:
         >>> import tempfile
-        >>> path = plot_curves({"all": ([1, 2, 3], [0.2, 0.5, 0.7])}, Path(tempfile.mkdtemp()) / "mma.png",
-        ...                    "threshold [px]", "MMA")
+        >>> curves = {"rdn": ([1, 2, 3], [0.2, 0.5, 0.7]), "sift": ([1, 2, 3], [0.3, 0.4, 0.6])}
+        >>> path = plot_curve_panels({"v": curves, "i": curves}, Path(tempfile.mkdtemp()) / "mma.png",
+        ...                          "threshold [px]", "MMA")
         >>> path.is_file()
         True
     """
-    # a bare Figure draws to files without pyplot, so no backend is chosen for (or taken from) the caller
-    figure = Figure(figsize=(5, 4))
-    axis = figure.subplots()
-    for label, (x, y) in curves.items():
-        axis.plot(x, y, marker="o", markersize=3, label=label)
-    axis.set(xlabel=xlabel, ylabel=ylabel, title=title, ylim=(0.0, 1.0))
-    axis.grid(alpha=0.3)
-    axis.legend()
+    figure = Figure(figsize=(5 * max(len(panels), 1), 4))
+    axes = figure.subplots(1, max(len(panels), 1), squeeze=False)[0]
+    for axis, (title, curves) in zip(axes, panels.items()):
+        for label, (x, y) in curves.items():
+            axis.plot(x, y, marker="o", markersize=3, label=label)
+        axis.set(xlabel=xlabel, ylabel=ylabel, title=title, ylim=(0.0, 1.0))
+        axis.grid(alpha=0.3)
+        axis.legend()
     figure.tight_layout()
-    figure.savefig(path, dpi=100)
-    return Path(path)
+    return _save(figure, path)
+
+
+def plot_curves(curves: Curves, path: str | Path, xlabel: str, ylabel: str, title: str = "") -> Path:
+    """One line per entry of ``curves`` (label → ``(x, y)``) in one panel, y in [0, 1], written as PNG."""
+    return plot_curve_panels({title: curves}, path, xlabel, ylabel)
+
+
+def _check_image(image: torch.Tensor, name: str) -> torch.Tensor:
+    if image.ndim != 4 or image.shape[:2] != (1, 3):
+        raise ValueError(f"match example {name!r}: images must have shape (1, 3, H, W), got {tuple(image.shape)}")
+    return image[0].float().cpu()
 
 
 def _side_by_side(image0: torch.Tensor, image1: torch.Tensor) -> tuple[torch.Tensor, int]:
@@ -56,15 +76,16 @@ def plot_matches(examples: Sequence[MatchExample], path: str | Path, max_matches
     """Pairs one per row with their matches as lines, correct ones green and wrong ones red, written as PNG.
 
     Args:
-        examples: the pairs to draw.
+        examples: the pairs to draw, images :math:`(1, 3, H, W)`.
         path: the PNG file.
         max_matches: at most this many matches per pair are drawn (evenly spaced), to keep the figure readable.
     """
+    images = [(_check_image(e.image0, e.name), _check_image(e.image1, e.name)) for e in examples]
     rows = max(len(examples), 1)
     figure = Figure(figsize=(10, 4 * rows))
     axes = figure.subplots(rows, 1, squeeze=False)
-    for axis, example in zip(axes[:, 0], examples):
-        canvas, offset = _side_by_side(example.image0.float().cpu(), example.image1.float().cpu())
+    for axis, example, (image0, image1) in zip(axes[:, 0], examples, images):
+        canvas, offset = _side_by_side(image0, image1)
         axis.imshow(canvas.clamp(0.0, 1.0).numpy())
         step = max(1, -(-example.points0.shape[0] // max_matches))
         points0, points1 = example.points0[::step], example.points1[::step]
@@ -78,5 +99,4 @@ def plot_matches(examples: Sequence[MatchExample], path: str | Path, max_matches
         axes[0, 0].text(0.5, 0.5, "no pairs", ha="center", va="center")
         axes[0, 0].axis("off")
     figure.tight_layout()
-    figure.savefig(path, dpi=100)
-    return Path(path)
+    return _save(figure, path)

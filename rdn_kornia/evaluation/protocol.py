@@ -1,15 +1,19 @@
-"""The evaluation loop: features → kornia matcher → kornia geometry → metrics, with a per-pair table.
+"""The evaluation loop: features → kornia matcher → kornia geometry → per-pair scores → summary.
 
-:func:`evaluate_homography` runs the HPatches protocol (D2-Net's MMA, homography accuracy) on any
-:class:`~rdn_kornia.evaluation.datasets.HomographyPair` iterable, :func:`evaluate_relative_pose` the MegaDepth-1500
-protocol (LoFTR's pose AUC) on :class:`~rdn_kornia.evaluation.datasets.PosePair` ones. Both take a
+Each pair is matched once (:func:`~rdn_kornia.matching.match_pair`, timed) and scored once into a frozen
+:class:`HomographyPairScores` or :class:`PosePairScores`, whose :meth:`row` is its line of ``pairs.csv``; the summary
+averages those scores in plain code. :func:`evaluate_homography` runs the HPatches protocol (D2-Net's MMA,
+homography accuracy) on :class:`~rdn_kornia.evaluation.datasets.HomographyPair` iterables, reported for the
+illumination (``i``) and viewpoint (``v``) splits apart and together (``all``); :func:`evaluate_relative_pose` runs
+the MegaDepth-1500 protocol (LoFTR's pose AUC) on :class:`~rdn_kornia.evaluation.datasets.PosePair` ones. Both take a
 :class:`kornia.feature.LocalFeatureMatcher`, so every method goes through the same matcher and geometry.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+import time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -21,7 +25,6 @@ from kornia.geometry.epipolar import (
 )
 from kornia.geometry.linalg import transform_points
 from kornia.geometry.ransac import RANSAC
-from torchmetrics import MeanMetric
 from tqdm import tqdm
 
 from ..data.builtin import builtin_images
@@ -29,19 +32,16 @@ from ..data.homography import sample_homography_pair, seeded_generator
 from ..matching import Matches, Refiner, match_pair
 from .datasets import HomographyPair, PosePair
 from .metrics import (
+    HOMOGRAPHY_THRESHOLDS,
     MMA_THRESHOLDS,
     POSE_THRESHOLDS,
-    FlatRegionCorrectMatches,
-    HomographyAccuracy,
-    MatchCoverage,
-    MeanMatchingAccuracy,
-    RelativePoseAUC,
     corner_error,
     count_flat_region_correct,
     flat_region_mask,
     match_coverage,
     match_errors,
     matching_accuracy,
+    pose_auc,
     relative_pose_error,
 )
 
@@ -49,23 +49,38 @@ __all__ = [
     "CORRECT_THRESHOLD",
     "EPIPOLAR_THRESHOLD",
     "MatchExample",
+    "HomographyPairScores",
+    "PosePairScores",
     "EvaluationResult",
     "reference_pair_accuracy",
     "estimate_homography",
     "estimate_relative_pose",
+    "score_homography_pair",
+    "score_relative_pose_pair",
+    "summarise_homography",
+    "summarise_relative_pose",
     "evaluate_homography",
     "evaluate_relative_pose",
 ]
 
 CORRECT_THRESHOLD = 3.0
-"""Pixels within which a homography match counts as correct (flat-region, coverage, visualisation)."""
+"""Pixels within which a homography match counts as correct (correct, flat-region, coverage, visualisation)."""
 EPIPOLAR_THRESHOLD = 1e-4
 """Squared symmetric epipolar distance in normalised coordinates below which a pose match is correct (LoFTR)."""
 
 
 @dataclass(frozen=True)
 class MatchExample:
-    """A pair kept for the match visualisation: images, matches and which matches are correct."""
+    """A pair kept for the match visualisation.
+
+    Attributes:
+        name: the title of the pair.
+        image0: :math:`(1, 3, H_0, W_0)` in [0, 1].
+        image1: :math:`(1, 3, H_1, W_1)` in [0, 1].
+        points0: image-0 keypoints of the matches :math:`(M, 2)`.
+        points1: image-1 keypoints of the matches :math:`(M, 2)`.
+        correct: which matches are correct :math:`(M,)`.
+    """
 
     name: str
     image0: torch.Tensor
@@ -75,21 +90,128 @@ class MatchExample:
     correct: torch.Tensor
 
 
-@dataclass
+def _finite(value: float) -> float | None:
+    return value if math.isfinite(value) else None
+
+
+@dataclass(frozen=True)
+class HomographyPairScores:
+    """The scores of one homography pair.
+
+    Attributes:
+        name: the pair, ``"<sequence>/1_<k>"``.
+        kind: its split, ``"i"`` or ``"v"``.
+        num_keypoints0: keypoints detected in image 0.
+        num_keypoints1: keypoints detected in image 1.
+        num_matches: matches.
+        mma: matching accuracy at each of :data:`~rdn_kornia.evaluation.metrics.MMA_THRESHOLDS` (matches without a
+            finite ground-truth position left out; 0 without matches).
+        corner_error: mean corner error in pixels of the RANSAC homography, ``None`` when it could not be estimated.
+        correct: matches within :data:`CORRECT_THRESHOLD` pixels.
+        flat_region_correct: correct matches whose image-0 keypoint lies in a flat region of image 0.
+        coverage: fraction of the 32 x 32 cells of image 0 holding a correct match.
+        seconds: time of matching the pair (detection, description, matching, refinement).
+        failed: no match has a finite ground-truth position (MMA 0 at every threshold).
+    """
+
+    name: str
+    kind: str
+    num_keypoints0: int
+    num_keypoints1: int
+    num_matches: int
+    mma: tuple[float, ...]
+    corner_error: float | None
+    correct: int
+    flat_region_correct: int
+    coverage: float
+    seconds: float
+    failed: bool
+
+    def row(self) -> dict[str, object]:
+        """The pair's line of ``pairs.csv``."""
+        return {
+            "pair": self.name,
+            "kind": self.kind,
+            "num_keypoints0": self.num_keypoints0,
+            "num_keypoints1": self.num_keypoints1,
+            "num_matches": self.num_matches,
+            **{f"mma@{t:g}": accuracy for t, accuracy in zip(MMA_THRESHOLDS, self.mma)},
+            "corner_error": self.corner_error,
+            "correct": self.correct,
+            "flat_region_correct": self.flat_region_correct,
+            "coverage": self.coverage,
+            "seconds": self.seconds,
+        }
+
+
+@dataclass(frozen=True)
+class PosePairScores:
+    """The scores of one relative-pose pair.
+
+    Attributes:
+        name: the pair, ``"<scene>/<pair index>"``.
+        scene: the scene-info file stem.
+        num_keypoints0: keypoints detected in image 0.
+        num_keypoints1: keypoints detected in image 1.
+        num_matches: matches.
+        rotation_error: rotation error in degrees, ``inf`` when no pose could be estimated.
+        translation_error: translation-direction error in degrees, ``inf`` when no pose could be estimated.
+        epipolar_precision: fraction of the matches with a squared symmetric epipolar distance below
+            :data:`EPIPOLAR_THRESHOLD` under the true pose (0 without matches).
+        seconds: time of matching the pair.
+    """
+
+    name: str
+    scene: str
+    num_keypoints0: int
+    num_keypoints1: int
+    num_matches: int
+    rotation_error: float
+    translation_error: float
+    epipolar_precision: float
+    seconds: float
+
+    @property
+    def pose_error(self) -> float:
+        """The larger of the two errors (LoFTR's pose error), ``inf`` for a failed pair."""
+        return max(self.rotation_error, self.translation_error)
+
+    def row(self) -> dict[str, object]:
+        """The pair's line of ``pairs.csv`` (``None`` for the errors of a failed pair)."""
+        return {
+            "pair": self.name,
+            "scene": self.scene,
+            "num_keypoints0": self.num_keypoints0,
+            "num_keypoints1": self.num_keypoints1,
+            "num_matches": self.num_matches,
+            "rotation_error": _finite(self.rotation_error),
+            "translation_error": _finite(self.translation_error),
+            "pose_error": _finite(self.pose_error),
+            "epipolar_precision": self.epipolar_precision,
+            "seconds": self.seconds,
+        }
+
+
+@dataclass(frozen=True)
 class EvaluationResult:
     """What an evaluation produces.
 
     Attributes:
-        summary: all metrics, JSON-ready (NaN written as ``None``).
-        rows: one dict per pair, the columns of the per-pair table.
+        summary: all metrics, JSON-ready (NaN and infinity written as ``None``).
+        scores: one :class:`HomographyPairScores` or :class:`PosePairScores` per pair, in order.
         curves: label → ``(x, y)`` of the benchmark's curve (MMA per split, or pose accuracy per threshold).
         examples: the first pairs, for the match visualisation.
     """
 
     summary: dict
-    rows: list[dict]
+    scores: list[HomographyPairScores] | list[PosePairScores]
     curves: dict[str, tuple[list[float], list[float]]]
     examples: list[MatchExample] = field(default_factory=list)
+
+    @property
+    def rows(self) -> list[dict[str, object]]:
+        """The lines of ``pairs.csv``."""
+        return [scores.row() for scores in self.scores]
 
 
 def estimate_homography(
@@ -153,70 +275,179 @@ def estimate_relative_pose(
     return R[0], t[0, :, 0]
 
 
-def _example(pair: HomographyPair | PosePair, matches: Matches, correct: torch.Tensor) -> MatchExample:
-    return MatchExample(pair.name, pair.image0, pair.image1, matches.points0, matches.points1, correct)
+def _mean(values: Sequence[float]) -> float:
+    """Mean of ``values`` added up in order (0 for none)."""
+    return sum(values, 0.0) / len(values) if values else 0.0
 
 
-def _progress(pairs: Iterable, description: str, progress: bool) -> Iterable:
-    return tqdm(pairs, desc=description, total=len(pairs) if hasattr(pairs, "__len__") else None, disable=not progress)
+def _timed_match(
+    matcher: LocalFeatureMatcher, pair: HomographyPair | PosePair, refiner: Refiner | None
+) -> tuple[Matches, float]:
+    start = time.perf_counter()
+    matches = match_pair(matcher, pair.image0, pair.image1, refiner)  # returns on the CPU, so the time is complete
+    return matches, time.perf_counter() - start
 
 
-def _finite(value: float) -> float | None:
-    return value if math.isfinite(value) else None
+def score_homography_pair(
+    pair: HomographyPair, matches: Matches, seconds: float = 0.0, ransac_threshold: float = 3.0
+) -> tuple[HomographyPairScores, torch.Tensor]:
+    """Score the matches of one homography pair against its true homography.
+
+    Args:
+        pair: the pair, images :math:`(1, 3, H, W)`.
+        matches: its matches, see :func:`~rdn_kornia.matching.match_pair`.
+        seconds: the time matching took, recorded in the scores.
+        ransac_threshold: inlier threshold of the homography RANSAC in pixels.
+
+    Returns:
+        The scores, and which matches are correct within :data:`CORRECT_THRESHOLD` pixels :math:`(M,)`.
+    """
+    size0 = tuple(pair.image0.shape[-2:])
+    truth1 = transform_points(pair.H_0to1[None], matches.points0.double()[None])[0]
+    errors = match_errors(matches.points1, truth1)
+    finite = errors[torch.isfinite(errors)]
+    correct = errors <= CORRECT_THRESHOLD
+    H = estimate_homography(matches.points0, matches.points1, ransac_threshold)
+    scores = HomographyPairScores(
+        name=pair.name,
+        kind=pair.kind,
+        num_keypoints0=matches.num_keypoints0,
+        num_keypoints1=matches.num_keypoints1,
+        num_matches=matches.points0.shape[0],
+        mma=tuple(matching_accuracy(finite, MMA_THRESHOLDS).tolist()),
+        corner_error=None if H is None else corner_error(H, pair.H_0to1, size0),
+        correct=int(correct.sum()),
+        flat_region_correct=count_flat_region_correct(matches.points0, correct, flat_region_mask(pair.image0)[0]),
+        coverage=match_coverage(matches.points0, correct, size0),
+        seconds=seconds,
+        failed=finite.numel() == 0,
+    )
+    return scores, correct
 
 
-def _by_threshold(values: torch.Tensor, thresholds: Iterable[float]) -> dict[str, float]:
-    return {f"{threshold:g}": float(value) for threshold, value in zip(thresholds, values)}
-
-
-_HOMOGRAPHY_KEYS = (
+_SPLIT_KEYS = (
     "pairs",
     "mma",
     "homography",
     "num_keypoints",
     "num_matches",
+    "correct",
     "flat_region_correct",
     "coverage",
     "failures",
+    "seconds_per_pair",
 )
 
 
-class _HomographySplit:
-    """The metrics of one HPatches split (``i``, ``v`` or ``all``)."""
+def _summarise_split(scores: Sequence[HomographyPairScores]) -> dict[str, object]:
+    estimated = [s.corner_error for s in scores if s.corner_error is not None]
+    return {
+        "pairs": len(scores),
+        "mma": {f"{t:g}": _mean([s.mma[k] for s in scores]) for k, t in enumerate(MMA_THRESHOLDS)},
+        "homography": {
+            "corner_error": _mean(estimated) if estimated else None,
+            **{f"accuracy@{t:g}": sum(e <= t for e in estimated) / len(scores) for t in HOMOGRAPHY_THRESHOLDS},
+            "failures": len(scores) - len(estimated),
+        },
+        "num_keypoints": _mean([(s.num_keypoints0 + s.num_keypoints1) / 2 for s in scores]),  # per image
+        "num_matches": _mean([s.num_matches for s in scores]),
+        "correct": _mean([s.correct for s in scores]),
+        "flat_region_correct": _mean([s.flat_region_correct for s in scores]),
+        "coverage": _mean([s.coverage for s in scores]),
+        "failures": sum(s.failed for s in scores),
+        "seconds_per_pair": _mean([s.seconds for s in scores]),
+    }
 
-    def __init__(self) -> None:
-        self.mma = MeanMatchingAccuracy(MMA_THRESHOLDS)
-        self.homography = HomographyAccuracy()
-        self.flat_region_correct = FlatRegionCorrectMatches(CORRECT_THRESHOLD)
-        self.coverage = MatchCoverage(CORRECT_THRESHOLD)
-        self.num_keypoints = MeanMetric()
-        self.num_matches = MeanMetric()
 
-    def update(self, pair: HomographyPair, matches: Matches, truth1: torch.Tensor, H: torch.Tensor | None) -> None:
-        size0 = tuple(pair.image0.shape[-2:])
-        self.mma.update(matches.points1, truth1)
-        self.homography.update(H, pair.H_0to1, size0)
-        self.flat_region_correct.update(pair.image0, matches.points0, matches.points1, truth1)
-        self.coverage.update(matches.points0, matches.points1, truth1, size0)
-        self.num_keypoints.update((matches.num_keypoints0 + matches.num_keypoints1) / 2)  # per image
-        self.num_matches.update(matches.points0.shape[0])
+def summarise_homography(scores: Sequence[HomographyPairScores]) -> dict[str, object]:
+    """The summary of a homography benchmark: every metric by split, ``{"mma": {"i": ..., "v": ..., "all": ...}}``.
 
-    def summary(self) -> dict:
-        homography = self.homography.compute()
-        return {
-            "pairs": int(self.mma.pairs),
-            "mma": _by_threshold(self.mma.compute(), self.mma.thresholds),
-            "homography": {
-                "corner_error": _finite(float(homography["corner_error"])),
-                **{f"accuracy@{t:g}": float(a) for t, a in zip(self.homography.thresholds, homography["accuracy"])},
-                "failures": int(homography["failures"]),
-            },
-            "flat_region_correct": float(self.flat_region_correct.compute()),
-            "coverage": float(self.coverage.compute()),
-            "num_keypoints": float(self.num_keypoints.compute()),
-            "num_matches": float(self.num_matches.compute()),
-            "failures": int(self.mma.failures),
-        }
+    The splits are the pairs' kinds (``i``, ``v``) and ``all``; a split without pairs is left out. Every metric
+    is a mean over the split's pairs, except ``pairs`` and the ``failures`` counts; the mean corner error is over
+    the pairs whose homography could be estimated (``None`` if none), and a failed estimation is incorrect at every
+    threshold.
+    """
+    splits = {kind: [s for s in scores if s.kind == kind] for kind in sorted({s.kind for s in scores})}
+    summaries = {name: _summarise_split(split) for name, split in {**splits, "all": list(scores)}.items() if split}
+    return {"protocol": "homography", **{key: {name: s[key] for name, s in summaries.items()} for key in _SPLIT_KEYS}}
+
+
+def score_relative_pose_pair(
+    pair: PosePair, matches: Matches, seconds: float = 0.0, ransac_threshold: float = 0.5
+) -> tuple[PosePairScores, torch.Tensor]:
+    """Score the matches of one calibrated pair against its true relative pose.
+
+    Args:
+        pair: the pair, images :math:`(1, 3, H, W)`.
+        matches: its matches, see :func:`~rdn_kornia.matching.match_pair`.
+        seconds: the time matching took, recorded in the scores.
+        ransac_threshold: RANSAC threshold in pixels (divided by the mean focal length).
+
+    Returns:
+        The scores, and which matches are correct under the true epipolar geometry :math:`(M,)`.
+    """
+    R_true, t_true = pair.T_0to1[:3, :3], pair.T_0to1[:3, 3]
+    pose = estimate_relative_pose(matches.points0, matches.points1, pair.K0, pair.K1, ransac_threshold)
+    errors = (math.inf, math.inf) if pose is None else relative_pose_error(*pose, R_true, t_true)
+    E = essential_from_Rt(torch.eye(3, dtype=R_true.dtype), R_true.new_zeros(3, 1), R_true, t_true[:, None])
+    normalised = [
+        transform_points(torch.linalg.inv(K)[None], points.double()[None])
+        for K, points in ((pair.K0, matches.points0), (pair.K1, matches.points1))
+    ]
+    correct = symmetrical_epipolar_distance(*normalised, E[None])[0] < EPIPOLAR_THRESHOLD
+    scores = PosePairScores(
+        name=pair.name,
+        scene=pair.scene,
+        num_keypoints0=matches.num_keypoints0,
+        num_keypoints1=matches.num_keypoints1,
+        num_matches=matches.points0.shape[0],
+        rotation_error=errors[0],
+        translation_error=errors[1],
+        epipolar_precision=float(correct.double().mean()) if correct.numel() else 0.0,
+        seconds=seconds,
+    )
+    return scores, correct
+
+
+def summarise_relative_pose(scores: Sequence[PosePairScores]) -> dict[str, object]:
+    """The summary of a relative-pose benchmark: pose AUC at 5/10/20 degrees (a failed pair has an infinite
+    error), means over the pairs, and the number of failed pairs."""
+    errors = torch.tensor([s.pose_error for s in scores], dtype=torch.float64)
+    return {
+        "protocol": "relative_pose",
+        "pairs": len(scores),
+        "auc": {f"{t:g}": float(auc) for t, auc in zip(POSE_THRESHOLDS, pose_auc(errors, POSE_THRESHOLDS))},
+        f"epipolar_precision@{EPIPOLAR_THRESHOLD:g}": _mean([s.epipolar_precision for s in scores]),
+        "num_keypoints": _mean([(s.num_keypoints0 + s.num_keypoints1) / 2 for s in scores]),  # per image
+        "num_matches": _mean([s.num_matches for s in scores]),
+        "failures": sum(not math.isfinite(s.pose_error) for s in scores),
+        "seconds_per_pair": _mean([s.seconds for s in scores]),
+    }
+
+
+def _progress(pairs: Iterable, progress: bool) -> Iterable:
+    return tqdm(pairs, desc="pairs", total=len(pairs) if hasattr(pairs, "__len__") else None, disable=not progress)
+
+
+def _evaluate(
+    pairs: Iterable[HomographyPair] | Iterable[PosePair],
+    matcher: LocalFeatureMatcher,
+    score: Callable[[HomographyPair | PosePair, Matches, float], tuple[object, torch.Tensor]],
+    num_examples: int,
+    progress: bool,
+    refiner: Refiner | None,
+) -> tuple[list[object], list[MatchExample]]:
+    """Match and score every pair once; keep the first ``num_examples`` for the visualisation."""
+    scores, examples = [], []
+    for pair in _progress(pairs, progress):
+        matches, seconds = _timed_match(matcher, pair, refiner)
+        pair_scores, correct = score(pair, matches, seconds)
+        scores.append(pair_scores)
+        if len(examples) < num_examples:
+            examples.append(
+                MatchExample(pair.name, pair.image0, pair.image1, matches.points0, matches.points1, correct)
+            )
+    return scores, examples
 
 
 def evaluate_homography(
@@ -229,51 +460,26 @@ def evaluate_homography(
 ) -> EvaluationResult:
     """HPatches protocol on homography pairs: MMA at 1..10 px, homography accuracy, counts, flat-region matches.
 
-    Every metric is reported for the splits ``i``, ``v`` and ``all`` (a split without pairs is left out). A pair
+    Every metric is reported for the splits ``i``, ``v`` and ``all`` (see :func:`summarise_homography`). A pair
     without a match has MMA 0 and is counted as a failure; a pair whose homography cannot be estimated counts as a
     homography failure.
 
     Args:
-        pairs: the pairs, e.g. :class:`~rdn_kornia.evaluation.datasets.HPatchesSequences`.
+        pairs: the pairs, images :math:`(1, 3, H, W)`, e.g. :class:`~rdn_kornia.evaluation.datasets.HPatchesSequences`.
         matcher: a kornia ``LocalFeatureMatcher`` of the method under test.
         ransac_threshold: inlier threshold of the homography RANSAC in pixels.
         num_examples: how many of the first pairs to keep for the match visualisation.
         progress: show a tqdm progress bar.
-        refiner: moves the image-1 keypoints of the matches (see :func:`match_pair`).
+        refiner: moves the image-1 keypoints of the matches (see :func:`~rdn_kornia.matching.match_pair`).
     """
-    splits = {"i": _HomographySplit(), "v": _HomographySplit(), "all": _HomographySplit()}
-    rows, examples = [], []
-    for pair in _progress(pairs, "pairs", progress):
-        matches = match_pair(matcher, pair.image0[None], pair.image1[None], refiner)
-        truth1 = transform_points(pair.H_0to1[None], matches.points0.double()[None])[0]
-        H = estimate_homography(matches.points0, matches.points1, ransac_threshold)
-        for split in (pair.kind, "all"):
-            splits[split].update(pair, matches, truth1, H)
-        errors = match_errors(matches.points1, truth1)
-        correct = errors <= CORRECT_THRESHOLD
-        flat = flat_region_mask(pair.image0)
-        rows.append(
-            {
-                "pair": pair.name,
-                "kind": pair.kind,
-                "num_keypoints0": matches.num_keypoints0,
-                "num_keypoints1": matches.num_keypoints1,
-                "num_matches": matches.points0.shape[0],
-                **{f"mma@{t:g}": float(a) for t, a in zip(MMA_THRESHOLDS, matching_accuracy(errors, MMA_THRESHOLDS))},
-                "corner_error": None if H is None else corner_error(H, pair.H_0to1, tuple(pair.image0.shape[-2:])),
-                "flat_region_correct": count_flat_region_correct(matches.points0, correct, flat),
-                "coverage": match_coverage(matches.points0, correct, tuple(pair.image0.shape[-2:])),
-            }
-        )
-        if len(examples) < num_examples:
-            examples.append(_example(pair, matches, correct))
-    summaries = {name: split.summary() for name, split in splits.items() if split.mma.pairs > 0}
-    summary = {
-        "protocol": "homography",
-        **{key: {name: s[key] for name, s in summaries.items()} for key in _HOMOGRAPHY_KEYS},
-    }
-    curves = {name: (list(MMA_THRESHOLDS), list(s["mma"].values())) for name, s in summaries.items()}
-    return EvaluationResult(summary, rows, curves, examples)
+
+    def score(pair: HomographyPair, matches: Matches, seconds: float) -> tuple[HomographyPairScores, torch.Tensor]:
+        return score_homography_pair(pair, matches, seconds, ransac_threshold)
+
+    scores, examples = _evaluate(pairs, matcher, score, num_examples, progress, refiner)
+    summary = summarise_homography(scores)
+    curves = {split: (list(MMA_THRESHOLDS), list(mma.values())) for split, mma in summary["mma"].items()}
+    return EvaluationResult(summary, scores, curves, examples)
 
 
 def evaluate_relative_pose(
@@ -290,60 +496,21 @@ def evaluate_relative_pose(
     coordinates, correct below :data:`EPIPOLAR_THRESHOLD`, LoFTR's precision).
 
     Args:
-        pairs: the pairs, e.g. :class:`~rdn_kornia.evaluation.datasets.MegaDepth1500`.
+        pairs: the pairs, images :math:`(1, 3, H, W)`, e.g. :class:`~rdn_kornia.evaluation.datasets.MegaDepth1500`.
         matcher: a kornia ``LocalFeatureMatcher`` of the method under test.
         ransac_threshold: RANSAC threshold in pixels (divided by the mean focal length).
         num_examples: how many of the first pairs to keep for the match visualisation.
         progress: show a tqdm progress bar.
-        refiner: moves the image-1 keypoints of the matches (see :func:`match_pair`).
+        refiner: moves the image-1 keypoints of the matches (see :func:`~rdn_kornia.matching.match_pair`).
     """
-    auc = RelativePoseAUC(POSE_THRESHOLDS)
-    precision, num_keypoints, num_matches = MeanMetric(), MeanMetric(), MeanMetric()
-    rows, examples = [], []
-    for pair in _progress(pairs, "pairs", progress):
-        matches = match_pair(matcher, pair.image0[None], pair.image1[None], refiner)
-        R_true, t_true = pair.T_0to1[:3, :3], pair.T_0to1[:3, 3]
-        pose = estimate_relative_pose(matches.points0, matches.points1, pair.K0, pair.K1, ransac_threshold)
-        auc.update(*(pose if pose is not None else (None, None)), R_true, t_true)
-        errors = (math.inf, math.inf) if pose is None else relative_pose_error(*pose, R_true, t_true)
-        E = essential_from_Rt(torch.eye(3, dtype=R_true.dtype), R_true.new_zeros(3, 1), R_true, t_true[:, None])
-        normalised = [
-            transform_points(torch.linalg.inv(K)[None], points.double()[None])
-            for K, points in ((pair.K0, matches.points0), (pair.K1, matches.points1))
-        ]
-        correct = symmetrical_epipolar_distance(*normalised, E[None])[0] < EPIPOLAR_THRESHOLD
-        pair_precision = float(correct.double().mean()) if correct.numel() else 0.0
-        precision.update(pair_precision)
-        num_keypoints.update((matches.num_keypoints0 + matches.num_keypoints1) / 2)
-        num_matches.update(matches.points0.shape[0])
-        rows.append(
-            {
-                "pair": pair.name,
-                "scene": pair.scene,
-                "num_keypoints0": matches.num_keypoints0,
-                "num_keypoints1": matches.num_keypoints1,
-                "num_matches": matches.points0.shape[0],
-                "rotation_error": _finite(errors[0]),
-                "translation_error": _finite(errors[1]),
-                "pose_error": _finite(max(errors)),
-                "epipolar_precision": pair_precision,
-            }
-        )
-        if len(examples) < num_examples:
-            examples.append(_example(pair, matches, correct))
-    pose_errors = [math.inf if row["pose_error"] is None else row["pose_error"] for row in rows]
+
+    def score(pair: PosePair, matches: Matches, seconds: float) -> tuple[PosePairScores, torch.Tensor]:
+        return score_relative_pose_pair(pair, matches, seconds, ransac_threshold)
+
+    scores, examples = _evaluate(pairs, matcher, score, num_examples, progress, refiner)
     degrees = [float(t) for t in range(1, int(max(POSE_THRESHOLDS)) + 1)]
-    summary = {
-        "protocol": "relative_pose",
-        "pairs": len(rows),
-        "auc": _by_threshold(auc.compute(), POSE_THRESHOLDS),
-        f"epipolar_precision@{EPIPOLAR_THRESHOLD:g}": float(precision.compute()) if rows else 0.0,
-        "num_keypoints": float(num_keypoints.compute()) if rows else 0.0,
-        "num_matches": float(num_matches.compute()) if rows else 0.0,
-        "failures": int(auc.failures),
-    }
-    curves = {"pose": (degrees, [sum(e <= d for e in pose_errors) / max(len(rows), 1) for d in degrees])}
-    return EvaluationResult(summary, rows, curves, examples)
+    fractions = [sum(s.pose_error <= d for s in scores) / max(len(scores), 1) for d in degrees]
+    return EvaluationResult(summarise_relative_pose(scores), scores, {"pose": (degrees, fractions)}, examples)
 
 
 def reference_pair_accuracy(

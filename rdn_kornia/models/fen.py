@@ -2,18 +2,41 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["FEN", "load_r2d2_weights"]
+__all__ = ["FEN", "LATTICE_STRIDE", "load_r2d2_weights"]
 
 # ImageNet statistics, as R2D2 normalises its input.
 _RGB_MEAN = (0.485, 0.456, 0.406)
 _RGB_STD = (0.229, 0.224, 0.225)
 _R2D2_HEADS = ("clf.", "sal.")
+
+#: the grid on which :meth:`FEN.lattice` evaluates FEN: pixels ``4 i + 2``, :func:`rdn_kornia.geometry.grid_points`
+#: with stride 4
+LATTICE_STRIDE = 4
+# Each conv of FEN evaluated only where the stride-4 grid (pixels 4i + 2) depends on it, as R2D2's strided L2-Net:
+# (stride, padding, dilation, crop) on the lattice of its input. Convs 1-2 run at every pixel, conv 3 keeps the even
+# pixels (stride-2 lattice, phase 0), conv 4 reads them with dilation 2 / 2, conv 5 keeps every 4th pixel (phase 0),
+# conv 6 reads those with dilation 4 / 4. Conv 7 (2x2, dilation 4, reads x - 2 and x + 2) moves to phase 2: with
+# padding 1 its output j is pixel 4 (j - 1) + 2, so its first row and column are cropped (and any beyond the image,
+# which the dense net never computes and pads with zeros). Convs 8-9 read x -+ 4 and x -+ 8: dilations 2 and 4 on the
+# grid. Every zero padding falls on pixels outside the image, as in the dense net, so the grid values are equal.
+_LATTICE_CONVS = (
+    (1, 1, 1, False),
+    (1, 1, 1, False),
+    (2, 1, 1, False),
+    (1, 1, 1, False),
+    (2, 1, 1, False),
+    (1, 1, 1, False),
+    (1, 1, 1, True),
+    (1, 1, 2, False),
+    (1, 2, 4, False),
+)
 
 
 class FEN(nn.Module):
@@ -23,8 +46,12 @@ class FEN(nn.Module):
     2x2 dilated convs), so an R2D2 checkpoint loads with :func:`load_r2d2_weights`. The output is L2-normalised per
     pixel, as R2D2's descriptor. Receptive field: 51 px.
 
+    :meth:`lattice` evaluates the same net only on the stride-4 grid (the à trous equivalence: R2D2's strided
+    L2-Net with these weights), equal there to :meth:`forward`; :meth:`region` evaluates a window of pixels.
+
     In eval mode an image larger than ``tile_size`` is processed in tiles that overlap by half the receptive field
-    (25 px), which bounds the activation memory by the tile and gives the same output as the whole image at once.
+    (25 px, 28 px for the lattice), which bounds the activation memory by the tile and gives the same output as the
+    whole image at once.
 
     Args:
         mchan: width multiplier; 4 is R2D2's and the paper's.
@@ -38,6 +65,8 @@ class FEN(nn.Module):
     Example:
         >>> FEN(mchan=1)(torch.rand(1, 3, 33, 20)).shape
         torch.Size([1, 128, 33, 20])
+        >>> FEN(mchan=1).lattice(torch.rand(1, 3, 33, 20)).shape  # pixels (4 j + 2, 4 i + 2)
+        torch.Size([1, 128, 8, 5])
     """
 
     receptive_field: int = 51
@@ -80,37 +109,95 @@ class FEN(nn.Module):
         self.register_buffer("rgb_std", torch.tensor(_RGB_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return self._evaluate(image, 1)
+
+    def lattice(self, image: torch.Tensor) -> torch.Tensor:
+        r"""FEN at the stride-4 grid only, :math:`(B, dim, H_g, W_g)` with ``(H_g, W_g) = grid_shape(H, W, 4)``.
+
+        Entry ``[..., i, j]`` is pixel ``(x, y) = (4 j + 2, 4 i + 2)``, so the map flattened row-major follows
+        :func:`rdn_kornia.geometry.grid_points` ``(H, W, 4)``. Equal to ``self(image)[..., 2::4, 2::4]`` in eval mode
+        (in training mode BatchNorm's batch statistics come from fewer pixels).
+        """
+        return self._evaluate(image, LATTICE_STRIDE)
+
+    def region(self, image: torch.Tensor, top: int, bottom: int, left: int, right: int) -> torch.Tensor:
+        """``self(image)[..., top:bottom, left:right]`` from that window and its margin only (eval mode: equal)."""
+        return self._evaluate(image, 1, (top, bottom, left, right))
+
+    def _evaluate(self, image: torch.Tensor, step: int, box: tuple[int, int, int, int] | None = None) -> torch.Tensor:
         if image.shape[1] == 1:
             image = image.expand(-1, 3, -1, -1)
         height, width = image.shape[-2:]
-        if self.training or self.tile_size is None or max(height, width) <= self.tile_size:
-            return self._describe(image)
-        return self._describe_tiled(image, self.tile_size)
+        net = self._describe if step == 1 else self._describe_lattice
+        tile = None if self.training else self.tile_size
+        if box is None and (tile is None or max(height, width) <= tile):
+            return net(image)
+        return self._describe_tiled(image, net, step, box or (0, height, 0, width), tile or max(height, width))
 
     def _describe(self, image: torch.Tensor) -> torch.Tensor:
-        features = self.ops((image - self.rgb_mean) / self.rgb_std)
-        if features.requires_grad:
-            return F.normalize(features, dim=1)
-        # F.normalize's formula in place: no second full-resolution map to allocate (and page in) at inference
-        return features.div_(torch.linalg.vector_norm(features, dim=1, keepdim=True).clamp_min_(1e-12))
+        return _normalize(self.ops((image - self.rgb_mean) / self.rgb_std))
 
-    def _describe_tiled(self, image: torch.Tensor, tile: int) -> torch.Tensor:
-        # zero padding at a tile's edge reaches at most half the receptive field into the tile's output
-        margin = self.receptive_field // 2
+    def _describe_lattice(self, image: torch.Tensor) -> torch.Tensor:
         batch, _, height, width = image.shape
+        rows, columns = _lattice_count(height, LATTICE_STRIDE), _lattice_count(width, LATTICE_STRIDE)
+        if rows == 0 or columns == 0:
+            return image.new_zeros(batch, self.dim, rows, columns)
+        features = (image - self.rgb_mean) / self.rgb_std
+        convs = iter(_LATTICE_CONVS)
+        for module in self.ops:
+            if not isinstance(module, nn.Conv2d):
+                features = module(features)
+                continue
+            stride, padding, dilation, crop = next(convs)
+            features = F.conv2d(features, module.weight, module.bias, stride, padding, dilation)
+            if crop:  # a contiguous map: the next convs run faster on it than on the strided view
+                layout = torch.channels_last if is_channels_last(features) else torch.contiguous_format
+                features = features[..., 1 : rows + 1, 1 : columns + 1].contiguous(memory_format=layout)
+        return _normalize(features)
+
+    def _describe_tiled(
+        self, image: torch.Tensor, net: Callable, step: int, box: tuple[int, int, int, int], tile: int
+    ) -> torch.Tensor:
+        """``net``'s output on the lattice of ``step`` (pixels ``step * n + step // 2``) inside ``box``, by tiles."""
+        # zero padding at a tile's edge reaches at most half the receptive field into the tile's output; margins and
+        # tiles in whole lattice steps keep each tile's lattice on the image's
+        margin = -(-(self.receptive_field // 2) // step) * step
+        tile = -(-tile // step) * step
+        batch, _, height, width = image.shape
+        top, bottom, left, right = box
+
+        def span(start: int, stop: int, size: int, first: int) -> tuple[slice, slice, slice]:
+            """For pixels [start, stop): the image crop with its margin, the entries of its output and of ours."""
+            c0, c1 = max(start - margin, 0), min(stop + margin, size)
+            a, b = _lattice_count(start, step), _lattice_count(stop, step)
+            return slice(c0, c1), slice(a - c0 // step, b - c0 // step), slice(a - first, b - first)
+
         output = None
-        for top in range(0, height, tile):
-            for left in range(0, width, tile):
-                bottom, right = min(top + tile, height), min(left + tile, width)
-                y0, x0 = max(top - margin, 0), max(left - margin, 0)
-                y1, x1 = min(bottom + margin, height), min(right + margin, width)
-                features = self._describe(image[..., y0:y1, x0:x1])
+        row0, column0 = _lattice_count(top, step), _lattice_count(left, step)
+        shape = (_lattice_count(bottom, step) - row0, _lattice_count(right, step) - column0)
+        for y in range(top, bottom, tile):
+            crop_rows, rows, output_rows = span(y, min(y + tile, bottom), height, row0)
+            for x in range(left, right, tile):
+                crop_columns, columns, output_columns = span(x, min(x + tile, right), width, column0)
+                features = net(image[..., crop_rows, crop_columns])
                 if output is None:  # in the tiles' layout: a channels-last net copies rows, not strided pixels
                     layout = torch.channels_last if is_channels_last(features) else torch.contiguous_format
                     like = {"dtype": features.dtype, "device": features.device}
-                    output = torch.empty(batch, self.dim, height, width, memory_format=layout, **like)
-                output[..., top:bottom, left:right] = features[..., top - y0 : bottom - y0, left - x0 : right - x0]
-        return output
+                    output = torch.empty(batch, self.dim, *shape, memory_format=layout, **like)
+                output[..., output_rows, output_columns] = features[..., rows, columns]
+        return image.new_zeros(batch, self.dim, *shape) if output is None else output
+
+
+def _lattice_count(size: int, step: int) -> int:
+    """How many pixels ``step * n + step // 2`` lie below ``size``."""
+    return max(0, (size - step // 2 + step - 1) // step)
+
+
+def _normalize(features: torch.Tensor) -> torch.Tensor:
+    if features.requires_grad:
+        return F.normalize(features, dim=1)
+    # F.normalize's formula in place: no second full-resolution map to allocate (and page in) at inference
+    return features.div_(torch.linalg.vector_norm(features, dim=1, keepdim=True).clamp_min_(1e-12))
 
 
 def is_channels_last(tensor: torch.Tensor) -> bool:

@@ -6,7 +6,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["HFFM", "cell_means", "sample_upsampled"]
+from .fen import LATTICE_STRIDE
+
+__all__ = ["HFFM", "cell_means", "lattice_cell_means", "sample_upsampled", "size_tensor"]
+
+
+def size_tensor(like: torch.Tensor, x: int, y: int) -> torch.Tensor:
+    """``like.new_tensor([x, y])`` that keeps traced / exported sizes symbolic (``new_tensor`` bakes them in)."""
+    return torch.stack([like.new_full((), x), like.new_full((), y)])
 
 
 def sample_upsampled(pooled: torch.Tensor, points: torch.Tensor, height: int, width: int) -> torch.Tensor:
@@ -22,7 +29,7 @@ def sample_upsampled(pooled: torch.Tensor, points: torch.Tensor, height: int, wi
     Returns:
         :math:`(B, C, N, 1)`.
     """
-    scale = points.new_tensor([width, height])
+    scale = size_tensor(points, width, height)
     grid = (2.0 * (points + 0.5) / scale - 1.0).unsqueeze(2)
     return F.grid_sample(pooled, grid, mode="bilinear", padding_mode="border", align_corners=False)
 
@@ -55,6 +62,29 @@ def cell_means(image: torch.Tensor, sizes: tuple[int, ...]) -> dict[int, torch.T
     return means
 
 
+def lattice_cell_means(
+    samples: torch.Tensor, sizes: tuple[int, ...], height: int, width: int
+) -> dict[int, torch.Tensor]:
+    r"""Averages over the ``k x k``-pixel cells of :func:`cell_means`, of the stride-4 grid samples inside each cell.
+
+    Args:
+        samples: a map at the pixels of ``grid_points(height, width, 4)`` (:meth:`FEN.lattice`),
+            :math:`(B, C, \lceil (H - 2) / 4 \rceil, \lceil (W - 2) / 4 \rceil)`, at least one sample.
+        sizes: cell sizes, multiples of 4 (a cell holds ``(k / 4)^2`` samples).
+
+    Returns:
+        :math:`(B, C, \lceil H / k \rceil, \lceil W / k \rceil)` per size; a last partial cell of 1 or 2 pixels
+        holds no sample and repeats the cell before it.
+    """
+    means = cell_means(samples, tuple(size // LATTICE_STRIDE for size in sizes))
+    result = {}
+    for size in sizes:
+        cells = means[size // LATTICE_STRIDE]
+        rows, columns = -(-height // size) - cells.shape[-2], -(-width // size) - cells.shape[-1]
+        result[size] = F.pad(cells, (0, columns, 0, rows), mode="replicate") if rows or columns else cells
+    return result
+
+
 class _ConvBNReLU(nn.Sequential):
     def __init__(self, in_channels: int, out_channels: int) -> None:
         super().__init__(
@@ -67,8 +97,10 @@ class HFFM(nn.Module):
 
     Each branch averages ``d_low`` over ``k x k``-pixel cells anchored at the image origin (a last partial cell
     averages what it covers, so any size from 1 x 1 works), maps it to ``branch_dim`` channels (1x1 conv, BN, ReLU)
-    and is upsampled bilinearly. The fusion of ``concat(d_low, branches)`` is pointwise (1x1 conv, BN, ReLU, 1x1
-    conv), which lets :class:`~rdn_kornia.models.RDN` evaluate it at N keypoints without the full map.
+    and is upsampled bilinearly. With ``lattice`` a cell averages only ``d_low`` at the stride-4 grid points inside
+    it (:func:`lattice_cell_means`), which is all that :meth:`FEN.lattice` computes. The fusion of
+    ``concat(d_low, branches)`` is pointwise (1x1 conv, BN, ReLU, 1x1 conv), which lets
+    :class:`~rdn_kornia.models.RDN` evaluate it at N keypoints without the full map.
 
     ``d_high`` is L2-normalised per pixel, as FEN's ``d_low`` is, so that both halves weigh the same in RDN's 256-D
     descriptor. Without it the unbounded context half dominated the concatenation and training from scratch
@@ -79,6 +111,7 @@ class HFFM(nn.Module):
         pool_sizes: the cell sizes in pixels.
         branch_dim: channels of each branch.
         out_dim: channels of ``d_high``.
+        lattice: pool the stride-4 grid samples of ``d_low`` only; ``pool_sizes`` must then be multiples of 4.
 
     Shape:
         - Input: :math:`(B, in\_dim, H, W)`.
@@ -86,20 +119,41 @@ class HFFM(nn.Module):
     """
 
     def __init__(
-        self, in_dim: int = 128, pool_sizes: tuple[int, ...] = (64, 32, 16, 8), branch_dim: int = 32, out_dim: int = 128
+        self,
+        in_dim: int = 128,
+        pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
+        branch_dim: int = 32,
+        out_dim: int = 128,
+        lattice: bool = False,
     ) -> None:
         super().__init__()
         if not pool_sizes or min(pool_sizes) < 1:
             raise ValueError(f"pool_sizes must be positive cell sizes, got {pool_sizes}")
+        if lattice and any(size % LATTICE_STRIDE for size in pool_sizes):
+            raise ValueError(
+                f"lattice=True pools the stride-4 grid: pool_sizes must be multiples of 4, got {pool_sizes}"
+            )
         self.pool_sizes = tuple(int(size) for size in pool_sizes)
+        self.lattice = lattice
         self.branches = nn.ModuleList(_ConvBNReLU(in_dim, branch_dim) for _ in self.pool_sizes)
         self.fusion = nn.Sequential(
             _ConvBNReLU(in_dim + branch_dim * len(self.pool_sizes), out_dim), nn.Conv2d(out_dim, out_dim, 1)
         )
 
     def pool(self, d_low: torch.Tensor) -> list[torch.Tensor]:
-        """Branch maps at pooled resolution, :math:`(B, branch\\_dim, \\lceil H / k \\rceil, \\lceil W / k \\rceil)`."""
-        means = cell_means(d_low, self.pool_sizes)
+        """Branch maps at pooled resolution, :math:`(B, branch\\_dim, \\lceil H / k \\rceil, \\lceil W / k \\rceil)`,
+        of the dense :math:`(B, in\\_dim, H, W)`."""
+        if self.lattice:
+            grid = LATTICE_STRIDE // 2
+            return self.pool_lattice(d_low[..., grid::LATTICE_STRIDE, grid::LATTICE_STRIDE], *d_low.shape[-2:])
+        return self._branches(cell_means(d_low, self.pool_sizes))
+
+    def pool_lattice(self, samples: torch.Tensor, height: int, width: int) -> list[torch.Tensor]:
+        """:meth:`pool` of ``lattice=True`` from ``d_low`` at the stride-4 grid of an image of ``height`` x ``width``
+        only (:func:`lattice_cell_means`)."""
+        return self._branches(lattice_cell_means(samples, self.pool_sizes, height, width))
+
+    def _branches(self, means: dict[int, torch.Tensor]) -> list[torch.Tensor]:
         return [branch(means[size]) for size, branch in zip(self.pool_sizes, self.branches)]
 
     def fuse(self, features: torch.Tensor) -> torch.Tensor:

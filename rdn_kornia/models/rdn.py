@@ -9,8 +9,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..checks import check_image, check_points
-from .fen import FEN, is_channels_last
-from .hffm import HFFM, sample_upsampled
+from .fen import FEN, LATTICE_STRIDE, is_channels_last
+from .hffm import HFFM, sample_upsampled, size_tensor
 
 __all__ = ["RDN", "RDNMaps", "sample_descriptors"]
 
@@ -28,7 +28,7 @@ def sample_descriptors(dense: torch.Tensor, points: torch.Tensor) -> torch.Tenso
         :math:`(B, N, D)`.
     """
     height, width = dense.shape[-2:]
-    scale = points.new_tensor([max(width - 1, 1), max(height - 1, 1)])
+    scale = size_tensor(points, max(width - 1, 1), max(height - 1, 1))
     grid = (2.0 * points / scale - 1.0).unsqueeze(2)
     samples = F.grid_sample(dense, grid, mode="bilinear", padding_mode="border", align_corners=True)
     return F.normalize(samples.squeeze(-1).transpose(1, 2), dim=-1)
@@ -51,12 +51,23 @@ class RDNMaps(NamedTuple):
     r"""What :meth:`RDN.encode` computes once per image batch and :meth:`RDN.describe` reads at any points.
 
     Attributes:
-        d_low: FEN's unit descriptors :math:`(B, 128, H, W)`.
+        d_low: FEN's unit descriptors :math:`(B, 128, H, W)`, or ``None`` where only ``lattice`` was computed.
         pooled: HFFM's branch maps, one per pool size :math:`(B, 32, \lceil H / k \rceil, \lceil W / k \rceil)`.
+        lattice: FEN at the stride-4 grid only, :math:`(B, 128, H_g, W_g)` (:meth:`FEN.lattice`), when ``d_low`` is
+            ``None``.
+        image: the image :math:`(B, 3, H, W)` when ``d_low`` is ``None``, to run FEN around points off the grid.
     """
 
-    d_low: torch.Tensor
+    d_low: torch.Tensor | None
     pooled: tuple[torch.Tensor, ...]
+    lattice: torch.Tensor | None = None
+    image: torch.Tensor | None = None
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """The image's ``(H, W)``."""
+        height, width = (self.image if self.d_low is None else self.d_low).shape[-2:]
+        return height, width
 
 
 class RDN(nn.Module):
@@ -68,10 +79,16 @@ class RDN(nn.Module):
     four, which needs no sync), so it never materialises the :math:`H \times W \times 256` map.
     :meth:`at_points` is both in one call. At a point all equal :func:`sample_descriptors` of the dense map.
 
+    With ``lattice`` HFFM pools FEN's output at the stride-4 grid points only (``grid_points(H, W, 4)``, pixels
+    ``4 i + 2``; :func:`~rdn_kornia.models.hffm.lattice_cell_means`), in every path. Then :meth:`encode` in eval mode
+    runs FEN only on that grid (:meth:`FEN.lattice`), and :meth:`describe` runs FEN in the window around any points
+    off the grid; in training mode (or with ``dense=True``) FEN runs at every pixel as before.
+
     Args:
         mchan: FEN width multiplier (4 = R2D2 and the paper).
-        pool_sizes: HFFM's pooling cell sizes in pixels.
+        pool_sizes: HFFM's pooling cell sizes in pixels (multiples of 4 with ``lattice``).
         tile_size: FEN's tile side in eval mode (see :class:`FEN`); ``None`` never tiles.
+        lattice: pool the stride-4 grid samples of FEN's output only; images need a side of at least 3 px.
 
     Example:
         >>> rdn = RDN(mchan=1).eval()
@@ -87,16 +104,25 @@ class RDN(nn.Module):
     descriptor_dim: int = 256
 
     def __init__(
-        self, mchan: int = 4, pool_sizes: tuple[int, ...] = (64, 32, 16, 8), tile_size: int | None = 1024
+        self,
+        mchan: int = 4,
+        pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
+        tile_size: int | None = 1024,
+        lattice: bool = False,
     ) -> None:
         super().__init__()
         self.fen = FEN(mchan=mchan, dim=128, tile_size=tile_size)
-        self.hffm = HFFM(in_dim=128, pool_sizes=pool_sizes, out_dim=128)
+        self.hffm = HFFM(in_dim=128, pool_sizes=pool_sizes, out_dim=128, lattice=lattice)
+
+    @property
+    def lattice(self) -> bool:
+        """Whether HFFM pools the stride-4 grid samples only (see the class)."""
+        return self.hffm.lattice
 
     @property
     def config(self) -> dict:
         """The constructor arguments, stored beside the weights."""
-        return {"mchan": self.fen.mchan, "pool_sizes": list(self.hffm.pool_sizes)}
+        return {"mchan": self.fen.mchan, "pool_sizes": list(self.hffm.pool_sizes), "lattice": self.lattice}
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         """Dense descriptors.
@@ -107,22 +133,35 @@ class RDN(nn.Module):
         Returns:
             :math:`(B, 256, H, W)`, unit length along dim 1.
         """
-        check_image(image)
+        self._check_image(image)
         d_low = self.fen(image)
         return F.normalize(torch.cat([d_low, self.hffm(d_low)], dim=1), dim=1)
 
-    def encode(self, image: torch.Tensor) -> RDNMaps:
+    def encode(self, image: torch.Tensor, dense: bool = False) -> RDNMaps:
         """FEN's map and HFFM's pooled branches of an image batch, for :meth:`describe`.
 
         Args:
             image: :math:`(B, 3, H, W)` or :math:`(B, 1, H, W)`, float in [0, 1].
+            dense: with ``lattice``, run FEN at every pixel even in eval mode (for many points off the grid, e.g.
+                refinement windows); without ``lattice`` FEN always does.
         """
-        check_image(image)
-        return self._encode(image)
+        self._check_image(image)
+        return self._encode(image, dense)
 
-    def _encode(self, image: torch.Tensor) -> RDNMaps:
-        d_low = self.fen(image)
-        return RDNMaps(d_low, tuple(self.hffm.pool(d_low)))
+    def _encode(self, image: torch.Tensor, dense: bool) -> RDNMaps:
+        if not self.lattice or dense or self.training:
+            d_low = self.fen(image)
+            return RDNMaps(d_low, tuple(self.hffm.pool(d_low)))
+        lattice = self.fen.lattice(image)
+        return RDNMaps(None, tuple(self.hffm.pool_lattice(lattice, *image.shape[-2:])), lattice, image)
+
+    def _check_image(self, image: torch.Tensor) -> None:
+        check_image(image)
+        if self.lattice and min(image.shape[-2:]) < 3:
+            raise ValueError(
+                f"RDN(lattice=True) pools FEN at the stride-4 grid points (pixels 4 i + 2), and an image side under "
+                f"3 px has none: got {tuple(image.shape[-2:])}"
+            )
 
     def at_points(self, image: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         """Descriptors at sub-pixel points, without the dense map: ``describe(encode(image), points)``.
@@ -134,30 +173,34 @@ class RDN(nn.Module):
         Returns:
             :math:`(B, N, 256)`, equal to ``sample_descriptors(self(image), points)``.
         """
-        check_image(image)
+        self._check_image(image)
         check_points(points, image.shape[0])
         if points.shape[1] == 0:
             return image.new_zeros(image.shape[0], 0, self.descriptor_dim)
-        return self.describe(self._encode(image), points)
+        # with lattice, FEN only on the grid when every point is a grid point, else FEN everywhere at once
+        dense = self.lattice and not bool(points.remainder(LATTICE_STRIDE).eq(LATTICE_STRIDE // 2).all())
+        return self.describe(self._encode(image, dense), points)
 
-    def describe(self, maps: RDNMaps, points: torch.Tensor) -> torch.Tensor:
+    def describe(self, maps: RDNMaps, points: torch.Tensor, all_neighbours: bool = False) -> torch.Tensor:
         """Descriptors at sub-pixel points from :meth:`encode`'s maps (points outside take the border value).
 
         Args:
             maps: ``self.encode(image)``.
             points: ``(x, y)`` in pixels, :math:`(B, N, 2)`.
+            all_neighbours: evaluate all 4 bilinear neighbours of every point, never skipping those of weight 0 (as
+                on other devices than the CPU): no data-dependent shapes, for tracing and export.
 
         Returns:
             :math:`(B, N, 256)`, unit length.
         """
-        d_low_map = maps.d_low
-        check_points(points, d_low_map.shape[0])
+        batch_size = maps.pooled[0].shape[0]
+        check_points(points, batch_size)
         batch, num_points = points.shape[:2]
         if num_points == 0:
-            return d_low_map.new_zeros(batch, 0, self.descriptor_dim)
-        height, width = d_low_map.shape[-2:]
+            return maps.pooled[0].new_zeros(batch, 0, self.descriptor_dim)
+        height, width = maps.size
         # the 4 integer neighbours of each point, clamped as grid_sample's border padding does
-        limit = points.new_tensor([width - 1, height - 1])
+        limit = size_tensor(points, width - 1, height - 1)
         points = torch.minimum(points.clamp(min=0), limit)
         corner0 = torch.minimum(points.floor(), limit)
         wx, wy = (points - corner0).unbind(-1)
@@ -165,15 +208,14 @@ class RDN(nn.Module):
         x0, y0, x1, y1 = corner0[..., 0], corner0[..., 1], corner1[..., 0], corner1[..., 1]
         neighbours = torch.stack([corner0, torch.stack([x1, y0], -1), torch.stack([x0, y1], -1), corner1], dim=2)
         weights = torch.stack([(1 - wx) * (1 - wy), wx * (1 - wy), (1 - wx) * wy, wx * wy], dim=2)
-        if points.device.type == "cpu":  # elsewhere the test would wait for the device; 4 neighbours are cheap there
+        if points.device.type == "cpu" and not all_neighbours:  # elsewhere the test would wait for the device
             # a neighbour that weighs 0 for every point is skipped: grid points are integers and need only their pixel
             used = weights.flatten(0, 1).ne(0).any(0)
             neighbours, weights = neighbours[:, :, used], weights[:, :, used]
         num_used = neighbours.shape[2]
         neighbours = neighbours.reshape(batch, num_used * num_points, 2)
 
-        index = neighbours[..., 1].long() * width + neighbours[..., 0].long()  # exact beyond float32's 2^24
-        d_low = _gather_pixels(d_low_map, index)  # (B, K, 128)
+        d_low = self._d_low_at(maps, neighbours.long())  # (B, K, 128); exact beyond float32's 2^24
         branches = [
             sample_upsampled(cells, neighbours, height, width).squeeze(-1).transpose(1, 2) for cells in maps.pooled
         ]
@@ -185,3 +227,22 @@ class RDN(nn.Module):
             return descriptors
         descriptors = descriptors.reshape(batch, num_points, num_used, self.descriptor_dim)
         return F.normalize((descriptors * weights.unsqueeze(-1)).sum(dim=2), dim=-1)
+
+    def _d_low_at(self, maps: RDNMaps, pixels: torch.Tensor) -> torch.Tensor:
+        """FEN's descriptors :math:`(B, K, 128)` at integer pixels :math:`(B, K, 2)` inside the image."""
+        x, y = pixels.unbind(-1)
+        if maps.d_low is not None:
+            return _gather_pixels(maps.d_low, y * maps.d_low.shape[-1] + x)
+        on_grid = x.remainder(LATTICE_STRIDE).eq(LATTICE_STRIDE // 2) & y.remainder(LATTICE_STRIDE).eq(
+            LATTICE_STRIDE // 2
+        )
+        index = (y // LATTICE_STRIDE) * maps.lattice.shape[-1] + x // LATTICE_STRIDE
+        d_low = _gather_pixels(maps.lattice, index.where(on_grid, 0))
+        if bool(on_grid.all()):
+            return d_low
+        # FEN over the window that holds every pixel off the grid (of any image of the batch)
+        off_x, off_y = x[~on_grid], y[~on_grid]
+        top, bottom, left, right = int(off_y.min()), int(off_y.max()) + 1, int(off_x.min()), int(off_x.max()) + 1
+        window = self.fen.region(maps.image, top, bottom, left, right)
+        index = ((y - top) * (right - left) + x - left).where(~on_grid, 0)
+        return torch.where(on_grid.unsqueeze(-1), d_low, _gather_pixels(window, index))

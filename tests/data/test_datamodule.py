@@ -90,7 +90,7 @@ def fit(
     return {epoch: torch.cat(batches) for epoch, batches in module.seen.items()}, datamodule
 
 
-@pytest.mark.parametrize("num_workers", [0, 1])
+@pytest.mark.parametrize("num_workers", [0, pytest.param(1, marks=pytest.mark.slow)])  # 1: a worker process
 def test_training_pairs_are_redrawn_every_epoch_under_a_trainer(tmp_path, num_workers: int) -> None:
     homographies, datamodule = fit(tmp_path, 2, num_workers)
     assert set(homographies) == {0, 1} and homographies[0].shape == (4, 3, 3)
@@ -99,6 +99,7 @@ def test_training_pairs_are_redrawn_every_epoch_under_a_trainer(tmp_path, num_wo
     assert datamodule.train_set.epoch == 1 and datamodule.val_set.epoch == 0
 
 
+@pytest.mark.slow
 def test_a_resumed_run_draws_the_pairs_of_its_epoch(tmp_path) -> None:
     straight, _ = fit(tmp_path, 2, num_workers=1)
     fit(tmp_path, 1, num_workers=1)

@@ -12,9 +12,9 @@ from rdn_kornia.evaluation.datasets import (
     HPATCHES_LARGE_SEQUENCES,
     HPatchesSequences,
     MegaDepth1500,
-    resize_long_side,
     write_builtin_benchmark,
 )
+from rdn_kornia.image import read_image, resize_max_side
 
 from .layouts import (
     BUILTIN_OPTIONS,
@@ -45,7 +45,7 @@ def test_hpatches_reader_pairs_names_and_homographies(hpatches: Path) -> None:
     assert len(dataset) == 10 and len(HPatchesSequences(hpatches, exclude=())) == 15
     pair = dataset[7]
     assert (pair.name, pair.sequence, pair.kind) == ("v_fixture/1_4", "v_fixture", "v")
-    assert pair.image0.shape == (3, 40, 60) and pair.image0.dtype == torch.float32
+    assert pair.image0.shape == (1, 3, 40, 60) and pair.image0.dtype == torch.float32
     assert torch.allclose(pair.H_0to1, torch.from_numpy(translation(4, 8)))
     assert [p.kind for p in dataset] == ["i"] * 5 + ["v"] * 5
     assert "v_talent" in HPATCHES_LARGE_SEQUENCES and len(HPATCHES_LARGE_SEQUENCES) == 8
@@ -53,9 +53,14 @@ def test_hpatches_reader_pairs_names_and_homographies(hpatches: Path) -> None:
 
 def test_hpatches_reader_rescales_homographies_with_the_images(hpatches: Path) -> None:
     pair = HPatchesSequences(hpatches, max_size=30)[7]  # 60 x 40 -> 30 x 20: half size
-    assert pair.image0.shape == (3, 20, 30)
+    assert pair.image0.shape == (1, 3, 20, 30)
     # pixel centres: x' = (x + 0.5) / 2 - 0.5, so a shift by (4, 8) pixels becomes (2, 4)
     assert torch.allclose(pair.H_0to1, torch.from_numpy(translation(2, 4)), atol=1e-12)
+    # the pixels of read_image(path, max_size), the reader of every command: area interpolation, shrink only
+    full = read_image(hpatches / "v_fixture" / "1.ppm")
+    assert torch.equal(HPatchesSequences(hpatches, max_size=40)[7].image0, resize_max_side(full, 40)[0])
+    assert (pair.image0 - resize_max_side(full, 30)[0]).abs().max() <= 0.5 / 255 + 1e-6  # halved by PIL: 8-bit
+    assert torch.equal(HPatchesSequences(hpatches, max_size=100)[7].image0, full)
 
 
 @pytest.mark.parametrize(
@@ -84,11 +89,11 @@ def test_hpatches_reader_refuses_a_folder_without_sequences(tmp_path: Path) -> N
 
 @pytest.mark.parametrize("pickled", [False, True])
 def test_megadepth1500_reader_in_loftr_format(tmp_path: Path, pickled: bool) -> None:
-    dataset = MegaDepth1500(write_megadepth(tmp_path, pickled=pickled), long_side=40)
+    dataset = MegaDepth1500(write_megadepth(tmp_path, pickled=pickled), max_size=40)
     assert len(dataset) == 2
     pair = dataset[1]
     assert (pair.name, pair.scene) == (f"{MEGADEPTH_SCENE}/1", MEGADEPTH_SCENE)
-    assert pair.image0.shape == (3, 30, 40) and pair.image1.shape == (3, 30, 40)  # 80 x 60 at long side 40
+    assert pair.image0.shape == (1, 3, 30, 40) and pair.image1.shape == (1, 3, 30, 40)  # 80 x 60 at max size 40
     # COLMAP K (corner convention) -> pixel centres (c - 0.5) -> half size: f / 2, (c - 0.5 + 0.5) / 2 - 0.5
     fx, fy, cx, cy = MEGADEPTH_K[0, 0], MEGADEPTH_K[1, 1], MEGADEPTH_K[0, 2], MEGADEPTH_K[1, 2]
     expected_K = torch.tensor([[fx / 2, 0, cx / 2 - 0.5], [0, fy / 2, cy / 2 - 0.5], [0, 0, 1]], dtype=torch.float64)
@@ -109,14 +114,14 @@ def test_megadepth1500_reader_errors_name_the_path(tmp_path: Path) -> None:
         MegaDepth1500(root, scene_info=root / "elsewhere")
 
 
-def test_resize_long_side_maps_pixel_centres() -> None:
-    image = torch.zeros(1, 20, 40)
-    image[0, 10, 20] = 1.0
-    resized, scaling = resize_long_side(image, 80)
-    assert resized.shape == (1, 40, 80)
-    x, y, _ = (scaling @ torch.tensor([20.0, 10.0, 1.0], dtype=torch.float64)).tolist()
-    assert (x, y) == (40.5, 20.5)  # the bright pixel covers output pixels 40..41 and 20..21
-    assert resized[0, 20:22, 40:42].min() == resized.max()
+def test_megadepth1500_max_size_only_shrinks(tmp_path: Path) -> None:
+    """max_size means what it means everywhere: 80 x 60 images stay as they are, and K only changes convention."""
+    pair = MegaDepth1500(write_megadepth(tmp_path), max_size=840)[0]
+    assert pair.image0.shape == (1, 3, 60, 80)
+    expected_K = torch.from_numpy(MEGADEPTH_K).clone()
+    expected_K[:2, 2] -= 0.5
+    assert torch.equal(pair.K0, expected_K)
+    assert MegaDepth1500(tmp_path, max_size=None)[0].image0.shape == (1, 3, 60, 80)
 
 
 def test_builtin_benchmark_layout_content_and_idempotence(builtin_root: Path) -> None:
@@ -124,11 +129,11 @@ def test_builtin_benchmark_layout_content_and_idempotence(builtin_root: Path) ->
     assert dataset.sequences == ["i_builtin_coffee_0", "v_builtin_coffee_0"]
     assert len(dataset) == 10
     for pair in dataset:
-        assert pair.image0.shape == pair.image1.shape == (3, 128, 128)
+        assert pair.image0.shape == pair.image1.shape == (1, 3, 128, 128)
         # the view is the reference seen through H: warp the reference and compare where it has content
-        warped = warp_perspective(pair.image0[None], pair.H_0to1[None].float(), (128, 128), align_corners=True)[0]
+        warped = warp_perspective(pair.image0, pair.H_0to1[None].float(), (128, 128), align_corners=True)[0]
         inside = warp_perspective(torch.ones(1, 1, 128, 128), pair.H_0to1[None].float(), (128, 128))[0, 0] > 0.99
-        a, b = warped[:, inside].flatten(), pair.image1[:, inside].flatten()
+        a, b = warped[:, inside].flatten(), pair.image1[0][:, inside].flatten()
         correlation = torch.corrcoef(torch.stack([a, b]))[0, 1]
         assert inside.float().mean() > 0.2 and correlation > 0.8, (pair.name, float(correlation))
     assert all(torch.allclose(p.H_0to1, torch.eye(3, dtype=torch.float64)) for p in dataset if p.kind == "i")

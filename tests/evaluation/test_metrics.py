@@ -12,15 +12,13 @@ import torch.multiprocessing as mp
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from rdn_kornia.evaluation.metrics import (
-    FlatRegionCorrectMatches,
-    HomographyAccuracy,
-    MatchCoverage,
     MatchingPrecision,
-    MeanMatchingAccuracy,
-    RelativePoseAUC,
     corner_error,
+    count_flat_region_correct,
     flat_region_mask,
     match_coverage,
+    match_errors,
+    matching_accuracy,
     pose_auc,
     relative_pose_error,
 )
@@ -31,62 +29,49 @@ def _grid(n: int = 10) -> torch.Tensor:
     return torch.stack(torch.meshgrid(torch.arange(n) * 7.0, torch.arange(n) * 5.0, indexing="xy"), -1).reshape(-1, 2)
 
 
-def test_mma_of_exact_matches_is_one_at_every_threshold() -> None:
-    points = _grid()
-    mma = MeanMatchingAccuracy()
-    mma.update(points, points.clone())
-    assert torch.equal(mma.compute(), torch.ones(10, dtype=torch.float64))
-    assert int(mma.failures) == 0
-
-
-def test_mma_of_displaced_matches_is_the_exact_fraction_averaged_over_pairs() -> None:
-    truth = _grid(2)  # 4 matches
-    shifts = torch.tensor([0.5, 1.5, 2.5, 6.0])
-    displaced = truth + torch.stack([shifts * 0.6, shifts * 0.8], -1)  # |shift| along a 3-4-5 direction
-    mma = MeanMatchingAccuracy(thresholds=(1.0, 2.0, 3.0, 5.0, 10.0))
-    mma.update(displaced, truth)
-    expected_first = torch.tensor([1 / 4, 2 / 4, 3 / 4, 3 / 4, 1.0], dtype=torch.float64)
-    assert torch.allclose(mma.compute(), expected_first)
-    # a second pair of 8 exact matches: the mean is over pairs (not over the 12 matches)
-    mma.update(_grid(3)[:8], _grid(3)[:8])
-    assert torch.allclose(mma.compute(), (expected_first + 1.0) / 2)
-
-
-def test_mma_of_a_pair_without_matches_is_zero_and_a_failure() -> None:
-    mma = MeanMatchingAccuracy()
-    mma.update(torch.zeros(0, 2), torch.zeros(0, 2))
-    mma.update(_grid(), _grid())
-    assert torch.allclose(mma.compute(), torch.full((10,), 0.5, dtype=torch.float64))
-    assert int(mma.failures) == 1 and int(mma.pairs) == 2
-
-
-def test_mma_drops_matches_without_ground_truth() -> None:
+def test_match_errors_are_distances_and_infinite_without_ground_truth() -> None:
     truth = _grid(2)
-    matched = truth + torch.tensor([[0.0, 0.0], [0.0, 0.0], [50.0, 0.0], [50.0, 0.0]])
-    mma = MeanMatchingAccuracy(thresholds=(3.0,))
-    mma.update(matched, truth, valid=torch.tensor([True, True, True, False]))
-    assert torch.allclose(mma.compute(), torch.tensor([2 / 3], dtype=torch.float64))
+    matched = truth + torch.tensor([[3.0, 4.0], [0.0, 0.0], [0.0, -2.0], [1.0, 1.0]])
+    errors = match_errors(matched, truth, valid=torch.tensor([True, True, True, False]))
+    assert errors.dtype == torch.float64
+    assert errors.tolist() == [5.0, 0.0, 2.0, math.inf]
+    with pytest.raises(ValueError, match=r"\(N, 2\)"):
+        match_errors(matched, truth[:3])
 
 
-def test_matching_precision_is_a_scalar_at_its_threshold() -> None:
+def test_matching_accuracy_is_the_exact_fraction_at_each_threshold() -> None:
+    shifts = torch.tensor([0.5, 1.5, 2.5, 6.0])
+    errors = match_errors(_grid(2) + torch.stack([shifts * 0.6, shifts * 0.8], -1), _grid(2))  # 3-4-5 direction
+    accuracy = matching_accuracy(errors, (1.0, 2.0, 3.0, 5.0, 10.0))
+    assert torch.allclose(accuracy, torch.tensor([1 / 4, 2 / 4, 3 / 4, 3 / 4, 1.0], dtype=torch.float64))
+    assert torch.equal(matching_accuracy(torch.zeros(0), (1.0, 3.0)), torch.zeros(2, dtype=torch.float64))
+    assert matching_accuracy(torch.tensor([math.inf, 0.0]), (3.0,)).tolist() == [0.5]  # no ground truth = wrong
+
+
+def test_matching_precision_averages_over_pairs_and_drops_matches_without_ground_truth() -> None:
     truth = _grid(2)
     precision = MatchingPrecision(3.0)
-    precision.update(truth + torch.tensor([[0.0, 2.9], [3.1, 0.0], [0.0, 0.0], [10.0, 0.0]]), truth)
-    assert precision.compute().ndim == 0
-    assert float(precision.compute()) == pytest.approx(0.5)
+    precision.update(truth + torch.tensor([[0.0, 2.9], [3.1, 0.0], [0.0, 0.0], [10.0, 0.0]]), truth)  # 1/2
+    assert precision.compute().ndim == 0 and float(precision.compute()) == pytest.approx(0.5)
+    matched = truth + torch.tensor([[0.0, 0.0], [0.0, 0.0], [50.0, 0.0], [50.0, 0.0]])
+    precision.update(matched, truth, valid=torch.tensor([True, True, True, False]))  # 2/3, not 2/4
+    assert float(precision.compute()) == pytest.approx((1 / 2 + 2 / 3) / 2)  # a mean over pairs, not matches
+    precision.update(torch.zeros(0, 2), torch.zeros(0, 2))
+    assert float(precision.compute()) == pytest.approx((1 / 2 + 2 / 3) / 3) and int(precision.failures) == 1
 
 
 def test_flat_region_mask_and_flat_correct_matches() -> None:
-    image = torch.full((3, 32, 64), 0.5)
-    image[:, :, 32:] = (torch.arange(32)[None, :] % 2).float() * torch.ones(3, 32, 1)  # stripes on the right
+    image = torch.full((2, 3, 32, 64), 0.5)
+    image[0, :, :, 32:] = (torch.arange(32)[None, :] % 2).float() * torch.ones(3, 32, 1)  # stripes on the right
     flat = flat_region_mask(image)
-    assert flat[:, :24].all() and not flat[:, 36:].any()
+    assert flat.shape == (2, 32, 64) and flat[1].all()  # each image of the batch apart
+    assert flat[0, :, :24].all() and not flat[0, :, 36:].any()
     points0 = torch.tensor([[5.0, 5.0], [10.0, 20.0], [50.0, 10.0], [6.0, 6.0]])
-    truth = points0.clone()
-    matched = truth + torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [9.0, 0.0]])  # the last one is wrong
-    metric = FlatRegionCorrectMatches(threshold=3.0)
-    metric.update(image, points0, matched, truth)
-    assert float(metric.compute()) == 2.0  # two correct in the flat half; the striped one is not flat
+    correct = torch.tensor([True, True, True, False])
+    assert count_flat_region_correct(points0, correct, flat[0]) == 2  # the striped one is not flat
+    assert count_flat_region_correct(points0, correct, flat[1]) == 3
+    with pytest.raises(ValueError, match=r"\(B, 3, H, W\)"):
+        flat_region_mask(image[0])
 
 
 def test_coverage_counts_cells_with_a_correct_match_in_pixel_centre_convention() -> None:
@@ -95,33 +80,17 @@ def test_coverage_counts_cells_with_a_correct_match_in_pixel_centre_convention()
     correct = torch.tensor([True, True, True, False])
     assert match_coverage(points0, correct, (64, 96)) == pytest.approx(3 / 6)
     assert match_coverage(points0[:1], correct[:1], (64, 96)) == pytest.approx(1 / 6)
-    metric = MatchCoverage(threshold=3.0)
-    metric.update(points0, points0 + torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [5.0, 0.0]]), points0, (64, 96))
-    assert float(metric.compute()) == pytest.approx(3 / 6)
+    assert match_coverage(points0[3:], correct[3:], (64, 96)) == 0.0
 
 
 def _homography() -> torch.Tensor:
     return torch.tensor([[0.9, 0.1, 5.0], [-0.05, 1.1, -3.0], [1e-4, 2e-4, 1.0]], dtype=torch.float64)
 
 
-def test_homography_accuracy_of_the_true_homography_is_zero_error() -> None:
-    metric = HomographyAccuracy()
-    metric.update(_homography(), _homography(), (48, 64))
-    result = metric.compute()
-    assert float(result["corner_error"]) == pytest.approx(0.0, abs=1e-9)
-    assert torch.equal(result["accuracy"], torch.ones(3, dtype=torch.float64))
-
-
-def test_homography_accuracy_of_a_shifted_homography_and_of_a_failure() -> None:
+def test_corner_error_of_the_true_and_of_a_shifted_homography() -> None:
+    assert corner_error(_homography(), _homography(), (48, 64)) == pytest.approx(0.0, abs=1e-9)
     shifted = torch.tensor([[1.0, 0.0, 2.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64) @ _homography()
     assert corner_error(shifted, _homography(), (48, 64)) == pytest.approx(2.0)
-    metric = HomographyAccuracy()
-    metric.update(shifted, _homography(), (48, 64))
-    metric.update(None, _homography(), (48, 64))
-    result = metric.compute()
-    assert float(result["corner_error"]) == pytest.approx(2.0)  # the failure is left out of the mean
-    assert torch.allclose(result["accuracy"], torch.tensor([0.0, 0.5, 0.5], dtype=torch.float64))
-    assert int(result["failures"]) == 1
 
 
 def test_ransac_homography_from_exact_correspondences_recovers_it() -> None:
@@ -177,86 +146,39 @@ def _two_views(num_points: int = 200) -> dict[str, torch.Tensor]:
     }
 
 
-def test_relative_pose_auc_on_synthetic_two_view_geometry() -> None:
+def test_essential_matrix_pose_on_synthetic_two_view_geometry_is_accurate() -> None:
     views = _two_views()
     noise = torch.randn(views["points1"].shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
     pose = estimate_relative_pose(views["points0"], views["points1"] + 0.1 * noise, views["K0"], views["K1"])
     assert pose is not None
     rotation_error, translation_error = relative_pose_error(*pose, views["R"], views["t"])
     assert max(rotation_error, translation_error) < 1.0
-    metric = RelativePoseAUC()
-    metric.update(*pose, views["R"], views["t"])
-    metric.update(None, None, views["R"], views["t"])  # a failure: infinite error
-    auc = metric.compute()
-    assert auc[0] > 0.4 and auc[2] > 0.47 and auc[2] <= 0.5
-    assert int(metric.failures) == 1
     assert estimate_relative_pose(views["points0"][:5], views["points1"][:5], views["K0"], views["K1"]) is None
 
 
 # ---- one process vs two (torchmetrics sync over torch.distributed, gloo on localhost) ----
 
 
-def _metrics() -> dict:
-    return {
-        "mma": MeanMatchingAccuracy(),
-        "precision": MatchingPrecision(3.0),
-        "flat": FlatRegionCorrectMatches(),
-        "coverage": MatchCoverage(),
-        "homography": HomographyAccuracy(),
-        "pose": RelativePoseAUC(),
-    }
-
-
-def _pairs(num_pairs: int = 5) -> list[dict]:
+def _pairs(num_pairs: int = 5) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Random pair updates, deliberately with different numbers of matches (and one empty pair)."""
     generator = torch.Generator().manual_seed(0)
     pairs = []
     for index in range(num_pairs):
         count = 0 if index == 2 else 10 + 7 * index
-        points0 = torch.rand(count, 2, generator=generator) * 60
-        truth = points0 + 3
-        matched = truth + torch.randn(count, 2, generator=generator) * 3
-        H = torch.eye(3, dtype=torch.float64)
-        H_estimated = None if index == 3 else H + torch.randn(3, 3, generator=generator, dtype=torch.float64) * 0.01
-        R = axis_angle_to_rotation_matrix(torch.randn(1, 3, generator=generator, dtype=torch.float64) * 0.05)[0]
-        image = torch.rand(3, 48, 64, generator=generator) * (0.05 if index % 2 else 1.0)
-        pairs.append(
-            {
-                "image": image,
-                "points0": points0,
-                "matched": matched,
-                "truth": truth,
-                "H_estimated": H_estimated,
-                "H": H,
-                "R": R,
-                "t": torch.tensor([1.0, 0.1 * index, 0.0], dtype=torch.float64),
-            }
-        )
+        truth = torch.rand(count, 2, generator=generator) * 60
+        pairs.append((truth + torch.randn(count, 2, generator=generator) * 3, truth))
     return pairs
-
-
-def _update(metrics: dict, pair: dict) -> None:
-    metrics["mma"].update(pair["matched"], pair["truth"])
-    metrics["precision"].update(pair["matched"], pair["truth"])
-    metrics["flat"].update(pair["image"], pair["points0"], pair["matched"], pair["truth"])
-    metrics["coverage"].update(pair["points0"], pair["matched"], pair["truth"], (48, 64))
-    metrics["homography"].update(pair["H_estimated"], pair["H"], (48, 64))
-    metrics["pose"].update(torch.eye(3, dtype=torch.float64), pair["t"], pair["R"], pair["t"])
-
-
-def _computed(metrics: dict) -> dict:
-    return {name: metric.compute() for name, metric in metrics.items()}
 
 
 def _sync_worker(rank: int, world_size: int, port: int, out_dir: str) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     dist.init_process_group("gloo", rank=rank, world_size=world_size)
     try:
-        metrics = _metrics()
+        precision = MatchingPrecision(3.0)
         for index, pair in enumerate(_pairs()):
-            if index % world_size == rank:  # ranks get 3 and 2 pairs: uneven list states are gathered too
-                _update(metrics, pair)
-        torch.save(_computed(metrics), Path(out_dir) / f"rank{rank}.pt")
+            if index % world_size == rank:  # ranks get 3 and 2 pairs
+                precision.update(*pair)
+        torch.save(precision.compute(), Path(out_dir) / f"rank{rank}.pt")
     finally:
         dist.destroy_process_group()
 
@@ -267,25 +189,15 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
-def _assert_same(a: object, b: object) -> None:
-    if isinstance(a, dict):
-        assert a.keys() == b.keys()
-        for key in a:
-            _assert_same(a[key], b[key])
-    else:
-        assert torch.allclose(torch.as_tensor(a).double(), torch.as_tensor(b).double(), equal_nan=True), (a, b)
-
-
-def test_metrics_agree_between_one_process_and_two(tmp_path: Path) -> None:
-    single = _metrics()
+@pytest.mark.slow
+def test_matching_precision_agrees_between_one_process_and_two(tmp_path: Path) -> None:
+    single = MatchingPrecision(3.0)
     for pair in _pairs():
-        _update(single, pair)
-    expected = _computed(single)
+        single.update(*pair)
     mp.spawn(_sync_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
     for rank in range(2):
-        _assert_same(torch.load(tmp_path / f"rank{rank}.pt", weights_only=True), expected)
-    # and the split really is partial: one rank alone gives other values
-    alone = _metrics()
+        assert torch.allclose(torch.load(tmp_path / f"rank{rank}.pt", weights_only=True), single.compute())
+    alone = MatchingPrecision(3.0)  # and the split really is partial: one rank alone gives another value
     for pair in _pairs()[::2]:
-        _update(alone, pair)
-    assert not torch.allclose(_computed(alone)["mma"], expected["mma"])
+        alone.update(*pair)
+    assert not torch.allclose(alone.compute(), single.compute())

@@ -1,0 +1,211 @@
+r"""ONNX export of the RDN descriptor network: descriptors at given keypoints, for onnxruntime and other runtimes.
+
+The graph has two inputs and one output, the same values as :meth:`~rdn_kornia.models.RDN.at_points`:
+
+- ``image``: :math:`(1, 3, H, W)` float32 RGB in [0, 1];
+- ``keypoints``: :math:`(1, N, 2)` float32 ``(x, y)`` in pixels, kornia's convention (the top-left pixel centre is
+  ``(0, 0)``); points outside the image take the border value;
+- ``descriptors``: :math:`(1, N, 256)` float32, unit length.
+
+``H``, ``W`` and ``N`` are dynamic axes (``dynamic=False`` fixes ``H`` and ``W``). BatchNorm is folded into the
+convolutions, so the graph is inference only. Every keypoint is interpolated from its 4 bilinear neighbours (the
+PyTorch CPU path skips neighbours of zero weight, a data-dependent branch that a static graph cannot hold; the values
+are the same).
+
+What stays in Python (or in the host application):
+
+- the keypoints: RDN's detector is a grid, pixel ``stride * i + stride // 2`` (:func:`rdn_kornia.geometry.grid_points`,
+  or :class:`~rdn_kornia.feature.DenseGridDetector` for ``border`` and ``max_keypoints``);
+- reading and resizing the image, grey to RGB (repeat the channel), a batch of several images (one run per image),
+  an empty keypoint set (``N = 0``), and the input checks of :func:`rdn_kornia.checks.check_image`;
+- tiling: :class:`~rdn_kornia.models.FEN` tiles large images in Python; the graph never tiles, so its activation
+  memory grows with ``H * W``;
+- bfloat16: the graph computes in float32 whatever the descriptor's ``bf16`` flag;
+- matching (e.g. kornia's ``DescriptorMatcher("mnn")``, :func:`rdn_kornia.matching.descriptor_matcher`) and any
+  refinement or geometric verification.
+
+Example (needs the ``onnx`` extra: ``onnx``, ``onnxscript``, ``onnxruntime``)::
+
+    import onnxruntime
+    import torch
+    from kornia.feature import DescriptorMatcher
+
+    from rdn_kornia import RDNFeature
+    from rdn_kornia.geometry import grid_points
+    from rdn_kornia.onnx_export import export_onnx
+
+    export_onnx(RDNFeature.from_pretrained(), "rdn.onnx")  # or: rdn-kornia export-onnx --output rdn.onnx
+    session = onnxruntime.InferenceSession("rdn.onnx", providers=["CPUExecutionProvider"])
+
+    def describe(image):  # (1, 3, H, W) in [0, 1] -> keypoints (N, 2), descriptors (N, 256)
+        keypoints = grid_points(*image.shape[-2:], stride=4)
+        inputs = {"image": image.numpy(), "keypoints": keypoints[None].numpy()}
+        (descriptors,) = session.run(["descriptors"], inputs)
+        return keypoints, torch.from_numpy(descriptors[0])
+
+    (points0, descs0), (points1, descs1) = describe(image0), describe(image1)
+    distances, index = DescriptorMatcher("mnn")(descs0, descs1)
+    matches0, matches1 = points0[index[:, 0]], points1[index[:, 1]]
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import logging
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from kornia.feature import LocalFeature
+from torch import nn
+
+from .feature import RDNDescriptor
+from .files import atomic_output, refuse_existing
+from .models import RDN, optimize_for_inference
+
+__all__ = ["INPUT_NAMES", "OUTPUT_NAMES", "export_onnx"]
+
+INPUT_NAMES = ("image", "keypoints")
+OUTPUT_NAMES = ("descriptors",)
+_REQUIRED = ("onnx", "onnxscript")
+_MIN_OPSET = 18  # torch.onnx's exporter writes no lower opset (and GridSample needs 16)
+
+
+def export_onnx(
+    descriptor_or_feature: nn.Module,
+    path: str | Path,
+    height: int = 480,
+    width: int = 640,
+    *,
+    dynamic: bool = True,
+    opset: int | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write the ONNX graph ``(image, keypoints) -> descriptors`` of an RDN network to ``path`` (see the module).
+
+    Args:
+        descriptor_or_feature: an :class:`~rdn_kornia.RDNFeature` (or another kornia ``LocalFeature`` around an
+            :class:`~rdn_kornia.RDNDescriptor`), an ``RDNDescriptor`` or an :class:`~rdn_kornia.models.RDN`; it is
+            not modified (a BatchNorm-folded copy is exported).
+        path: the ``.onnx`` file, written in one step (:func:`~rdn_kornia.files.atomic_output`), weights inside.
+        height: image height of the example input, and of the graph when not ``dynamic``.
+        width: image width, likewise.
+        dynamic: ``H``, ``W`` and ``N`` dynamic; ``False`` fixes the image to ``height`` x ``width`` (``N`` stays
+            dynamic).
+        opset: the ONNX opset, at least 18; ``None`` is the exporter's default.
+        overwrite: replace an existing ``path``.
+
+    Returns:
+        ``path``.
+
+    Raises:
+        FileExistsError: ``path`` exists and not ``overwrite``.
+        ValueError: ``height`` or ``width`` below 2, or ``opset`` below 18.
+        TypeError: the module holds no RDN.
+        ImportError: ``onnx`` or ``onnxscript`` is not installed.
+    """
+    path = refuse_existing(path, overwrite)
+    if height < 2 or width < 2:  # the exporter takes a size of 1 for a static one
+        raise ValueError(f"height and width must be >= 2, got {height} x {width}")
+    if opset is not None and opset < _MIN_OPSET:
+        raise ValueError(f"opset must be >= {_MIN_OPSET} (the lowest the torch.onnx exporter writes), got {opset}")
+    missing = [name for name in _REQUIRED if importlib.util.find_spec(name) is None]
+    if missing:
+        raise ImportError(f"ONNX export needs {', '.join(missing)}: pip install 'rdn-kornia[onnx]'")
+    rdn = _find_rdn(descriptor_or_feature)
+    image = torch.rand(1, 3, height, width)
+    keypoints = torch.rand(1, 16, 2) * torch.tensor([width - 1.0, height - 1.0])  # N > 1: not a static size
+    size = {2: torch.export.Dim("height"), 3: torch.export.Dim("width")} if dynamic else {}
+    shapes = {"image": size, "keypoints": {1: torch.export.Dim("num_keypoints")}}  # in the order of the inputs
+    with torch.no_grad(), _quiet_exporter():
+        program = torch.onnx.export(
+            _PointDescriber(rdn).eval(),
+            (image, keypoints),
+            input_names=list(INPUT_NAMES),
+            output_names=list(OUTPUT_NAMES),
+            opset_version=opset,
+            dynamic_shapes=shapes,
+            dynamo=True,
+            verbose=False,
+        )
+    program.model.metadata_props["rdn_kornia.config"] = json.dumps(rdn.config)
+    with atomic_output(path) as partial:
+        program.save(partial, external_data=False)
+    return path
+
+
+@contextmanager
+def _quiet_exporter() -> Iterator[None]:
+    """Mute the exporter's notes that concern neither RDN nor the user (torchvision's ops, torch's own deprecations)."""
+    logger = logging.getLogger("torch.onnx._internal.exporter._registration")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*LeafSpec", category=FutureWarning)
+            yield
+    finally:
+        logger.setLevel(level)
+
+
+def _find_rdn(module: nn.Module) -> RDN:
+    if isinstance(module, LocalFeature):
+        module = module.descriptor
+    if isinstance(module, RDNDescriptor):
+        module = module.rdn
+    if not isinstance(module, RDN):
+        raise TypeError(f"export_onnx needs an RDNFeature, RDNDescriptor or RDN, got {type(module).__name__}")
+    return module
+
+
+def _size_tensor(like: torch.Tensor, x: int, y: int) -> torch.Tensor:
+    """``tensor([x, y])`` that keeps symbolic sizes symbolic in an exported graph (``new_tensor`` bakes them in)."""
+    return torch.stack([like.new_full((), x), like.new_full((), y)])
+
+
+class _PointDescriber(nn.Module):
+    """:meth:`RDN.at_points` as one static graph: no tiling, pooling without data-dependent shapes, 4 neighbours.
+
+    Holds a BatchNorm-folded copy of ``rdn``.
+    """
+
+    def __init__(self, rdn: RDN) -> None:
+        super().__init__()
+        self.rdn = optimize_for_inference(rdn).cpu()
+        self.rdn.fen.tile_size = None
+
+    def forward(self, image: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
+        d_low_map = self.rdn.fen(image)
+        batch, channels, height, width = d_low_map.shape
+        num_points = keypoints.shape[1]
+        # the 4 integer neighbours of each point, clamped as grid_sample's border padding does
+        limit = _size_tensor(keypoints, width - 1, height - 1)
+        points = torch.minimum(keypoints.clamp(min=0), limit)
+        corner0 = torch.minimum(points.floor(), limit)
+        wx, wy = (points - corner0).unbind(-1)
+        corner1 = torch.minimum(corner0 + 1, limit)
+        x0, y0, x1, y1 = corner0[..., 0], corner0[..., 1], corner1[..., 0], corner1[..., 1]
+        neighbours = torch.stack([corner0, torch.stack([x1, y0], -1), torch.stack([x0, y1], -1), corner1], dim=2)
+        neighbours = neighbours.reshape(batch, 4 * num_points, 2)
+        weights = torch.stack([(1 - wx) * (1 - wy), wx * (1 - wy), (1 - wx) * wy, wx * wy], dim=2)
+
+        index = neighbours[..., 1].long() * width + neighbours[..., 0].long()
+        d_low = torch.gather(d_low_map.flatten(2), 2, index.unsqueeze(1).expand(-1, channels, -1)).transpose(1, 2)
+        # HFFM's cells (its pool() reuses finer cell sums, which ties the sizes in ways the exporter cannot solve)
+        hffm = self.rdn.hffm
+        cells = [F.avg_pool2d(d_low_map, size, size, ceil_mode=True) for size in hffm.pool_sizes]
+        # HFFM's bilinear upsampling (align_corners=False) read at the neighbours
+        grid = (2.0 * (neighbours + 0.5) / _size_tensor(neighbours, width, height) - 1.0).unsqueeze(2)
+        branches = [
+            F.grid_sample(branch(means), grid, mode="bilinear", padding_mode="border", align_corners=False)
+            for means, branch in zip(cells, hffm.branches)
+        ]
+        features = torch.cat([d_low.transpose(1, 2).unsqueeze(-1), *branches], dim=1)  # (B, C, 4N, 1)
+        d_high = hffm.fuse(features).squeeze(-1).transpose(1, 2)
+        descriptors = F.normalize(torch.cat([d_low, d_high], dim=-1), dim=-1)
+        descriptors = descriptors.reshape(batch, num_points, 4, -1)
+        return F.normalize((descriptors * weights.unsqueeze(-1)).sum(dim=2), dim=-1)

@@ -1,0 +1,188 @@
+"""``rdn-kornia fit`` / ``validate`` / ``test`` / ``predict``: every config, the shared defaults, DDP, resume, the
+no-overwrite rule and crash-safe checkpoints (small sizes throughout)."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from rdn_kornia.cli import main
+from rdn_kornia.training import ADAM, STEP_LR, AtomicCheckpointIO, RDNLightningCLI
+from tests.data.conftest import write_plane_scene
+
+CONF = Path(__file__).parents[1] / "conf"
+CONFIGS = sorted(CONF.glob("rdn_*.yaml")) + [CONF / "quickstart.yaml"]
+TINY = ["--model.mchan=1", "--data.init_args.crop_size=64", "--model.min_correspondences=16"]
+
+
+def megadepth_fixture(root: Path) -> list[str]:
+    """A two-camera D2-Net-layout scene under ``root`` and the arguments that point the MegaDepth config at it."""
+    write_plane_scene(root, name="0000")
+    (root / "scenes.txt").write_text("0000\n")
+    return [
+        f"--data.init_args.root={root}",
+        f"--data.init_args.train_scenes={root / 'scenes.txt'}",
+        f"--data.init_args.val_scenes={root / 'scenes.txt'}",
+        "--data.init_args.num_workers=0",
+        "--data.init_args.min_overlap=0.0",
+    ]
+
+
+def config_args(config: Path, tmp_path: Path) -> list[str]:
+    args = ["--config", str(config), f"--trainer.default_root_dir={tmp_path / 'run'}", *TINY]
+    if "megadepth" in config.name:
+        args += megadepth_fixture(tmp_path / "megadepth")
+    return args
+
+
+def quickstart(tmp_path: Path, *extra: str) -> list[str]:
+    return [
+        "fit",
+        "--config",
+        str(CONF / "quickstart.yaml"),
+        f"--trainer.default_root_dir={tmp_path / 'run'}",
+        *TINY,
+        "--data.init_args.train_pairs=4",
+        "--data.init_args.val_pairs=2",
+        *extra,
+    ]
+
+
+def metrics(tmp_path: Path, version: int = 0) -> list[dict[str, str]]:
+    with open(tmp_path / "run" / "csv" / f"version_{version}" / "metrics.csv") as file:
+        return list(csv.DictReader(file))
+
+
+def test_configs_share_the_cli_defaults_and_change_only_what_differs(tmp_path):
+    """Without an optimizer in the YAML the model gets Adam at 1e-3 and StepLR(10, 0.5); quickstart's one-line
+    ``lr_scheduler`` block changes the step only; checkpoints keep ``last.ckpt`` and the best ``val/precision``."""
+    builtin = RDNLightningCLI(args=config_args(CONF / "rdn_builtin.yaml", tmp_path), run=False)
+    assert builtin.model.hparams.optimizer["class_path"] == ADAM["class_path"]
+    assert builtin.model.hparams.optimizer["init_args"]["lr"] == ADAM["init_args"]["lr"]
+    schedule = builtin.model.hparams.lr_scheduler
+    assert schedule["class_path"] == STEP_LR["class_path"]
+    assert {key: schedule["init_args"][key] for key in STEP_LR["init_args"]} == STEP_LR["init_args"]
+    quick = RDNLightningCLI(args=quickstart(tmp_path, "--optimizer=SGD", "--optimizer.lr=0.1")[1:], run=False)
+    assert quick.model.hparams.optimizer["class_path"] == "torch.optim.SGD"
+    assert quick.model.hparams.lr_scheduler["init_args"]["step_size"] == 1
+    assert quick.model.hparams.loss_stride == quick.datamodule.hparams.loss_stride
+    checkpoint = quick.trainer.checkpoint_callback
+    assert checkpoint.save_last is True and checkpoint.monitor == "val/precision" and checkpoint.mode == "max"
+    assert isinstance(quick.trainer.strategy.checkpoint_io, AtomicCheckpointIO)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda path: path.stem)
+def test_every_config_runs_fast_dev_run(config, tmp_path):
+    main(["fit", *config_args(config, tmp_path), "--trainer.fast_dev_run=true"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("command", ["validate", "test", "predict"])
+def test_other_lightning_commands_run_from_a_config(command, tmp_path):
+    main([command, *quickstart(tmp_path)[1:], "--trainer.fast_dev_run=true"])
+
+
+@pytest.mark.slow
+def test_fit_with_another_threshold_and_schedule_from_the_command_line(tmp_path):
+    """The best checkpoint follows ``val/precision`` at any threshold; the learning rate follows ``lr_scheduler``."""
+    main(quickstart(tmp_path, "--trainer.max_epochs=2", "--model.precision_threshold=5", "--lr_scheduler.gamma=0.1"))
+    rows = metrics(tmp_path)
+    assert [float(r["lr-Adam"]) for r in rows if r.get("lr-Adam")] == pytest.approx([1e-3, 1e-4])
+    assert all(0.0 <= float(r["val/precision"]) <= 1.0 for r in rows if r.get("val/precision"))
+    names = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
+    assert "last.ckpt" in names and any(name.startswith("epoch=") for name in names)
+    assert torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", weights_only=True)["hyper_parameters"][
+        "precision_threshold"
+    ] == pytest.approx(5.0)
+
+
+@pytest.mark.slow
+def test_resume_from_last_continues_the_step_count(tmp_path):
+    main(quickstart(tmp_path, "--trainer.max_epochs=1"))
+    last = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    first = torch.load(last, weights_only=True)
+    assert first["global_step"] == 2 and first["epoch"] == 0
+    main(quickstart(tmp_path, "--trainer.max_epochs=2", "--ckpt_path=last"))
+    second = torch.load(last, weights_only=True)
+    assert second["global_step"] == 4 and second["epoch"] == 1
+    assert second["optimizer_states"][0]["state"]  # Adam moments carried over
+    assert second["lr_schedulers"][0]["last_epoch"] == 2
+    # each run logs into its own folder
+    assert sorted(p.name for p in (tmp_path / "run" / "csv").iterdir()) == ["version_0", "version_1"]
+
+
+@pytest.mark.slow
+def test_new_run_refuses_to_overwrite_checkpoints(tmp_path, capsys):
+    main(quickstart(tmp_path, "--trainer.max_epochs=1"))
+    before = (tmp_path / "run" / "checkpoints" / "last.ckpt").read_bytes()
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        main(quickstart(tmp_path, "--trainer.max_epochs=1"))
+    error = capsys.readouterr().err.strip()
+    assert exit_info.value.code == 2 and error.startswith("error: ") and "earlier run" in error and "\n" not in error
+    assert (tmp_path / "run" / "checkpoints" / "last.ckpt").read_bytes() == before
+
+
+@pytest.mark.slow
+def test_two_process_ddp_fit(tmp_path):
+    args = quickstart(
+        tmp_path, "--trainer.max_epochs=1", "--trainer.strategy=ddp", "--trainer.devices=2", "--trainer.accelerator=cpu"
+    )
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(
+        [sys.executable, "-m", "rdn_kornia.cli", *args], capture_output=True, text=True, timeout=300, env=env
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "args parameter" not in result.stderr  # LightningCLI's warning about args and sys.argv is silenced
+    checkpoint = torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", weights_only=True)
+    assert checkpoint["global_step"] == 1  # 4 pairs, batch 2, split over 2 processes
+
+
+def test_a_failed_checkpoint_write_leaves_the_previous_one_whole(tmp_path, monkeypatch):
+    io, path = AtomicCheckpointIO(), tmp_path / "last.ckpt"
+    io.save_checkpoint({"global_step": 1}, path)
+
+    def torch_save_that_fails_halfway(obj, file):
+        Path(file).write_bytes(b"PK\x03\x04 half a checkpoint")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", torch_save_that_fails_halfway)
+    with pytest.raises(OSError, match="disk full"):
+        io.save_checkpoint({"global_step": 2}, path)
+    assert torch.load(path, weights_only=True) == {"global_step": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]  # no partial file left
+
+
+KILLED_WRITER = """
+import os, signal, sys, torch
+from rdn_kornia.training import AtomicCheckpointIO
+
+io, path = AtomicCheckpointIO(), sys.argv[1]
+io.save_checkpoint({"global_step": 1, "weights": torch.ones(1000)}, path)
+real_save = torch.save
+
+def save_then_die(obj, file):
+    real_save(obj, file)
+    with open(file, "r+b") as handle:  # as if the process died half-way through the write
+        handle.truncate(os.path.getsize(file) // 2)
+    os.kill(os.getpid(), signal.SIGKILL)
+
+torch.save = save_then_die
+io.save_checkpoint({"global_step": 2, "weights": torch.zeros(1000)}, path)
+"""
+
+
+@pytest.mark.slow
+def test_sigkill_while_writing_last_ckpt_leaves_the_previous_one_readable(tmp_path):
+    path = tmp_path / "last.ckpt"
+    result = subprocess.run([sys.executable, "-c", textwrap.dedent(KILLED_WRITER), str(path)], timeout=120)
+    assert result.returncode == -signal.SIGKILL
+    checkpoint = torch.load(path, weights_only=True)
+    assert checkpoint["global_step"] == 1 and torch.equal(checkpoint["weights"], torch.ones(1000))
