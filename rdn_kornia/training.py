@@ -30,7 +30,7 @@ from .files import atomic_output
 from .geometry import grid_points
 from .losses import TripletMarginRankingLoss
 from .models import RDN, load_r2d2_weights
-from .weights import read_checkpoint
+from .weights import load_rdn, read_checkpoint
 
 __all__ = [
     "ADAM",
@@ -62,6 +62,9 @@ class RDNTraining(L.LightningModule):
         pool_sizes: HFFM's pooling cell sizes.
         lattice: HFFM pools FEN's stride-4 grid samples only, so that inference runs FEN on that grid alone
             (:class:`~rdn_kornia.models.RDN`); training still runs FEN at every pixel.
+        init_weights: RDN weights to start from (a shipped name such as ``"builtin"``, or a file of this library):
+            fine-tuning; their ``mchan`` and ``pool_sizes`` must be this model's (``lattice`` may differ: the same
+            parameters, another pooling).
         r2d2_weights: an R2D2 checkpoint to initialise FEN from (the paper's recipe).
         freeze_fen: train HFFM only; FEN also keeps its BatchNorm statistics.
         margin: the triplet margin.
@@ -84,6 +87,7 @@ class RDNTraining(L.LightningModule):
         mchan: int = 4,
         pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
         lattice: bool = False,
+        init_weights: str | None = None,
         r2d2_weights: str | None = None,
         freeze_fen: bool = False,
         margin: float = 1.0,
@@ -102,6 +106,11 @@ class RDNTraining(L.LightningModule):
         _check_optimizer(optimizer or ADAM, lr_scheduler or STEP_LR)
         self.save_hyperparameters()
         self.rdn = RDN(mchan=mchan, pool_sizes=tuple(pool_sizes), lattice=lattice)
+        if init_weights is not None:
+            start = load_rdn(init_weights)
+            if {**start.config, "lattice": lattice} != self.rdn.config:
+                raise ValueError(f"init_weights {init_weights} hold {start.config}, this model is {self.rdn.config}")
+            self.rdn.load_state_dict(start.state_dict())
         if r2d2_weights is not None:
             load_r2d2_weights(self.rdn.fen, r2d2_weights)
         if freeze_fen:

@@ -67,3 +67,14 @@ def test_r2d2_initialisation(tmp_path, r2d2_state_dict):
 def test_bad_options_are_refused_at_construction(options, named):
     with pytest.raises(ValueError, match=named):
         RDNTraining(**{"mchan": 1, **options})
+
+
+def test_fine_tuning_starts_from_the_given_weights_with_another_pooling():
+    from rdn_kornia.weights import load_rdn
+
+    module = RDNTraining(mchan=1, lattice=True, init_weights="builtin")
+    shipped = load_rdn("builtin")
+    assert module.rdn.config["lattice"] and not shipped.config["lattice"]
+    assert all(torch.equal(a, b) for a, b in zip(module.rdn.state_dict().values(), shipped.state_dict().values()))
+    with pytest.raises(ValueError, match="init_weights builtin hold"):
+        RDNTraining(mchan=2, init_weights="builtin")

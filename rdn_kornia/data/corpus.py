@@ -34,7 +34,9 @@ from ..files import atomic_output
 __all__ = [
     "CORPUS_SOURCES",
     "build_corpus",
+    "corpus_images",
     "find_duplicates",
+    "is_corpus",
     "load_sources",
     "picture_signature",
     "read_manifest",
@@ -349,6 +351,23 @@ def build_corpus(
     with atomic_output(path) as partial:
         partial.write_text(json.dumps(manifest, indent=1) + "\n")
     return path
+
+
+def is_corpus(folder: str | Path) -> bool:
+    """Whether ``folder`` is a built corpus (it holds the manifest)."""
+    return (Path(folder) / _MANIFEST).is_file()
+
+
+def corpus_images(corpus_dir: str | Path, kinds: tuple[str, ...] = ("photo",)) -> list[Path]:
+    """The train-split images of a built corpus of the given kinds (``"photo"``, ``"rendering"``), sorted by id.
+
+    Test and reserved photos are never returned: the real-photo and built-in benchmarks are made of them.
+    """
+    images = read_manifest(corpus_dir)["images"]
+    chosen = sorted(
+        (image for image in images if image["split"] == "train" and image["kind"] in kinds), key=lambda i: i["id"]
+    )
+    return [Path(corpus_dir) / image["path"] for image in chosen]
 
 
 def read_manifest(corpus_dir: str | Path) -> dict:

@@ -22,6 +22,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from ..image import image_size
 from .builtin import builtin_images
+from .corpus import corpus_images, is_corpus
 from .homography import HomographyPairDataset, list_images
 from .megadepth import MegaDepthPairDataset
 
@@ -137,7 +138,9 @@ class HomographyDataModule(_PairDataModule):
 
     Without ``image_dir`` it uses the built-in photos' fixed split (:mod:`rdn_kornia.data.builtin`). With a folder,
     its images (found recursively) are split once: ``val_fraction`` of them, evenly spaced in sorted order, are
-    the validation images, the others train.
+    the validation images, the others train. A corpus folder (``rdn-kornia corpus``, :mod:`rdn_kornia.data.corpus`)
+    gives only its train-split photographs (:func:`~rdn_kornia.data.corpus.corpus_images`): its test photos, which
+    the real-photo benchmark is made of, are never trained or validated on.
 
     Args:
         image_dir: a folder of photos, or ``None`` for the built-in photos.
@@ -189,7 +192,7 @@ class HomographyDataModule(_PairDataModule):
             train_images = [image for _, image in builtin_images("train")]
             val_images = [image for _, image in builtin_images("val")]
         else:
-            paths = list_images(hp.image_dir)
+            paths = corpus_images(hp.image_dir) if is_corpus(hp.image_dir) else list_images(hp.image_dir)
             _check_images(paths)
             train_images, val_images = _split_evenly(paths, hp.val_fraction, hp.image_dir)
 

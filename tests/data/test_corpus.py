@@ -205,3 +205,19 @@ def test_build_rebuilds_an_image_whose_listed_file_changed(fake_corpus: tuple[Pa
     assert (cache / "images" / "render.png").read_bytes() != before
     assert {"id": "render", "duplicate_of": "test-photo"} not in manifest["duplicates"]  # kept first: render
     assert {"id": "test-photo", "duplicate_of": "render"} in manifest["duplicates"]
+
+
+def test_training_on_a_corpus_reads_only_its_train_photographs(tmp_path):
+    from rdn_kornia.data.corpus import corpus_images, is_corpus
+
+    images = [
+        {"id": "b", "path": "images/b.png", "split": "train", "kind": "photo"},
+        {"id": "a", "path": "images/a.png", "split": "train", "kind": "photo"},
+        {"id": "r", "path": "images/r.png", "split": "train", "kind": "rendering"},
+        {"id": "t", "path": "images/t.png", "split": "test", "kind": "photo"},
+        {"id": "v", "path": "images/v.png", "split": "reserved", "kind": "photo"},
+    ]
+    (tmp_path / "manifest.json").write_text(json.dumps({"max_side": 64, "images": images, "duplicates": []}))
+    assert is_corpus(tmp_path) and not is_corpus(tmp_path / "images")
+    assert corpus_images(tmp_path) == [tmp_path / "images/a.png", tmp_path / "images/b.png"]
+    assert corpus_images(tmp_path, ("photo", "rendering"))[-1] == tmp_path / "images/r.png"
