@@ -52,5 +52,5 @@ def check_points(points: torch.Tensor, batch_size: int, name: str = "points") ->
         raise ValueError(f"{name} must have shape ({batch_size}, N, 2), got {tuple(points.shape)}")
     if not points.is_floating_point():
         raise TypeError(f"{name} must be a float tensor, got dtype {points.dtype}")
-    if points.numel() and not torch.isfinite(points).all():
+    if points.numel() and not torch.compiler.is_compiling() and not torch.isfinite(points).all():  # eager only
         raise ValueError(f"{name} contains NaN or Inf coordinates")

@@ -248,10 +248,12 @@ def _demo(args: argparse.Namespace) -> int:
     from .apps import demo
 
     options = FeatureOptions.from_args(args)
-    matchers = {f"weights {options.weights_label}": _local_matcher(options.build(), args)}
+    shipped = options.weights == DEFAULT_WEIGHTS and options.random_init is None
+    label = "shipped weights" if shipped else f"weights {options.weights_label}"
+    matchers = {label: _local_matcher(options.build(), args)}
     if args.compare:
         compared = FeatureOptions(**{**options.__dict__, "weights": args.compare, "random_init": None})
-        matchers[f"weights {args.compare}"] = _local_matcher(compared.build(), args)
+        matchers[f"compared: {args.compare}"] = _local_matcher(compared.build(), args)
     for line in demo(matchers, args.output, args.photo, args.crop_size, args.seed, args.overwrite):
         print(line)
     print(f"wrote {args.output}")

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["atomic_output", "refuse_existing"]
+__all__ = ["atomic_folder", "atomic_output", "refuse_existing"]
 
 
 @contextmanager
@@ -40,6 +41,26 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
         _fsync(path.parent)
     except BaseException:
         partial.unlink(missing_ok=True)
+        raise
+
+
+@contextmanager
+def atomic_folder(root: str | Path) -> Iterator[Path]:
+    """A temporary folder beside ``root`` to fill; on success it becomes ``root`` (which must be absent or empty).
+
+    A process killed at any moment leaves no partly written ``root``; on an exception the temporary folder is
+    removed.
+    """
+    root = Path(root)
+    root.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", dir=root.parent))
+    try:
+        yield staging
+        if root.exists():
+            root.rmdir()
+        staging.rename(root)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
         raise
 
 

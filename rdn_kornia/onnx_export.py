@@ -65,7 +65,7 @@ from torch import nn
 
 from .feature import RDNDescriptor
 from .files import atomic_output, refuse_existing
-from .models import RDN, optimize_for_inference
+from .models import RDN, RDNMaps, optimize_for_inference
 
 __all__ = ["INPUT_NAMES", "OUTPUT_NAMES", "export_onnx"]
 
@@ -162,11 +162,6 @@ def _find_rdn(module: nn.Module) -> RDN:
     return module
 
 
-def _size_tensor(like: torch.Tensor, x: int, y: int) -> torch.Tensor:
-    """``tensor([x, y])`` that keeps symbolic sizes symbolic in an exported graph (``new_tensor`` bakes them in)."""
-    return torch.stack([like.new_full((), x), like.new_full((), y)])
-
-
 class _PointDescriber(nn.Module):
     """:meth:`RDN.at_points` as one static graph: no tiling, pooling without data-dependent shapes, 4 neighbours.
 
@@ -175,37 +170,16 @@ class _PointDescriber(nn.Module):
 
     def __init__(self, rdn: RDN) -> None:
         super().__init__()
+        if rdn.lattice:
+            raise ValueError("ONNX export of lattice models (RDN(lattice=True)) is not supported yet")
         self.rdn = optimize_for_inference(rdn).cpu()
         self.rdn.fen.tile_size = None
 
     def forward(self, image: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
-        d_low_map = self.rdn.fen(image)
-        batch, channels, height, width = d_low_map.shape
-        num_points = keypoints.shape[1]
-        # the 4 integer neighbours of each point, clamped as grid_sample's border padding does
-        limit = _size_tensor(keypoints, width - 1, height - 1)
-        points = torch.minimum(keypoints.clamp(min=0), limit)
-        corner0 = torch.minimum(points.floor(), limit)
-        wx, wy = (points - corner0).unbind(-1)
-        corner1 = torch.minimum(corner0 + 1, limit)
-        x0, y0, x1, y1 = corner0[..., 0], corner0[..., 1], corner1[..., 0], corner1[..., 1]
-        neighbours = torch.stack([corner0, torch.stack([x1, y0], -1), torch.stack([x0, y1], -1), corner1], dim=2)
-        neighbours = neighbours.reshape(batch, 4 * num_points, 2)
-        weights = torch.stack([(1 - wx) * (1 - wy), wx * (1 - wy), (1 - wx) * wy, wx * wy], dim=2)
-
-        index = neighbours[..., 1].long() * width + neighbours[..., 0].long()
-        d_low = torch.gather(d_low_map.flatten(2), 2, index.unsqueeze(1).expand(-1, channels, -1)).transpose(1, 2)
-        # HFFM's cells (its pool() reuses finer cell sums, which ties the sizes in ways the exporter cannot solve)
+        d_low = self.rdn.fen(image)
+        # HFFM's cells pooled directly (its pool() reuses finer cell sums, which ties the sizes in ways the exporter
+        # cannot solve); the same means
         hffm = self.rdn.hffm
-        cells = [F.avg_pool2d(d_low_map, size, size, ceil_mode=True) for size in hffm.pool_sizes]
-        # HFFM's bilinear upsampling (align_corners=False) read at the neighbours
-        grid = (2.0 * (neighbours + 0.5) / _size_tensor(neighbours, width, height) - 1.0).unsqueeze(2)
-        branches = [
-            F.grid_sample(branch(means), grid, mode="bilinear", padding_mode="border", align_corners=False)
-            for means, branch in zip(cells, hffm.branches)
-        ]
-        features = torch.cat([d_low.transpose(1, 2).unsqueeze(-1), *branches], dim=1)  # (B, C, 4N, 1)
-        d_high = hffm.fuse(features).squeeze(-1).transpose(1, 2)
-        descriptors = F.normalize(torch.cat([d_low, d_high], dim=-1), dim=-1)
-        descriptors = descriptors.reshape(batch, num_points, 4, -1)
-        return F.normalize((descriptors * weights.unsqueeze(-1)).sum(dim=2), dim=-1)
+        cells = [F.avg_pool2d(d_low, size, size, ceil_mode=True) for size in hffm.pool_sizes]
+        pooled = tuple(branch(means) for means, branch in zip(cells, hffm.branches))
+        return self.rdn.describe(RDNMaps(d_low, pooled), keypoints, all_neighbours=True)

@@ -16,6 +16,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import jsonargparse
 import lightning as L
 import torch
 from kornia.feature import match_mnn
@@ -37,11 +38,15 @@ __all__ = [
     "STEP_LR",
     "AtomicCheckpointIO",
     "BadRunInput",
+    "CONFIG_IMPORTS",
     "RDNLightningCLI",
     "RDNTraining",
     "RunCheckpoint",
     "lightning_main",
 ]
+
+#: the packages whose classes a config's ``class_path`` may name (callbacks, loggers, optimizers, data modules)
+CONFIG_IMPORTS = ("rdn_kornia", "lightning", "torch.optim", "torch.utils.data")
 
 #: the default optimizer (the paper's): Adam at learning rate 1e-3
 ADAM = {"class_path": "torch.optim.Adam", "init_args": {"lr": 1e-3}}
@@ -412,8 +417,10 @@ def lightning_main(args: Sequence[str]) -> None:
     """Run a LightningCLI subcommand (``fit --config conf/quickstart.yaml`` ...).
 
     A :class:`BadRunInput` becomes ``error: <message>`` on stderr and exit status 2; any other error keeps its
-    traceback.
+    traceback. A config's ``class_path`` may only name classes of :data:`CONFIG_IMPORTS` (jsonargparse's allowlist,
+    a setting of the process, which the ``rdn-kornia`` command owns), so a downloaded config cannot run code.
     """
+    jsonargparse.set_parsing_settings(import_path_denylist=["*"], import_path_allowlist=list(CONFIG_IMPORTS))
     with warnings.catch_warnings():
         # the args below are the rdn-kornia command line itself, not a second set of arguments
         warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")

@@ -8,8 +8,6 @@ in the pixels of the images as returned, i.e. after any shrinking to ``max_size`
 from __future__ import annotations
 
 import json
-import shutil
-import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +20,7 @@ from torch.utils.data import Dataset
 from ..data.builtin import BUILTIN_VAL, builtin_images
 from ..data.homography import sample_homography_pair, seeded_generator
 from ..data.scene_info import read_scene_info
+from ..files import atomic_folder
 from ..geometry import from_pixel_corner, scaling_homography
 from ..image import image_size, read_image
 
@@ -328,9 +327,7 @@ def write_builtin_benchmark(
             raise FileExistsError(f"{root} holds a built-in benchmark of another configuration {existing}, not {conf}")
         return root
     photos = dict(builtin_images("val"))
-    root.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", dir=root.parent))
-    try:
+    with atomic_folder(root) as staging:
         for name in names:
             for j in range(sequences_per_image):
                 for kind_index, kind in enumerate(("i", "v")):
@@ -338,10 +335,4 @@ def write_builtin_benchmark(
                     generator = seeded_generator(seed, BUILTIN_VAL.index(name), j, kind_index)
                     _write_sequence(staging / f"{kind}_builtin_{name}_{j}", photos[name], crop_size, generator, kind)
         (staging / _BUILTIN_CONF).write_text(json.dumps(conf, indent=2) + "\n")
-        if root.exists():
-            root.rmdir()
-        staging.rename(root)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return root

@@ -14,8 +14,6 @@ import hashlib
 import io
 import json
 import math
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +24,7 @@ from PIL import Image
 
 from ..data.corpus import read_manifest
 from ..data.homography import random_homography, seeded_generator
+from ..files import atomic_folder
 from ..image import read_image, resize_max_side
 from .datasets import save_ppm
 
@@ -204,9 +203,7 @@ def write_realphoto_benchmark(
         if existing != conf:
             raise FileExistsError(f"{root} holds a real-photo benchmark of another configuration, not {conf}")
         return root
-    root.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", dir=root.parent))
-    try:
+    with atomic_folder(root) as staging:
         for entry in photos:
             photo = _load_photo(corpus_dir / entry["path"], long_side)
             for j in range(sequences_per_photo):
@@ -219,12 +216,6 @@ def write_realphoto_benchmark(
             if path.is_file()
         }
         (staging / _CONF).write_text(json.dumps({**conf, "files": files}, indent=1) + "\n")
-        if root.exists():
-            root.rmdir()
-        staging.rename(root)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return root
 
 

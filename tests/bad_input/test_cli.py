@@ -1,0 +1,136 @@
+"""Bad input through every ``rdn-kornia`` subcommand: exit status 2 and one ``error:`` line that names the problem,
+nothing of the user's overwritten, no code run from a data file."""
+
+import os
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from rdn_kornia.cli import main
+
+
+@pytest.fixture
+def pair(tmp_path, photo):
+    paths = []
+    for name, crop in (("a.png", photo[0, :, 100:196, 100:228]), ("b.png", photo[0, :, 104:200, 108:236])):
+        Image.fromarray((crop.permute(1, 2, 0).numpy() * 255).astype("uint8")).save(tmp_path / name)
+        paths.append(str(tmp_path / name))
+    return paths
+
+
+def _error(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err and err[-1].startswith("error: "), err
+    return err[-1]
+
+
+def test_missing_and_damaged_images_are_named(tmp_path, pair, capsys):
+    garbage = tmp_path / "garbage.jpg"
+    garbage.write_bytes(os.urandom(2000))
+    for bad in (tmp_path / "missing.png", garbage):
+        assert main(["match", str(bad), pair[1], "--output", str(tmp_path / "m.png")]) == 2
+        assert str(bad) in _error(capsys)
+
+
+def test_an_existing_output_is_refused_and_kept(tmp_path, pair, capsys):
+    output = tmp_path / "m.png"
+    output.write_bytes(b"mine")
+    assert main(["match", *pair, "--output", str(output)]) == 2
+    assert "exists; pass --overwrite" in _error(capsys) and output.read_bytes() == b"mine"
+    onnx = tmp_path / "rdn.onnx"
+    onnx.write_bytes(b"mine")
+    assert main(["export-onnx", "--random-init", "1", "--output", str(onnx), "--height", "32", "--width", "32"]) == 2
+    assert "exists" in _error(capsys) and onnx.read_bytes() == b"mine"
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [(b"", "empty (0 bytes)"), (os.urandom(300), "not a PyTorch checkpoint"), (b"PK\x03\x04" + bytes(40), "damaged")],
+)
+def test_bad_weights_files_say_why_without_unsafe_advice(tmp_path, pair, capsys, content, message):
+    weights = tmp_path / "w.pt"
+    weights.write_bytes(content)
+    assert main(["match", *pair, "--weights", str(weights), "--output", str(tmp_path / "m.png")]) == 2
+    line = _error(capsys)
+    assert str(weights) in line and message in line and "weights_only" not in line
+
+
+def test_matcher_options_are_checked(tmp_path, pair, capsys):
+    assert main(["match", *pair, "--threshold", "0.8", "--output", str(tmp_path / "m.png")]) == 2
+    assert "'mnn' has no ratio threshold" in _error(capsys)
+    assert main(["match", *pair, "--matcher", "smnn", "--threshold", "1.5", "--output", str(tmp_path / "m.png")]) == 2
+    assert "(0, 1]" in _error(capsys)
+
+
+def test_evaluate_names_the_missing_benchmark(tmp_path, capsys):
+    assert main(["evaluate", "--dataset", "realphoto", "--root", str(tmp_path / "nowhere"), "--output", "x"]) == 2
+    assert "rdn-kornia corpus" in _error(capsys)
+    assert main(["evaluate", "--dataset", "hpatches", "--root", str(tmp_path / "nowhere"), "--output", "x"]) == 2
+    assert "nowhere" in _error(capsys)
+
+
+def test_demo_names_an_unknown_photo(tmp_path, capsys):
+    assert main(["demo", "--photo", "astronaut", "--output", str(tmp_path / "d.png")]) == 2
+    assert "astronaut" in _error(capsys)
+
+
+def test_extract_and_match_pairs_refuse_what_they_cannot_use(tmp_path, capsys):
+    features = tmp_path / "features.h5"
+    assert main(["extract", "--image-dir", str(tmp_path / "none"), "--output", str(features)]) == 2
+    assert "none" in _error(capsys)
+    (tmp_path / "pairs.txt").write_text("a.png b.png\n")
+    assert main(["match-pairs", "--features", str(features), "--pairs", str(tmp_path / "pairs.txt"),
+                 "--output", str(tmp_path / "m.h5")]) == 2  # fmt: skip
+    assert "features.h5" in _error(capsys)
+
+
+def test_a_missing_extra_names_it(tmp_path, pair, capsys, monkeypatch):
+    for module in [name for name in sys.modules if name == "matplotlib" or name.startswith("matplotlib.")]:
+        monkeypatch.delitem(sys.modules, module)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    monkeypatch.delitem(sys.modules, "rdn_kornia.evaluation.plots", raising=False)
+    monkeypatch.delitem(sys.modules, "rdn_kornia.apps", raising=False)
+    assert main(["match", *pair, "--output", str(tmp_path / "m.png")]) == 2
+    assert "pip install 'rdn-kornia[eval]'" in _error(capsys)
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        "!!python/object/apply:os.system ['touch {marker}']\n",
+        "data:\n  class_path: subprocess.Popen\n  init_args:\n    args: [touch, {marker}]\n",
+        "trainer:\n  callbacks:\n    - class_path: subprocess.Popen\n      init_args:\n        args: [touch, {marker}]\n",
+    ],
+)
+def test_a_config_file_runs_no_code(tmp_path, config, capsys):
+    marker = tmp_path / "ran"
+    path = tmp_path / "evil.yaml"
+    path.write_text(config.format(marker=marker))
+    with pytest.raises(SystemExit) as exit:
+        main(["fit", "--config", str(path), "--trainer.default_root_dir", str(tmp_path / "run")])
+    assert exit.value.code != 0 and not marker.exists()
+
+
+def test_the_console_script_reports_in_one_line(tmp_path):
+    import subprocess
+
+    result = subprocess.run(
+        [sys.executable, "-m", "rdn_kornia.cli", "match", str(tmp_path / "x.png"), str(tmp_path / "y.png")],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 2 and result.stderr.strip().count("\n") == 0 and "x.png" in result.stderr
+
+
+def test_sixteen_bit_grey_images_match_like_eight_bit_ones(tmp_path, photo, capsys):
+    grey = (photo[0].mean(0)[80:208, 80:240].numpy() * 65535).astype(np.uint16)
+    Image.fromarray(grey).save(tmp_path / "a16.png")
+    Image.fromarray((grey // 257).astype(np.uint8)).save(tmp_path / "a8.png")
+    counts = []
+    for name in ("a16.png", "a8.png"):
+        path = str(tmp_path / name)
+        assert main(["match", path, path, "--stride", "8", "--output", str(tmp_path / f"{name}.out.png")]) == 0
+        counts.append(int(capsys.readouterr().out.split(" matches")[0].split()[-1]))
+    assert counts[0] >= 0.95 * counts[1] > 0
