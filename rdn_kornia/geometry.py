@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["grid_points", "grid_shape", "from_pixel_corner", "scaling_homography", "to_pixel_corner"]
+__all__ = ["grid_points", "grid_shape", "from_pixel_corner", "scale_points", "scaling_homography", "to_pixel_corner"]
 
 
 def grid_shape(height: int, width: int, stride: int) -> tuple[int, int]:
@@ -45,6 +45,16 @@ def from_pixel_corner(points: torch.Tensor) -> torch.Tensor:
 def to_pixel_corner(points: torch.Tensor) -> torch.Tensor:
     """Kornia's pixel-centre coordinates to COLMAP / D2-Net coordinates (top-left pixel corner at 0)."""
     return points + 0.5
+
+
+def scale_points(points: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """Points ``(..., 2)`` of an image resized by ``scale = (s_x, s_y)``: ``x' = s_x (x + 0.5) - 0.5`` (hloc's rule).
+
+    Example:
+        >>> scale_points(torch.tensor([[0.0, 1.0]]), torch.tensor([2.0, 2.0]))
+        tensor([[0.5000, 2.5000]])
+    """
+    return from_pixel_corner(to_pixel_corner(points) * scale)
 
 
 def scaling_homography(scale: torch.Tensor) -> torch.Tensor:

@@ -20,6 +20,8 @@ from kornia.filters import box_blur
 from kornia.geometry.linalg import transform_points
 from torchmetrics import Metric
 
+from ..geometry import to_pixel_corner
+
 __all__ = [
     "MMA_THRESHOLDS",
     "HOMOGRAPHY_THRESHOLDS",
@@ -114,8 +116,7 @@ def flat_region_mask(image: torch.Tensor, window: int = 9, std_threshold: float 
 
 def _pixel_indices(points: torch.Tensor, height: int, width: int, cell: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
     """Row and column of the ``cell`` x ``cell`` block of pixels holding each point (pixel-centre convention)."""
-    columns = torch.div(points[:, 0] + 0.5, cell, rounding_mode="floor").long()
-    rows = torch.div(points[:, 1] + 0.5, cell, rounding_mode="floor").long()
+    columns, rows = torch.div(to_pixel_corner(points), cell, rounding_mode="floor").long().unbind(-1)
     return rows.clamp(0, math.ceil(height / cell) - 1), columns.clamp(0, math.ceil(width / cell) - 1)
 
 

@@ -17,6 +17,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from ..data import list_images
+from ..geometry import scale_points
 from ..image import image_size, read_image
 from .h5 import completed_names, merge_shards, new_shard, resume_shards, settings_json, shards, write_group
 
@@ -95,7 +96,7 @@ class FeatureExtraction(L.LightningModule):
         scale = original / lafs.new_tensor([image.shape[-1], image.shape[-2]])
         return {
             "name": batch["name"],
-            "keypoints": (get_laf_center(lafs)[0] + 0.5) * scale - 0.5,
+            "keypoints": scale_points(get_laf_center(lafs)[0], scale),
             "descriptors": descriptors[0].T,
             "scores": responses[0],
             "image_size": batch["image_size"],
