@@ -118,7 +118,7 @@ class RDNDescriptor(nn.Module):
         lattice: HFFM pools FEN's stride-4 grid samples only, so that FEN runs on that grid alone (see
             :class:`~rdn_kornia.models.RDN`); with ``weights`` likewise.
         bf16: compute under bfloat16 autocast (descriptors returned in the input's dtype): faster on CPUs with
-            AMX / AVX512-BF16, descriptors within about 2e-2 (``benchmarks/RESULTS.md`` has its matching cost).
+            AMX / AVX512-BF16, slower elsewhere; descriptors differ slightly (``benchmarks/RESULTS.md`` has the cost).
         optimize: inference only: fold BatchNorm into the convolutions and use channels-last memory
             (:func:`~rdn_kornia.models.optimize_for_inference`): the same descriptors, faster.
         compile: with ``optimize``, also compile FEN with inductor (seconds per new image size).

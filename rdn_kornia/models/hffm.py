@@ -104,7 +104,7 @@ class HFFM(nn.Module):
 
     ``d_high`` is L2-normalised per pixel, as FEN's ``d_low`` is, so that both halves weigh the same in RDN's 256-D
     descriptor. Without it the unbounded context half dominated the concatenation and training from scratch
-    collapsed to one descriptor for every pixel (the triplet loss stuck at its margin, 1.0, within 100 steps).
+    collapsed to one descriptor for every pixel (the triplet loss stuck at its margin).
 
     Args:
         in_dim: channels of ``d_low``.
