@@ -1,8 +1,8 @@
 # The shipped default model: the whole network from scratch on the built-in scikit-image photos, sized to finish on
 # 2 CPU cores in under an hour (viewpoint, rotation up to 30 degrees, scale 0.7-1.4 and illumination change).
 #   rdn-kornia fit --config conf/rdn_builtin.yaml
-# Why these sizes (benchmarks/training_step.py on 2 cores): mchan=1 steps 1.6x faster than mchan=2 and 3.9x faster
-# than mchan=4 at the same crop, so the budget buys that many more steps (2600 in 50 min); 192-px crops in pairs of two
+# Why these sizes (benchmarks/training_step.py on 2 cores, numbers in benchmarks/RESULTS.md): mchan=1 steps faster
+# than mchan=2 and mchan=4 at the same crop, so the budget buys that many more steps; 192-px crops in pairs of two
 # keep the 64-px HFFM cells meaningful while doubling the pairs seen per pixel computed; safe_radius=1 (one 8-px
 # grid cell, not D2-Net's 4) makes the descriptor separate neighbouring grid points, which is what mutual-NN
 # matching of two uniform grids has to do. Warps up to 45 degrees / scale 0.6-1.6 were tried first: the loss sank to

@@ -1,6 +1,7 @@
 """RDN: a region-based descriptor network for uniformly sampled keypoints, as kornia local features."""
 
 from .feature import DenseGridDetector, RDNDescriptor, RDNFeature
+from .matcher import RDNMatcher
 from .models import FEN, HFFM, RDN, load_r2d2_weights, sample_descriptors
 from .weights import load_rdn, save_rdn
 
@@ -11,6 +12,7 @@ __all__ = [
     "DenseGridDetector",
     "RDNDescriptor",
     "RDNFeature",
+    "RDNMatcher",
     "load_r2d2_weights",
     "load_rdn",
     "sample_descriptors",

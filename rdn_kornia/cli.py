@@ -22,12 +22,12 @@ from pathlib import Path
 
 import torch
 
-from .feature import GRID_STRIDE, MAX_KEYPOINTS
+from .feature import GRID_STRIDE, MAX_KEYPOINTS, build_rdn_feature
 from .matching import MATCHER_MODES, descriptor_matcher
 from .memory import keep_freed_memory
 from .weights import DEFAULT_WEIGHTS
 
-__all__ = ["FeatureOptions", "main"]
+__all__ = ["FeatureOptions", "console_main", "main"]
 
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 #: the extra that each module family needs, for the message when it is not installed
@@ -41,12 +41,12 @@ def _positive(text: str) -> int:
     return value
 
 
-def _size(text: str) -> int | None:
+def _size(text: str) -> int:
     """A long-side limit in pixels; 0 keeps images whole."""
     value = int(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be >= 0 (0 keeps images whole), got {text}")
-    return value or None
+    return value
 
 
 @dataclass(frozen=True)
@@ -74,7 +74,7 @@ class FeatureOptions:
     device: str = "cpu"
 
     @staticmethod
-    def add_arguments(parser: argparse.ArgumentParser, max_size: int | None) -> None:
+    def add_arguments(parser: argparse.ArgumentParser, max_size: int | None, note: str = "") -> None:
         group = parser.add_argument_group("feature")
         group.add_argument(
             "--weights", default=DEFAULT_WEIGHTS, help="shipped weights by name ('builtin') or a .ckpt / .pt path"
@@ -96,10 +96,10 @@ class FeatureOptions:
         group.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
 
     @classmethod
-    def from_args(cls, args: argparse.Namespace) -> FeatureOptions:
-        return cls(
-            args.weights, args.random_init, args.stride, args.max_keypoints, args.bf16, args.max_size, args.device
-        )
+    def from_args(cls, args: argparse.Namespace, default_max_size: int | None = None) -> FeatureOptions:
+        """The options of parsed arguments; ``--max-size`` not given means ``default_max_size``, 0 none."""
+        max_size = default_max_size if args.max_size is None else (args.max_size or None)
+        return cls(args.weights, args.random_init, args.stride, args.max_keypoints, args.bf16, max_size, args.device)
 
     @property
     def weights_label(self) -> str:
@@ -107,6 +107,9 @@ class FeatureOptions:
 
     def build(self, method: str = "rdn") -> torch.nn.Module:
         """The feature of ``method`` (see :data:`~rdn_kornia.evaluation.methods.METHODS`) in eval mode."""
+        if method == "rdn":  # without the evaluation package, which the feature does not need
+            grid = {"stride": self.stride, "max_keypoints": self.max_keypoints or MAX_KEYPOINTS}
+            return build_rdn_feature(self.weights, self.random_init, self.bf16, **grid).to(self.device)
         from .evaluation.methods import RDN_METHODS, build_feature
 
         rdn = method in RDN_METHODS
@@ -128,9 +131,14 @@ def _add_matcher_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--threshold", type=float, help="ratio threshold of smnn / snn (default 0.9)")
 
 
-def _add_output_arguments(parser: argparse.ArgumentParser, default: str | None, what: str) -> None:
+def _add_output_arguments(
+    parser: argparse.ArgumentParser, default: str | None, what: str, overwrite: str = "replace an existing --output"
+) -> None:
     parser.add_argument("--output", type=Path, default=default, required=default is None, help=what)
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing --output")
+    parser.add_argument("--overwrite", action="store_true", help=overwrite)
+
+
+_RESTART = "replace an existing --output instead of resuming"
 
 
 def _local_matcher(feature: torch.nn.Module, args: argparse.Namespace):
@@ -145,6 +153,8 @@ def _local_matcher(feature: torch.nn.Module, args: argparse.Namespace):
 
 
 BENCHMARKS: tuple[str, ...] = ("hpatches", "megadepth1500", "builtin", "realphoto")
+#: MegaDepth-1500's default long side (LoFTR's protocol)
+MEGADEPTH1500_MAX_SIZE = 840
 
 
 def _benchmark(args: argparse.Namespace, max_size: int | None):
@@ -154,7 +164,7 @@ def _benchmark(args: argparse.Namespace, max_size: int | None):
     from .evaluation.datasets import HPatchesSequences, MegaDepth1500, write_builtin_benchmark
 
     if args.dataset == "megadepth1500":
-        pairs = MegaDepth1500(args.root, args.scene_info, max_size=max_size or 840)
+        pairs = MegaDepth1500(args.root, args.scene_info, max_size=max_size)
     elif args.dataset == "builtin":
         names = {} if args.builtin_images is None else {"names": tuple(args.builtin_images)}
         write_builtin_benchmark(args.root, args.seed, args.crop_size, args.sequences_per_image, **names)
@@ -182,7 +192,7 @@ def _evaluate_arguments(parser: argparse.ArgumentParser) -> None:
         "rdn-kornia corpus --benchmark wrote",
     )
     parser.add_argument("--method", nargs="+", choices=METHODS, default=["rdn"], help="one or several methods")
-    FeatureOptions.add_arguments(parser, max_size=None)
+    FeatureOptions.add_arguments(parser, max_size=None, note=f"; megadepth1500: {MEGADEPTH1500_MAX_SIZE}")
     _add_matcher_arguments(parser)
     parser.add_argument("--max-pairs", type=_positive, help="evaluate only the first N pairs")
     parser.add_argument("--scene-info", type=Path, help="megadepth1500: the scene-info folder")
@@ -200,7 +210,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from .evaluation.command import evaluate_methods, headline
     from .evaluation.methods import build_refiner
 
-    options = FeatureOptions.from_args(args)
+    options = FeatureOptions.from_args(args, MEGADEPTH1500_MAX_SIZE if args.dataset == "megadepth1500" else None)
     methods = {}
     for method in dict.fromkeys(args.method):
         feature = options.build(method)
@@ -287,8 +297,7 @@ def _extract_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--devices", default="1", help="devices per node (Lightning): 2, auto, 0,1")
     parser.add_argument("--strategy", default="auto", help="auto or ddp (Lightning)")
     parser.add_argument("--num-nodes", type=int, default=1, help="nodes (Lightning); the output folder must be shared")
-    parser.add_argument("--output", type=Path, required=True, help="hloc features file (.h5) to write or complete")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing --output instead of resuming")
+    _add_output_arguments(parser, None, "hloc features file (.h5) to write or complete", _RESTART)
 
 
 def _extract(args: argparse.Namespace) -> int:
@@ -316,8 +325,7 @@ def _match_pairs_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pairs", type=Path, required=True, help="text file of 'name0 name1' lines")
     _add_matcher_arguments(parser)
     parser.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: cuda when available)")
-    parser.add_argument("--output", type=Path, required=True, help="hloc matches file (.h5) to write or complete")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing --output instead of resuming")
+    _add_output_arguments(parser, None, "hloc matches file (.h5) to write or complete", _RESTART)
 
 
 def _match_pairs(args: argparse.Namespace) -> int:
@@ -390,10 +398,15 @@ def _missing_extra(error: ImportError) -> str:
     return f"this command needs {module}, in the '{extra}' extra: pip install 'rdn-kornia[{extra}]'"
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """The ``rdn-kornia`` command. It owns its process, so glibc keeps freed memory for reuse throughout
-    (:func:`~rdn_kornia.memory.keep_freed_memory`), which no library call does."""
+def console_main() -> int:
+    """The ``rdn-kornia`` console script. It owns its process, so glibc keeps freed memory for reuse throughout
+    (:func:`~rdn_kornia.memory.keep_freed_memory`), which no library call, :func:`main` included, does."""
     keep_freed_memory()
+    return main()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The ``rdn-kornia`` command line, callable in-process: ``main(["match", "a.jpg", "b.jpg"])`` (exit status)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         if argv and argv[0] in LIGHTNING_COMMANDS:
@@ -425,4 +438,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(console_main())

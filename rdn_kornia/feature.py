@@ -16,7 +16,7 @@ from .geometry import grid_points, grid_shape
 from .models import RDN, RDNMaps, optimize_for_inference
 from .weights import DEFAULT_WEIGHTS, load_rdn
 
-__all__ = ["GRID_STRIDE", "MAX_KEYPOINTS", "DenseGridDetector", "RDNDescriptor", "RDNFeature"]
+__all__ = ["GRID_STRIDE", "MAX_KEYPOINTS", "DenseGridDetector", "RDNDescriptor", "RDNFeature", "build_rdn_feature"]
 
 #: :class:`RDNFeature`'s grid spacing: the largest stride whose worst quantisation error, ``stride / sqrt(2)`` = 2.8 px,
 #: stays within the 3-px correctness threshold (README, "Why stride 4").
@@ -148,7 +148,9 @@ class RDNDescriptor(nn.Module):
             raise ValueError("compile=True needs optimize=True (it compiles the optimised network)")
         if weights is None:
             rdn = RDN(
-                mchan=4 if mchan is None else mchan, pool_sizes=(64, 32, 16, 8) if pool_sizes is None else pool_sizes
+                mchan=4 if mchan is None else mchan,
+                pool_sizes=(64, 32, 16, 8) if pool_sizes is None else pool_sizes,
+                lattice=bool(lattice),
             )
         else:
             rdn = load_rdn(weights)
@@ -156,6 +158,7 @@ class RDNDescriptor(nn.Module):
             _refuse_mismatch(
                 weights, "pool_sizes", None if pool_sizes is None else list(pool_sizes), rdn.config["pool_sizes"]
             )
+            _refuse_mismatch(weights, "lattice", lattice, rdn.config["lattice"])
         self.config = rdn.config
         self.weights_sha256 = _digest(rdn)
         self.bf16 = bf16
@@ -289,3 +292,20 @@ class RDNFeature(LocalFeature):
             "max_keypoints": self.detector.max_keypoints,
             "bf16": self.descriptor.bf16,
         }
+
+
+def build_rdn_feature(
+    weights: str | Path = DEFAULT_WEIGHTS, random_init: int | None = None, bf16: bool = False, **detector_kwargs
+) -> RDNFeature:
+    """:meth:`RDNFeature.from_pretrained` of ``weights``, or with ``random_init=mchan`` an untrained network of that
+    width, seeded so that every run and process builds the same one, in eval mode.
+
+    Example:
+        >>> torch.equal(*(build_rdn_feature(random_init=1).descriptor.rdn.fen.ops[0].weight for _ in range(2)))
+        True
+    """
+    if random_init is None:
+        return RDNFeature.from_pretrained(weights, bf16=bf16, **detector_kwargs)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        return RDNFeature(mchan=random_init, bf16=bf16, **detector_kwargs).eval()

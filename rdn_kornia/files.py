@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import secrets
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -25,17 +26,14 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
         >>> target = Path(tempfile.mkdtemp()) / "out.txt"
         >>> with atomic_output(target) as partial:
         ...     _ = partial.write_text("done")
-        >>> target.read_text(), oct(target.stat().st_mode & 0o777) == oct(0o666 & ~_umask())
-        ('done', True)
+        >>> target.read_text()
+        'done'
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    os.close(descriptor)
-    partial = Path(name)
+    partial = _new_partial(path)
     try:
         yield partial
-        os.chmod(partial, 0o666 & ~_umask())  # mkstemp makes it owner-only; an output gets the usual mode
         _fsync(partial)
         os.replace(partial, path)
         _fsync(path.parent)
@@ -64,10 +62,15 @@ def atomic_folder(root: str | Path) -> Iterator[Path]:
         raise
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def _new_partial(path: Path) -> Path:
+    """A new empty file ``.<name>.<random>.partial`` beside ``path``, with the mode the umask gives new files."""
+    while True:
+        partial = path.with_name(f".{path.name}.{secrets.token_hex(4)}.partial")
+        try:
+            os.close(os.open(partial, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            return partial
+        except FileExistsError:
+            continue
 
 
 def _fsync(path: Path) -> None:

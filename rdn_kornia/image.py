@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-__all__ = ["IMAGE_SUFFIXES", "image_size", "read_image", "resize_max_side", "to_tensor"]
+__all__ = ["list_images", "IMAGE_SUFFIXES", "image_size", "read_image", "resize_max_side", "to_tensor"]
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
 
@@ -200,3 +200,22 @@ def _high_depth(array: np.ndarray, white: float, path: Path) -> np.ndarray:
             f"image {path} holds values in [{low:g}, {high:g}], outside [0, {white:g}] of its type {array.dtype}"
         )
     return (array.astype(np.float64) / white).astype(np.float32)
+
+
+def list_images(folder: str | Path) -> list[Path]:
+    """All image files under ``folder``, recursively, sorted (suffixes :data:`IMAGE_SUFFIXES`).
+
+    Raises:
+        FileNotFoundError: ``folder`` does not exist.
+        NotADirectoryError: ``folder`` is not a folder.
+        ValueError: ``folder`` holds no image.
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        raise FileNotFoundError(f"image folder not found: {folder}")
+    if not folder.is_dir():
+        raise NotADirectoryError(f"not a folder: {folder}")
+    paths = sorted(path for path in folder.rglob("*") if path.suffix.lower() in IMAGE_SUFFIXES and path.is_file())
+    if not paths:
+        raise ValueError(f"no images ({', '.join(IMAGE_SUFFIXES)}) found under {folder}")
+    return paths

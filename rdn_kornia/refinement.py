@@ -8,7 +8,7 @@ from torch import nn
 from .checks import check_image
 from .feature import GRID_STRIDE, DenseGridDetector, RDNDescriptor
 
-__all__ = ["GridMatchRefiner"]
+__all__ = ["GridMatchRefiner", "subpixel_peak"]
 
 
 class GridMatchRefiner(nn.Module):
@@ -89,26 +89,28 @@ class GridMatchRefiner(nn.Module):
             window = torch.minimum((centres[:, None] + offsets).clamp(min=0), limit)  # (m, K, 2)
             candidates = self.descriptor.describe(maps1, window.reshape(1, -1, 2)).reshape(*window.shape[:2], -1)
             similarity = (candidates * queries[start : start + self.chunk_size, None]).sum(-1)
-            refined.append(self._peak(similarity, window, 2 * radius + 1))
+            refined.append(subpixel_peak(similarity, window, 2 * radius + 1))
         return torch.cat(refined)
 
-    @staticmethod
-    def _peak(similarity: torch.Tensor, window: torch.Tensor, side: int) -> torch.Tensor:
-        """The sub-pixel maximum of each row of scores :math:`(m, K)` over a ``side x side`` window, :math:`(m, 2)`."""
-        best = similarity.argmax(dim=1)
-        position = window[torch.arange(len(best)), best]
-        scores = similarity.reshape(-1, side, side)
-        row, col = best // side, best % side
-        shift = []
-        for index, along_x in ((col, True), (row, False)):
-            inner = (index > 0) & (index < side - 1)
-            low, high = (index - 1).clamp(min=0), (index + 1).clamp(max=side - 1)
-            rows = torch.arange(len(best))
-            if along_x:
-                before, centre, after = scores[rows, row, low], scores[rows, row, col], scores[rows, row, high]
-            else:
-                before, centre, after = scores[rows, low, col], scores[rows, row, col], scores[rows, high, col]
-            curvature = before - 2 * centre + after
-            delta = torch.where(curvature < 0, 0.5 * (before - after) / curvature.clamp(max=-1e-12), 0.0)
-            shift.append(torch.where(inner, delta.clamp(-0.5, 0.5), 0.0))
-        return position + torch.stack(shift, dim=-1)
+
+def subpixel_peak(similarity: torch.Tensor, window: torch.Tensor, side: int) -> torch.Tensor:
+    """The sub-pixel maximum of each row of scores :math:`(m, K)` over a ``side x side`` window of positions
+    :math:`(m, K, 2)` (row-major): the best position moved by a parabola fit in x and in y (at most half a step),
+    :math:`(m, 2)`."""
+    best = similarity.argmax(dim=1)
+    position = window[torch.arange(len(best)), best]
+    scores = similarity.reshape(-1, side, side)
+    row, col = best // side, best % side
+    shift = []
+    for index, along_x in ((col, True), (row, False)):
+        inner = (index > 0) & (index < side - 1)
+        low, high = (index - 1).clamp(min=0), (index + 1).clamp(max=side - 1)
+        rows = torch.arange(len(best))
+        if along_x:
+            before, centre, after = scores[rows, row, low], scores[rows, row, col], scores[rows, row, high]
+        else:
+            before, centre, after = scores[rows, low, col], scores[rows, row, col], scores[rows, high, col]
+        curvature = before - 2 * centre + after
+        delta = torch.where(curvature < 0, 0.5 * (before - after) / curvature.clamp(max=-1e-12), 0.0)
+        shift.append(torch.where(inner, delta.clamp(-0.5, 0.5), 0.0))
+    return position + torch.stack(shift, dim=-1)

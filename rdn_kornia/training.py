@@ -7,6 +7,7 @@ says what differs.
 
 from __future__ import annotations
 
+import copy
 import importlib.util
 import os
 import sys
@@ -413,15 +414,28 @@ def _check_lightning_checkpoint(path: str | Path) -> None:
         )
 
 
+@contextmanager
+def _config_imports_restricted() -> Iterator[None]:
+    """jsonargparse imports only :data:`CONFIG_IMPORTS` inside the block; its earlier settings come back after."""
+    from jsonargparse._common import parsing_settings  # the settings have a setter but no getter
+
+    keys = ("import_path_verdicts", "import_paths_enforced")
+    saved = {key: copy.deepcopy(parsing_settings[key]) for key in keys if key in parsing_settings}
+    jsonargparse.set_parsing_settings(import_path_denylist=["*"], import_path_allowlist=list(CONFIG_IMPORTS))
+    try:
+        yield
+    finally:
+        parsing_settings.update(saved)
+
+
 def lightning_main(args: Sequence[str]) -> None:
     """Run a LightningCLI subcommand (``fit --config conf/quickstart.yaml`` ...).
 
     A :class:`BadRunInput` becomes ``error: <message>`` on stderr and exit status 2; any other error keeps its
-    traceback. A config's ``class_path`` may only name classes of :data:`CONFIG_IMPORTS` (jsonargparse's allowlist,
-    a setting of the process, which the ``rdn-kornia`` command owns), so a downloaded config cannot run code.
+    traceback. While it runs, a config's ``class_path`` may only name classes of :data:`CONFIG_IMPORTS`
+    (jsonargparse's import allowlist, restored afterwards), so a downloaded config cannot run code.
     """
-    jsonargparse.set_parsing_settings(import_path_denylist=["*"], import_path_allowlist=list(CONFIG_IMPORTS))
-    with warnings.catch_warnings():
+    with _config_imports_restricted(), warnings.catch_warnings():
         # the args below are the rdn-kornia command line itself, not a second set of arguments
         warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
         try:

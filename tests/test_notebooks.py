@@ -9,6 +9,7 @@ from nbclient import NotebookClient
 NOTEBOOKS = Path(__file__).parents[1] / "notebooks"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["quickstart.ipynb", "train_and_evaluate.ipynb"])
 def test_notebook_runs(name, monkeypatch, tmp_path):
     monkeypatch.setenv("RDN_NOTEBOOK_MAX_SIZE", "160")

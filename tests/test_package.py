@@ -2,8 +2,9 @@
 
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
+
+import pytest
 
 _IMPORTS = """
 import sys
@@ -25,6 +26,7 @@ def test_the_feature_imports_no_extra():
 
 
 def test_core_dependencies_are_the_feature_s_only():
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
     project = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]
     names = {requirement.split(">")[0].split("=")[0].split("[")[0] for requirement in project["dependencies"]}
     assert names == {"torch", "kornia", "numpy", "pillow"}

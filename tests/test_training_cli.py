@@ -2,6 +2,7 @@
 no-overwrite rule and crash-safe checkpoints (small sizes throughout)."""
 
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -34,10 +35,27 @@ def megadepth_fixture(root: Path) -> list[str]:
     ]
 
 
+def corpus_fixture(root: Path) -> list[str]:
+    """A corpus folder (``manifest.json`` and images) of 5 train photos and a test photo, and the argument that
+    points a config at it."""
+    from PIL import Image
+
+    images = []
+    for index, split in enumerate(["train"] * 5 + ["test"]):
+        path = root / "images" / f"p{index}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray((torch.rand(96, 96, 3) * 255).byte().numpy()).save(path)
+        images.append({"id": f"p{index}", "path": f"images/p{index}.png", "split": split, "kind": "photo"})
+    (root / "manifest.json").write_text(json.dumps({"max_side": 96, "images": images, "duplicates": []}))
+    return [f"--data.init_args.image_dir={root}"]
+
+
 def config_args(config: Path, tmp_path: Path) -> list[str]:
     args = ["--config", str(config), f"--trainer.default_root_dir={tmp_path / 'run'}", *TINY]
     if "megadepth" in config.name:
         args += megadepth_fixture(tmp_path / "megadepth")
+    if "realphoto" in config.name:
+        args += corpus_fixture(tmp_path / "corpus")
     return args
 
 
@@ -80,13 +98,13 @@ def test_configs_share_the_cli_defaults_and_change_only_what_differs(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("config", CONFIGS, ids=lambda path: path.stem)
 def test_every_config_runs_fast_dev_run(config, tmp_path):
-    main(["fit", *config_args(config, tmp_path), "--trainer.fast_dev_run=true"])
+    assert main(["fit", *config_args(config, tmp_path), "--trainer.fast_dev_run=true"]) == 0
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("command", ["validate", "test", "predict"])
 def test_other_lightning_commands_run_from_a_config(command, tmp_path):
-    main([command, *quickstart(tmp_path)[1:], "--trainer.fast_dev_run=true"])
+    assert main([command, *quickstart(tmp_path)[1:], "--trainer.fast_dev_run=true"]) == 0
 
 
 @pytest.mark.slow

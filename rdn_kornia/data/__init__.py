@@ -1,7 +1,8 @@
 """Training and evaluation data: the built-in photos, homography pairs, MegaDepth, data modules."""
 
+import importlib
+
 from .builtin import BUILTIN_TRAIN, BUILTIN_VAL, builtin_images
-from .datamodule import EpochSampler, HomographyDataModule, MegaDepthDataModule
 from .homography import (
     HomographyPairDataset,
     homography_correspondences,
@@ -35,3 +36,12 @@ __all__ = [
     "sample_homography_pair",
     "seeded_generator",
 ]
+
+# the data modules need Lightning (the "train" extra): imported on first use, so evaluation and the demo do not
+_LIGHTNING = {"EpochSampler", "HomographyDataModule", "MegaDepthDataModule"}
+
+
+def __getattr__(name: str) -> object:
+    if name in _LIGHTNING:
+        return getattr(importlib.import_module(".datamodule", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

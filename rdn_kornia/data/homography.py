@@ -21,7 +21,7 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from ..geometry import grid_points
-from ..image import IMAGE_SUFFIXES, read_image
+from ..image import list_images, read_image
 from .builtin import builtin_images
 
 __all__ = [
@@ -203,25 +203,6 @@ def homography_correspondences(
     x, y = points1.unbind(-1)
     valid = torch.isfinite(points1).all(-1) & (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
     return points1, valid
-
-
-def list_images(folder: str | Path) -> list[Path]:
-    """All image files under ``folder``, recursively, sorted (suffixes :data:`~rdn_kornia.image.IMAGE_SUFFIXES`).
-
-    Raises:
-        FileNotFoundError: ``folder`` does not exist.
-        NotADirectoryError: ``folder`` is not a folder.
-        ValueError: ``folder`` holds no image.
-    """
-    folder = Path(folder)
-    if not folder.exists():
-        raise FileNotFoundError(f"image folder not found: {folder}")
-    if not folder.is_dir():
-        raise NotADirectoryError(f"not a folder: {folder}")
-    paths = sorted(path for path in folder.rglob("*") if path.suffix.lower() in IMAGE_SUFFIXES and path.is_file())
-    if not paths:
-        raise ValueError(f"no images ({', '.join(IMAGE_SUFFIXES)}) found under {folder}")
-    return paths
 
 
 def seeded_generator(*keys: int) -> torch.Generator:

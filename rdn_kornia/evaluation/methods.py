@@ -27,7 +27,7 @@ from kornia.feature import DenseSIFTDescriptor, LocalFeature, SIFTFeature, get_l
 from torch import nn
 
 from ..checks import check_image
-from ..feature import GRID_STRIDE, MAX_KEYPOINTS, DenseGridDetector, RDNFeature
+from ..feature import GRID_STRIDE, MAX_KEYPOINTS, DenseGridDetector, build_rdn_feature
 from ..models import sample_descriptors
 from ..refinement import GridMatchRefiner
 from ..weights import DEFAULT_WEIGHTS
@@ -152,11 +152,8 @@ def build_feature(
     """
     grid_max_keypoints = MAX_KEYPOINTS if max_keypoints is None else max_keypoints
     if method in RDN_METHODS:
-        if not random_init:
-            return RDNFeature.from_pretrained(weights, bf16=bf16, stride=stride, max_keypoints=grid_max_keypoints)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(0)  # the same untrained network in every run
-            return RDNFeature(stride=stride, max_keypoints=grid_max_keypoints, mchan=mchan, bf16=bf16).eval()
+        untrained = mchan if random_init else None
+        return build_rdn_feature(weights, untrained, bf16, stride=stride, max_keypoints=grid_max_keypoints)
     if weights != DEFAULT_WEIGHTS or random_init:
         raise ValueError(f"method {method!r} takes no weights; weights and random_init are for {RDN_METHODS}")
     if method == "xfeat":

@@ -225,7 +225,7 @@ def pose_auc(errors: torch.Tensor, thresholds: Sequence[float] = POSE_THRESHOLDS
 class MatchingPrecision(Metric):
     """Fraction of matches within ``threshold`` pixels of the truth, averaged over pairs (one MMA threshold).
 
-    Used for ``val/precision@3`` during training. Update once per pair with
+    Used for ``val/precision`` during training. Update once per pair with
     ``update(points1_matched (N, 2), points1_true (N, 2), valid (N,) | None)``: the image-1 keypoint each
     (mutual-nearest-neighbour) match chose, and where the ground truth sends its image-0 keypoint. Matches without
     ground truth (``valid`` False, or a non-finite position) are dropped; a pair left without matches counts 0 and

@@ -16,9 +16,8 @@ from lightning.pytorch.utilities import rank_zero_only
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
-from ..data import list_images
 from ..geometry import scale_points
-from ..image import image_size, read_image
+from ..image import image_size, list_images, read_image
 from .h5 import completed_names, merge_shards, new_shard, resume_shards, settings_json, shards, write_group
 
 __all__ = ["FeatureExtraction", "ImageFolder", "ShardedFeatureWriter", "extract_features", "feature_settings"]

@@ -151,7 +151,9 @@ def match_pairs(
             {
                 "matcher": matcher,
                 "threshold": match.th if matcher in RATIO_MODES else None,
-                "features": feature_file.attrs.get(SETTINGS_ATTR),
+                # our features carry their settings; any other features file is known by its path and size
+                "features": feature_file.attrs.get(SETTINGS_ATTR)
+                or {"path": str(features.resolve()), "bytes": features.stat().st_size},
             }
         )
         done = set() if overwrite else completed_names(output, settings, "matches")

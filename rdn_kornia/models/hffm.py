@@ -6,6 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..geometry import to_pixel_corner
 from .fen import LATTICE_STRIDE
 
 __all__ = ["HFFM", "cell_means", "lattice_cell_means", "sample_upsampled", "size_tensor"]
@@ -30,7 +31,7 @@ def sample_upsampled(pooled: torch.Tensor, points: torch.Tensor, height: int, wi
         :math:`(B, C, N, 1)`.
     """
     scale = size_tensor(points, width, height)
-    grid = (2.0 * (points + 0.5) / scale - 1.0).unsqueeze(2)
+    grid = (2.0 * to_pixel_corner(points) / scale - 1.0).unsqueeze(2)  # align_corners=False: corner coordinates
     return F.grid_sample(pooled, grid, mode="bilinear", padding_mode="border", align_corners=False)
 
 

@@ -96,21 +96,25 @@ def test_a_missing_extra_names_it(tmp_path, pair, capsys, monkeypatch):
     assert "pip install 'rdn-kornia[eval]'" in _error(capsys)
 
 
-@pytest.mark.parametrize(
-    "config",
-    [
-        "!!python/object/apply:os.system ['touch {marker}']\n",
-        "data:\n  class_path: subprocess.Popen\n  init_args:\n    args: [touch, {marker}]\n",
-        "trainer:\n  callbacks:\n    - class_path: subprocess.Popen\n      init_args:\n        args: [touch, {marker}]\n",
-    ],
-)
-def test_a_config_file_runs_no_code(tmp_path, config, capsys):
+def test_a_config_file_runs_no_code(tmp_path, monkeypatch):
+    """A class_path may name only classes of rdn_kornia, Lightning and torch.optim / torch.utils.data: the module of
+    a callback class elsewhere is never imported, so its top-level code never runs."""
     marker = tmp_path / "ran"
-    path = tmp_path / "evil.yaml"
-    path.write_text(config.format(marker=marker))
-    with pytest.raises(SystemExit) as exit:
-        main(["fit", "--config", str(path), "--trainer.default_root_dir", str(tmp_path / "run")])
-    assert exit.value.code != 0 and not marker.exists()
+    (tmp_path / "planted.py").write_text(
+        f"open({str(marker)!r}, 'w').close()\nimport lightning\n\nclass Planted(lightning.Callback):\n    pass\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    config = tmp_path / "evil.yaml"
+    config.write_text("trainer:\n  callbacks:\n    - class_path: planted.Planted\n")
+    tagged = tmp_path / "tagged.yaml"
+    tagged.write_text(f"!!python/object/apply:os.system ['touch {marker}']\n")
+    for path in (config, tagged):
+        with pytest.raises(SystemExit) as exit:
+            main(["fit", "--config", str(path), "--trainer.default_root_dir", str(tmp_path / "run")])
+        assert exit.value.code != 0 and not marker.exists()
+    import jsonargparse._common
+
+    assert not jsonargparse._common.parsing_settings["import_paths_enforced"]  # restored for the host process
 
 
 def test_the_console_script_reports_in_one_line(tmp_path):

@@ -1,0 +1,237 @@
+"""RDNMatcher: extract, match and refine an image pair on RDN's grid, with kornia ``LocalFeatureMatcher``'s interface.
+
+Grid keypoints let matching use the grid's structure instead of all-pairs distances (O(N) memory, not O(N^2)):
+
+1. coarse: the descriptors of each ``cell x cell`` block of grid points are averaged and the blocks of the two images
+   are matched exhaustively by a kornia ``DescriptorMatcher`` (few blocks, so cheap);
+2. guided: every block of image 0 is moved by the median translation of its ``neighbours`` nearest coarse matches, and
+   each of its grid points is matched against the image-1 grid points of a window around the moved block
+   (``radius`` grid points of margin); the same from image 1 to image 0, and a match is kept when it is mutual;
+3. refined: each match's image-1 point moves to the sub-pixel peak of descriptor similarity, first by a parabola
+   through the similarities of its grid neighbours (already described), then by one through the pixels of a small
+   window around that (:class:`~rdn_kornia.refinement.GridMatchRefiner`'s peak fit, reusing image 1's encoded maps).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from kornia.feature import DescriptorMatcher, laf_from_center_scale_ori
+from torch import nn
+
+from .checks import check_image
+from .feature import RDNFeature
+from .matching import descriptor_matcher
+from .refinement import subpixel_peak
+
+__all__ = ["RDNMatcher"]
+
+
+class RDNMatcher(nn.Module):
+    r"""Extract RDN on both images' grids, match them coarse-to-fine and refine the matches to sub-pixel positions.
+
+    Called like ``kornia.feature.LocalFeatureMatcher``: ``out = matcher({"image0": image0, "image1": image1})``.
+
+    Args:
+        feature: the grid feature (default :meth:`RDNFeature.from_pretrained`).
+        matcher: the coarse stage's kornia ``DescriptorMatcher``, or a mode of
+            :data:`~rdn_kornia.matching.MATCHER_MODES` (through :func:`~rdn_kornia.matching.descriptor_matcher`).
+        cell: the side of a coarse block, in grid points.
+        radius: the margin of the guided window around a moved block, in grid points.
+        neighbours: the coarse matches whose median translation moves a block.
+        refine: refine the image-1 keypoints to sub-pixel positions (else they stay on the grid).
+        refine_radius: the half-side in pixels of the refinement's second window (0: the grid parabola only, which
+            needs no more descriptors).
+        chunk_size: blocks matched, and matches refined, at once (bounds the memory).
+
+    Shape:
+        - Input: ``image0`` :math:`(B, C, H_0, W_0)`, ``image1`` :math:`(B, C, H_1, W_1)` in [0, 1].
+        - Output: ``keypoints0`` / ``keypoints1`` :math:`(M, 2)`, ``lafs0`` / ``lafs1`` :math:`(1, M, 2, 3)`,
+          ``confidence`` :math:`(M,)` (``1 -`` descriptor distance, as kornia's), ``batch_indexes`` :math:`(M,)`.
+
+    Example:
+        >>> matcher = RDNMatcher(RDNFeature(mchan=1).eval())
+        >>> out = matcher({"image0": torch.rand(1, 3, 64, 64), "image1": torch.rand(1, 3, 64, 64)})
+        >>> out["keypoints0"].shape[-1], out["lafs0"].shape[0]
+        (2, 1)
+    """
+
+    def __init__(
+        self,
+        feature: RDNFeature | None = None,
+        matcher: DescriptorMatcher | str = "mnn",
+        cell: int = 4,
+        radius: int = 3,
+        neighbours: int = 4,
+        refine: bool = True,
+        refine_radius: int = 1,
+        chunk_size: int = 256,
+    ) -> None:
+        super().__init__()
+        for name, value, low in (
+            ("cell", cell, 1),
+            ("radius", radius, 0),
+            ("neighbours", neighbours, 1),
+            ("refine_radius", refine_radius, 0),
+        ):
+            if value < low:
+                raise ValueError(f"RDNMatcher {name} must be >= {low}, got {value}")
+        self.feature = RDNFeature.from_pretrained() if feature is None else feature
+        self.matcher = descriptor_matcher(matcher) if isinstance(matcher, str) else matcher
+        self.refine, self.refine_radius = refine, refine_radius if refine else 0
+        self.cell, self.radius, self.neighbours, self.chunk_size = cell, radius, neighbours, chunk_size
+
+    @torch.inference_mode()
+    def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Match each pair ``data["image0"][b]``, ``data["image1"][b]``; the outputs of all pairs, concatenated."""
+        if not isinstance(data, dict) or not {"image0", "image1"} <= data.keys():
+            keys = sorted(data) if isinstance(data, dict) else type(data).__name__
+            raise ValueError(f"RDNMatcher needs a dict with 'image0' and 'image1' (B, C, H, W), got {keys}")
+        image0, image1 = data["image0"], data["image1"]
+        check_image(image0, "image0")
+        check_image(image1, "image1")
+        if image0.shape[0] != image1.shape[0]:
+            raise ValueError(f"image0 and image1 must hold as many images, got {image0.shape[0]} and {image1.shape[0]}")
+        pairs = [self.match_pair(image0[b : b + 1], image1[b : b + 1]) for b in range(image0.shape[0])]
+        keypoints0, keypoints1, confidence = (torch.cat(parts) for parts in zip(*pairs))
+        batch_indexes = torch.cat([torch.full((len(pair[0]),), b, dtype=torch.long) for b, pair in enumerate(pairs)])
+        return {
+            "keypoints0": keypoints0,
+            "keypoints1": keypoints1,
+            "lafs0": self._lafs(keypoints0, image0),
+            "lafs1": self._lafs(keypoints1, image1),
+            "confidence": confidence,
+            "batch_indexes": batch_indexes.to(keypoints0.device),
+        }
+
+    def match_pair(self, image0: torch.Tensor, image1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Keypoints :math:`(M, 2)` in both images and confidences :math:`(M,)` of one pair :math:`(1, C, H, W)`."""
+        descriptor = self.feature.descriptor
+        points0, points1 = (self.grid(image) for image in (image0, image1))
+        maps0 = descriptor.encode(image0)
+        maps1 = descriptor.encode(image1, dense=self.refine_radius > 0)  # refinement windows lie off the grid
+        descriptors0 = descriptor.describe(maps0, points0.reshape(1, -1, 2)).reshape(*points0.shape[:2], -1)
+        descriptors1 = descriptor.describe(maps1, points1.reshape(1, -1, 2)).reshape(*points1.shape[:2], -1)
+        index0, index1, similarity = self.match_grids(descriptors0, points0, descriptors1, points1)
+        keypoints0, keypoints1 = points0.reshape(-1, 2)[index0], points1.reshape(-1, 2)[index1]
+        if self.refine and len(index0):
+            queries = descriptors0.reshape(-1, descriptors0.shape[-1])[index0]
+            keypoints1 = self._refine(maps1, queries, descriptors1, points1, index1)
+        confidence = 1 - (2 - 2 * similarity).clamp(min=0).sqrt()
+        return keypoints0.to(image0.dtype), keypoints1.to(image0.dtype), confidence.to(image0.dtype)
+
+    def match_grids(
+        self, descriptors0: torch.Tensor, points0: torch.Tensor, descriptors1: torch.Tensor, points1: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Coarse-to-fine mutual matches of two grids of unit descriptors :math:`(R_i, C_i, D)` at pixels
+        :math:`(R_i, C_i, 2)`: flat indices :math:`(M,)` into each grid and the cosine similarities :math:`(M,)`."""
+        blocks0, centres0 = self._blocks(descriptors0, points0)
+        blocks1, centres1 = self._blocks(descriptors1, points1)
+        _, coarse = self.matcher(blocks0, blocks1)
+        if len(coarse) == 0:
+            empty = torch.zeros(0, dtype=torch.long, device=descriptors0.device)
+            return empty, empty, descriptors0.new_zeros(0)
+        from0, from1 = centres0[coarse[:, 0]], centres1[coarse[:, 1]]
+        nearest0, similarity = self._guided(descriptors0, points0, descriptors1, points1, from0, from1)
+        nearest1, _ = self._guided(descriptors1, points1, descriptors0, points0, from1, from0)
+        index0 = torch.arange(len(nearest0), device=nearest0.device)
+        mutual = nearest1[nearest0] == index0
+        return index0[mutual], nearest0[mutual], similarity[mutual]
+
+    def _guided(
+        self,
+        descriptors0: torch.Tensor,
+        points0: torch.Tensor,
+        descriptors1: torch.Tensor,
+        points1: torch.Tensor,
+        from0: torch.Tensor,
+        to1: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """For each image-0 grid point, the flat index :math:`(N_0,)` of its nearest image-1 descriptor within the
+        window where the coarse matches ``from0 -> to1`` :math:`(K, 2)` move its block, and their similarity."""
+        (rows0, cols0, dim), (rows1, cols1) = descriptors0.shape, descriptors1.shape[:2]
+        cell, device = self.cell, descriptors0.device
+        origins = points0[::cell, ::cell]  # the first grid point of each block (Rb, Cb, 2)
+        nearest = torch.cdist(origins.reshape(-1, 2), from0).topk(min(self.neighbours, len(from0)), largest=False)[1]
+        moved = origins.reshape(-1, 2) + (to1 - from0)[nearest].median(dim=1).values
+        stride1 = _stride(points1)
+        span = [int(-(-cell * float(s0) // float(s1))) for s0, s1 in zip(_stride(points0), stride1)]
+        start = ((moved - points1[0, 0]) / stride1).round().long() - self.radius  # (Nb, 2) as (column, row)
+        sides = [span[0] + 2 * self.radius, span[1] + 2 * self.radius]
+        start = torch.minimum(start.clamp(min=0), torch.tensor([cols1 - sides[0], rows1 - sides[1]]).clamp(min=0))
+        steps = [torch.arange(side, device=device) for side in sides]
+        window_x = (start[:, 0, None] + steps[0]).clamp(max=cols1 - 1)
+        window_y = (start[:, 1, None] + steps[1]).clamp(max=rows1 - 1)
+        window = (window_y[:, :, None] * cols1 + window_x[:, None, :]).flatten(1)  # (Nb, W) flat image-1 indices
+        block = torch.arange(cell, device=device)
+        block_y = (torch.arange(0, rows0, cell, device=device)[:, None] + block).clamp(max=rows0 - 1)
+        block_x = (torch.arange(0, cols0, cell, device=device)[:, None] + block).clamp(max=cols0 - 1)
+        members = (block_y[:, None, :, None] * cols0 + block_x[None, :, None, :]).flatten(2).flatten(0, 1)  # (Nb, k²)
+        flat0, flat1 = descriptors0.reshape(-1, dim), descriptors1.reshape(-1, dim)
+        nearest1 = torch.empty(rows0 * cols0, dtype=torch.long, device=device)
+        similarity = descriptors0.new_empty(rows0 * cols0)
+        for chunk in range(0, len(window), self.chunk_size):  # edge blocks repeat points, with the same answer
+            indices, candidates = members[chunk : chunk + self.chunk_size], window[chunk : chunk + self.chunk_size]
+            scores = torch.bmm(flat0[indices], flat1[candidates].transpose(1, 2))  # (n, k², W)
+            best, where = scores.max(dim=-1)
+            nearest1[indices], similarity[indices] = candidates.gather(1, where), best
+        return nearest1, similarity
+
+    def _blocks(self, descriptors: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The unit mean descriptors :math:`(N_b, D)` and mean pixels :math:`(N_b, 2)` of the ``cell x cell`` blocks
+        of a grid :math:`(R, C, D)`, :math:`(R, C, 2)` (edge blocks hold fewer points)."""
+        pooled = F.avg_pool2d(torch.cat([descriptors, points], -1).permute(2, 0, 1), self.cell, ceil_mode=True)
+        pooled = pooled.flatten(1).T
+        return F.normalize(pooled[:, :-2], dim=-1), pooled[:, -2:]
+
+    def _refine(self, maps1, queries, descriptors1, points1, index1) -> torch.Tensor:
+        """Image-1 keypoints of the matches :math:`(M, 2)` at the sub-pixel peak of similarity to their image-0
+        descriptors ``queries`` :math:`(M, D)`: a parabola through the grid neighbours of the image-1 grid point
+        ``index1`` :math:`(M,)`, then one through the pixels within ``refine_radius`` of that."""
+        (rows, cols, dim), stride = descriptors1.shape, _stride(points1)
+        step = torch.arange(-1, 2, device=index1.device)
+        row = (index1 // cols)[:, None, None] + step[:, None]
+        col = (index1 % cols)[:, None, None] + step
+        neighbours = (row.clamp(0, rows - 1) * cols + col.clamp(0, cols - 1)).flatten(1)  # (M, 9)
+        scores = (descriptors1.reshape(-1, dim)[neighbours] * queries[:, None]).sum(-1)
+        keypoints1 = subpixel_peak(scores, points1.reshape(-1, 2)[neighbours] / stride, 3) * stride
+        if self.refine_radius == 0:
+            return keypoints1
+        height, width = maps1.size
+        side = torch.arange(-self.refine_radius, self.refine_radius + 1, dtype=queries.dtype, device=queries.device)
+        offsets = torch.stack(torch.meshgrid(side, side, indexing="xy"), dim=-1).reshape(-1, 2)  # row-major (y, x)
+        limit = keypoints1.new_tensor([width - 1, height - 1])
+        refined = []
+        for chunk in range(0, len(keypoints1), self.chunk_size):
+            window = torch.minimum(
+                (keypoints1[chunk : chunk + self.chunk_size, None].round() + offsets).clamp(min=0), limit
+            )
+            candidates = self.feature.descriptor.describe(maps1, window.reshape(1, -1, 2)).reshape(
+                *window.shape[:2], -1
+            )
+            scores = (candidates * queries[chunk : chunk + self.chunk_size, None]).sum(-1)
+            refined.append(subpixel_peak(scores, window, 2 * self.refine_radius + 1))
+        return torch.cat(refined)
+
+    def grid(self, image: torch.Tensor) -> torch.Tensor:
+        """The grid points of an image as :math:`(R, C, 2)` (``border`` must keep the grid rectangular)."""
+        height, width = image.shape[-2:]
+        points = self.feature.detector.keypoints(height, width, image.device)
+        rows = points[:, 1].unique().numel()
+        if rows == 0 or len(points) % rows:
+            raise ValueError(f"RDNMatcher needs a rectangular grid of keypoints, got {len(points)} on {height}x{width}")
+        return points.reshape(rows, -1, 2)
+
+    def _lafs(self, keypoints: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+        """LAFs :math:`(1, M, 2, 3)` of scale ``stride`` and orientation 0 at keypoints :math:`(M, 2)`."""
+        scale = float(self.feature.detector.effective_stride(*image.shape[-2:]))
+        centres = keypoints[None]
+        return laf_from_center_scale_ori(
+            centres, centres.new_full((*centres.shape[:2], 1, 1), scale), centres.new_zeros(*centres.shape[:2], 1)
+        )
+
+
+def _stride(points: torch.Tensor) -> torch.Tensor:
+    """The ``(x, y)`` spacing :math:`(2,)` of a grid :math:`(R, C, 2)` (1 along a side with one point)."""
+    rows, cols = points.shape[:2]
+    return (points[min(1, rows - 1), min(1, cols - 1)] - points[0, 0]).clamp(min=1)

@@ -1,0 +1,128 @@
+import kornia
+import kornia.feature as KF
+import pytest
+import torch
+import torch.nn.functional as F
+
+from rdn_kornia import RDNFeature
+from rdn_kornia.geometry import grid_points
+from rdn_kornia.matcher import RDNMatcher
+
+SUBPIXEL_SHIFT = torch.tensor([2.6, 1.3])  # off the stride-4 grid in x and y
+
+
+@pytest.fixture(scope="module")
+def random_feature():
+    torch.manual_seed(0)  # module fixtures are built before the per-test seed
+    return RDNFeature(mchan=1, pool_sizes=(8,)).eval()
+
+
+@pytest.fixture(scope="module")
+def shipped_feature():
+    return RDNFeature.from_pretrained()
+
+
+def brute_force(descriptors0: torch.Tensor, descriptors1: torch.Tensor) -> set[tuple[int, int]]:
+    """Mutual nearest neighbours (highest cosine similarity) of two grids (R, C, D) as flat index pairs."""
+    similarity = descriptors0.flatten(0, 1) @ descriptors1.flatten(0, 1).T
+    nearest0, nearest1 = similarity.argmax(1), similarity.argmax(0)
+    mutual = nearest1[nearest0] == torch.arange(len(nearest0))
+    return set(zip(torch.arange(len(nearest0))[mutual].tolist(), nearest0[mutual].tolist()))
+
+
+def guided(matcher: RDNMatcher, descriptors0, points0, descriptors1, points1) -> set[tuple[int, int]]:
+    index0, index1, _ = matcher.match_grids(descriptors0, points0, descriptors1, points1)
+    return set(zip(index0.tolist(), index1.tolist()))
+
+
+def test_guided_equals_brute_force_on_shifted_random_descriptors(random_feature):
+    rows, cols, (dy, dx) = 24, 32, (3, 5)  # a shift of 3 x 5 grid points, not a multiple of the coarse block
+    points = grid_points(rows * 4, cols * 4, 4).reshape(rows, cols, 2)
+    descriptors0 = F.normalize(torch.randn(rows, cols, 256), dim=-1)
+    descriptors1 = F.normalize(torch.randn(rows, cols, 256), dim=-1)
+    descriptors1[dy:, dx:] = descriptors0[: rows - dy, : cols - dx]  # image-0 point (r, c) is image-1 (r + dy, c + dx)
+    twins = {(r * cols + c, (r + dy) * cols + c + dx) for r in range(rows - dy) for c in range(cols - dx)}
+    matcher = RDNMatcher(random_feature)
+    found_guided = guided(matcher, descriptors0, points, descriptors1, points)
+    found_brute = brute_force(descriptors0, descriptors1)
+    sources, targets = {a for a, _ in twins}, {b for _, b in twins}
+
+    def touching(found: set[tuple[int, int]]) -> set[tuple[int, int]]:
+        return {pair for pair in found if pair[0] in sources or pair[1] in targets}
+
+    assert touching(found_guided) == touching(found_brute) == twins
+
+
+def test_guided_equals_brute_force_on_a_photo_shifted_by_grid_steps(photo, shipped_feature):
+    """Shifted by (24, 8) px, multiples of the stride: the grid points' twins are the answer, where unambiguous."""
+    image0, image1 = photo[..., 100:292, 100:356], photo[..., 92:284, 76:332]  # content moves by (+24, +8)
+    matcher = RDNMatcher(shipped_feature, refine=False)
+    descriptor = shipped_feature.descriptor
+    with torch.inference_mode():
+        points = matcher.grid(image0)
+        descriptors = [
+            descriptor.describe(descriptor.encode(image), points.reshape(1, -1, 2)).reshape(*points.shape[:2], -1)
+            for image in (image0, image1)
+        ]
+        found_guided = guided(matcher, descriptors[0], points, descriptors[1], points)
+    rows, cols = points.shape[:2]
+    index = torch.arange(rows * cols).reshape(rows, cols)
+    pairs0, pairs1 = index[: rows - 2, : cols - 6].flatten(), index[2:, 6:].flatten()  # (dy, dx) = (2, 6) grid steps
+    flat0, flat1 = descriptors[0].flatten(0, 1), descriptors[1].flatten(0, 1)
+    similarity = flat0 @ flat1.T
+    twin = similarity[pairs0, pairs1]
+    similarity[pairs0, pairs1] = -2.0
+    # the known answer: twins, where each is the other's best match in both directions by a clear margin
+    clear = (twin > similarity[pairs0].amax(1) + 0.02) & (twin > similarity[:, pairs1].amax(0) + 0.02)
+    known = set(zip(pairs0[clear].tolist(), pairs1[clear].tolist()))
+    assert len(known) > 0.5 * rows * cols
+    assert known <= brute_force(*descriptors)
+    assert len(known - found_guided) <= 0.005 * len(known)  # a coarse prediction may miss at the edge
+
+
+def test_refined_positions_on_a_known_subpixel_shift(photo, shipped_feature):
+    image0 = photo[..., 100:292, 150:342].contiguous()
+    source = photo[..., 90:302, 140:352].contiguous()
+    shift = torch.tensor([[[1.0, 0.0, SUBPIXEL_SHIFT[0] - 10.0], [0.0, 1.0, SUBPIXEL_SHIFT[1] - 10.0]]])
+    image1 = kornia.geometry.warp_affine(source, shift, (192, 192))
+    pair = {"image0": image0, "image1": image1}
+    grid, refined = RDNMatcher(shipped_feature, refine=False)(pair), RDNMatcher(shipped_feature)(pair)
+    assert torch.equal(grid["keypoints0"], refined["keypoints0"])
+    grid_errors = (grid["keypoints1"] - grid["keypoints0"] - SUBPIXEL_SHIFT).norm(dim=-1)
+    errors = (refined["keypoints1"] - refined["keypoints0"] - SUBPIXEL_SHIFT).norm(dim=-1)
+    near = grid_errors < 3.0
+    assert near.float().mean() > 0.9 and grid_errors[near].min() > 0.5  # no grid point is on the truth
+    assert errors[near].median() < 0.5  # the stated error: median under half a pixel, 80 % within one pixel
+    assert (errors[near] < 1.0).float().mean() > 0.8
+
+
+def test_output_like_local_feature_matcher(random_feature):
+    images = {"image0": torch.rand(2, 3, 48, 64), "image1": torch.rand(2, 3, 40, 56)}
+    out = RDNMatcher(random_feature, matcher=KF.DescriptorMatcher("smnn", 0.95))(images)
+    reference = KF.LocalFeatureMatcher(random_feature, KF.DescriptorMatcher("mnn"))(images)
+    assert out.keys() == reference.keys()
+    count = len(out["keypoints0"])
+    assert count > 0 and out["keypoints1"].shape == (count, 2) and out["confidence"].shape == (count,)
+    assert out["lafs0"].shape == out["lafs1"].shape == (1, count, 2, 3)
+    assert torch.equal(kornia.feature.get_laf_center(out["lafs1"])[0], out["keypoints1"])
+    assert set(out["batch_indexes"].tolist()) == {0, 1} and out["batch_indexes"].dtype == torch.long
+    for key, value in out.items():
+        assert value.dtype == reference[key].dtype, key
+    assert (out["confidence"] <= 1).all()
+
+
+def test_bad_inputs(random_feature):
+    matcher = RDNMatcher(random_feature)
+    image = torch.rand(1, 3, 32, 32)
+    with pytest.raises(ValueError, match="'image0' and 'image1'.*'img0'"):
+        matcher({"img0": image, "image1": image})
+    with pytest.raises(ValueError, match="dict"):
+        matcher(image)
+    with pytest.raises(ValueError, match="as many images"):
+        matcher({"image0": torch.rand(2, 3, 32, 32), "image1": image})
+    with pytest.raises(ValueError, match="image1"):
+        matcher({"image0": image, "image1": torch.rand(3, 32, 32)})
+    with pytest.raises(ValueError, match="cell"):
+        RDNMatcher(random_feature, cell=0)
+    with pytest.raises(ValueError, match="matcher must be one of"):
+        RDNMatcher(random_feature, matcher="bogus")
