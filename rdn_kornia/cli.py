@@ -31,7 +31,14 @@ __all__ = ["FeatureOptions", "console_main", "main"]
 
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 #: the extra that each module family needs, for the message when it is not installed
-_EXTRAS = {"lightning": "train", "torchmetrics": "eval", "matplotlib": "eval", "skimage": "eval", "h5py": "hloc"}
+_EXTRAS = {
+    "lightning": "train",
+    "jsonargparse": "train",
+    "torchmetrics": "eval",
+    "matplotlib": "eval",
+    "skimage": "eval",
+    "h5py": "hloc",
+}
 
 
 def _positive(text: str) -> int:
