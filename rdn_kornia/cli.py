@@ -215,13 +215,14 @@ def _evaluate_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _evaluate(args: argparse.Namespace) -> int:
     from .evaluation.command import evaluate_methods, headline
-    from .evaluation.methods import build_refiner
+    from .evaluation.methods import build_pair_matcher, build_refiner
 
     options = FeatureOptions.from_args(args, MEGADEPTH1500_MAX_SIZE if args.dataset == "megadepth1500" else None)
     methods = {}
     for method in dict.fromkeys(args.method):
         feature = options.build(method)
-        methods[method] = (_local_matcher(feature, args), build_refiner(method, feature))
+        pair_matcher = build_pair_matcher(method, feature, descriptor_matcher(args.matcher, args.threshold))
+        methods[method] = (pair_matcher, build_refiner(method, feature))
     pairs = _benchmark(args, options.max_size)
     run = {
         "dataset": args.dataset,

@@ -213,6 +213,10 @@ class RDNMatcher(nn.Module):
             refined.append(subpixel_peak(scores, window, 2 * self.refine_radius + 1))
         return torch.cat(refined)
 
+    def num_keypoints(self, image: torch.Tensor) -> int:
+        """The grid points of an image :math:`(B, C, H, W)`: the keypoints this matcher matches."""
+        return len(self.feature.detector.keypoints(*image.shape[-2:]))
+
     def grid(self, image: torch.Tensor) -> torch.Tensor:
         """The grid points of an image as :math:`(R, C, 2)` (``border`` must keep the grid rectangular)."""
         height, width = image.shape[-2:]

@@ -64,12 +64,16 @@ class Matches:
 
 @torch.inference_mode()
 def match_pair(
-    matcher: LocalFeatureMatcher, image0: torch.Tensor, image1: torch.Tensor, refiner: Refiner | None = None
+    matcher: LocalFeatureMatcher | torch.nn.Module,
+    image0: torch.Tensor,
+    image1: torch.Tensor,
+    refiner: Refiner | None = None,
 ) -> Matches:
     """Detect, describe and match two images with a kornia ``LocalFeatureMatcher``, optionally refined.
 
     Args:
-        matcher: ``LocalFeatureMatcher(feature, DescriptorMatcher(...))``.
+        matcher: ``LocalFeatureMatcher(feature, DescriptorMatcher(...))``, or a pair matcher with its call signature
+            and a ``num_keypoints(image)`` method (:class:`~rdn_kornia.matcher.RDNMatcher`).
         image0: :math:`(1, C, H_0, W_0)` in [0, 1], on any device (moved to the matcher's).
         image1: :math:`(1, C, H_1, W_1)` in [0, 1].
         refiner: moves the image-1 keypoints of the matches, e.g. :class:`~rdn_kornia.refinement.GridMatchRefiner`.
@@ -87,23 +91,23 @@ def match_pair(
             raise ValueError(f"{name} must hold one image (1, C, H, W), got {tuple(image.shape)}")
     device = next(itertools.chain(matcher.parameters(), matcher.buffers()), torch.empty(0)).device
     image0, image1 = image0.to(device), image1.to(device)
-    features0, features1 = matcher.extract_features(image0), matcher.extract_features(image1)
-    output = matcher(
-        {
-            "image0": image0,
-            "image1": image1,
-            "lafs0": features0["lafs"],
-            "descriptors0": features0["descriptors"],
-            "lafs1": features1["lafs"],
-            "descriptors1": features1["descriptors"],
-        }
-    )
+    if isinstance(matcher, LocalFeatureMatcher):
+        features0, features1 = matcher.extract_features(image0), matcher.extract_features(image1)
+        output = matcher(
+            {
+                "image0": image0,
+                "image1": image1,
+                "lafs0": features0["lafs"],
+                "descriptors0": features0["descriptors"],
+                "lafs1": features1["lafs"],
+                "descriptors1": features1["descriptors"],
+            }
+        )
+        counts = int(laf_is_filled(features0["lafs"]).sum()), int(laf_is_filled(features1["lafs"]).sum())
+    else:  # a pair matcher with LocalFeatureMatcher's call signature, e.g. RDNMatcher
+        output = matcher({"image0": image0, "image1": image1})
+        counts = matcher.num_keypoints(image0), matcher.num_keypoints(image1)
     points1 = output["keypoints1"]
     if refiner is not None:
         points1 = refiner(image0, image1, output["keypoints0"], points1)
-    return Matches(
-        output["keypoints0"].float().cpu(),
-        points1.float().cpu(),
-        int(laf_is_filled(features0["lafs"]).sum()),
-        int(laf_is_filled(features1["lafs"]).sum()),
-    )
+    return Matches(output["keypoints0"].float().cpu(), points1.float().cpu(), *counts)

@@ -126,3 +126,15 @@ def test_bad_inputs(random_feature):
         RDNMatcher(random_feature, cell=0)
     with pytest.raises(ValueError, match="matcher must be one of"):
         RDNMatcher(random_feature, matcher="bogus")
+
+
+def test_match_pair_and_evaluation_take_the_pair_matcher(photo):
+    from rdn_kornia.evaluation.methods import build_feature, build_pair_matcher
+    from rdn_kornia.matching import descriptor_matcher, match_pair
+
+    feature = build_feature("rdn_guided", random_init=True, mchan=1, stride=8)
+    matcher = build_pair_matcher("rdn_guided", feature, descriptor_matcher("mnn"))
+    image0, image1 = photo[..., 100:196, 100:228], photo[..., 100:196, 108:236]
+    matches = match_pair(matcher, image0, image1)
+    assert isinstance(matcher, RDNMatcher) and matches.num_keypoints0 == matches.num_keypoints1 == 12 * 16
+    assert matches.points0.shape == matches.points1.shape and matches.points0.dtype == torch.float32
