@@ -148,10 +148,11 @@ def _add_output_arguments(
 _RESTART = "replace an existing --output instead of resuming"
 
 
-def _local_matcher(feature: torch.nn.Module, args: argparse.Namespace):
-    from kornia.feature import LocalFeatureMatcher
+def _pair_matcher(feature: torch.nn.Module, args: argparse.Namespace) -> torch.nn.Module:
+    """The default pipeline on ``feature``: :class:`~rdn_kornia.matcher.RDNMatcher` with ``--matcher`` coarse."""
+    from .matcher import RDNMatcher
 
-    return LocalFeatureMatcher(feature, descriptor_matcher(args.matcher, args.threshold))
+    return RDNMatcher(feature, descriptor_matcher(args.matcher, args.threshold))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -268,10 +269,10 @@ def _demo(args: argparse.Namespace) -> int:
     options = FeatureOptions.from_args(args)
     shipped = options.weights == DEFAULT_WEIGHTS and options.random_init is None
     label = "shipped weights" if shipped else f"weights {options.weights_label}"
-    matchers = {label: _local_matcher(options.build(), args)}
+    matchers = {label: _pair_matcher(options.build(), args)}
     if args.compare:
         compared = FeatureOptions(**{**options.__dict__, "weights": args.compare, "random_init": None})
-        matchers[f"compared: {args.compare}"] = _local_matcher(compared.build(), args)
+        matchers[f"compared: {args.compare}"] = _pair_matcher(compared.build(), args)
     for line in demo(matchers, args.output, args.photo, args.crop_size, args.seed, args.overwrite):
         print(line)
     print(f"wrote {args.output}")
@@ -290,7 +291,7 @@ def _match(args: argparse.Namespace) -> int:
     from .apps import match_files
 
     options = FeatureOptions.from_args(args)
-    matcher = _local_matcher(options.build(), args)
+    matcher = _pair_matcher(options.build(), args)
     print(match_files(matcher, args.image0, args.image1, args.output, options.max_size, args.overwrite))
     print(f"wrote {args.output}")
     return 0

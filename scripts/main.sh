@@ -11,7 +11,7 @@ BENCHMARK=data/builtin_benchmark  # written on first use (fixed seed), then reus
 rdn-kornia fit --config conf/quickstart.yaml --trainer.default_root_dir "$RUN"
 rdn-kornia evaluate --dataset builtin --root "$BENCHMARK" --method rdn \
     --weights "$RUN/checkpoints/last.ckpt" --output "$RUN/benchmark_quickstart"
-rdn-kornia evaluate --dataset builtin --root "$BENCHMARK" --method rdn rdn_refined xfeat kornia_sift grid_densesift \
+rdn-kornia evaluate --dataset builtin --root "$BENCHMARK" --method rdn rdn_mnn rdn_refined xfeat kornia_sift grid_densesift \
     --output "$RUN/benchmark_shipped"
 # the first picture: the shipped weights on top, what the short fit above gives below
 rdn-kornia demo --compare "$RUN/checkpoints/last.ckpt" --output "$RUN/matches.png"

@@ -2,9 +2,9 @@
 
     python scripts/ship_default_weights.py runs/rdn_builtin/checkpoints/last.ckpt --output-dir runs/rdn_builtin/ship
 
-1. Runs the built-in benchmark (``rdn-kornia evaluate --dataset builtin``, mutual-NN, default settings) for the
-   checkpoint with and without refinement, a randomly initialised RDN of the same width, XFeat, kornia SIFTFeature
-   and the grid + DenseSIFT baseline, and writes ``benchmark.md`` (the tables the README quotes, viewpoint and
+1. Runs the built-in benchmark (``rdn-kornia evaluate --dataset builtin``, default settings) for the checkpoint
+   through the default pipeline (RDNMatcher), through grid + mutual NN with and without refinement, a randomly
+   initialised RDN of the same width, XFeat, kornia SIFTFeature and the grid + DenseSIFT baseline, and writes ``benchmark.md`` (the tables the README quotes, viewpoint and
    illumination apart). Existing outputs are refused unless ``--overwrite``.
 2. Exports the network to ``rdn_kornia/pretrained/rdn_builtin.pt`` (refusing to replace it without
    ``--overwrite``) with the run's config, the commit, steps, training time, the benchmark numbers and the MMA@3 of
@@ -54,12 +54,15 @@ def main() -> None:
     common += ["--overwrite"] if args.overwrite else []
     runs = {  # output folder: (label of each method, evaluate arguments)
         "trained": (
-            {"rdn": "RDN (trained)", "rdn_refined": "RDN (trained) + refinement", "xfeat": "XFeat",
+            {"rdn": "RDN (trained), RDNMatcher", "rdn_mnn": "RDN (trained), grid + mutual NN",
+             "rdn_refined": "RDN (trained), grid + mutual NN + refinement", "xfeat": "XFeat",
              "kornia_sift": "kornia SIFTFeature", "grid_densesift": "grid + DenseSIFT"},
-            ["--method", "rdn", "rdn_refined", "xfeat", "kornia_sift", "grid_densesift", "--weights",
+            ["--method", "rdn", "rdn_mnn", "rdn_refined", "xfeat", "kornia_sift", "grid_densesift", "--weights",
              str(args.checkpoint)],
         ),
-        "random": ({"rdn": f"RDN random init (mchan={mchan})"}, ["--method", "rdn", "--random-init", str(mchan)]),
+        "random": (
+            {"rdn_mnn": f"RDN random init (mchan={mchan})"}, ["--method", "rdn_mnn", "--random-init", str(mchan)]
+        ),
     }  # fmt: skip
     table: dict[str, dict[str, dict[str, float]]] = {}
     for name, (labels, method) in runs.items():

@@ -132,8 +132,8 @@ def test_match_pair_and_evaluation_take_the_pair_matcher(photo):
     from rdn_kornia.evaluation.methods import build_feature, build_pair_matcher
     from rdn_kornia.matching import descriptor_matcher, match_pair
 
-    feature = build_feature("rdn_guided", random_init=True, mchan=1, stride=8)
-    matcher = build_pair_matcher("rdn_guided", feature, descriptor_matcher("mnn"))
+    feature = build_feature("rdn", random_init=True, mchan=1, stride=8)
+    matcher = build_pair_matcher("rdn", feature, descriptor_matcher("mnn"))
     image0, image1 = photo[..., 100:196, 100:228], photo[..., 100:196, 108:236]
     matches = match_pair(matcher, image0, image1)
     assert isinstance(matcher, RDNMatcher) and matches.num_keypoints0 == matches.num_keypoints1 == 12 * 16
