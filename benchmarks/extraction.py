@@ -97,6 +97,7 @@ class Case:
     top_k: int = 0  # XFeat's keypoint budget
     warmup: bool = True
     keep_freed_memory: bool = False  # call rdn_kornia.memory.keep_freed_memory() first, as the rdn-kornia command
+    weights: str = "builtin"  # the shipped rows' weights by name (rdn_kornia.weights.PRETRAINED)
     huge_pages: bool = False  # run with THP_MEM_ALLOC_ENABLE=1
 
     @property
@@ -104,7 +105,7 @@ class Case:
         names = {
             "rdn-dense": f"RDN m{self.mchan} dense",
             "rdn-points": f"RDN m{self.mchan} at_points",
-            "rdn-shipped": "RDN shipped (from_pretrained())",
+            "rdn-shipped": f"RDN shipped (from_pretrained({self.weights!r}))",
             "rdn-shipped-compiled": "RDN shipped, compile=True",
             "xfeat": f"XFeat (top_k {self.top_k})",
             "disk": "kornia DISK",
@@ -139,7 +140,7 @@ def prepare(case: Case, threads: int) -> Callable[[], int]:
     image = astronaut(case.height, case.width)
     budget = grid_size(case.height, case.width)
     if case.method in ("rdn-shipped", "rdn-shipped-compiled"):
-        shipped = RDNFeature.from_pretrained(compile=case.method == "rdn-shipped-compiled")
+        shipped = RDNFeature.from_pretrained(case.weights, compile=case.method == "rdn-shipped-compiled")
         return lambda: shipped(image)[2].shape[1]
     if case.method in ("rdn-dense", "rdn-points"):
         feature = RDNFeature(mchan=case.mchan).eval()
@@ -273,7 +274,8 @@ def matching_table(rows: list[dict]) -> list[str]:
 
 def report_extraction(size: tuple[int, int], args: argparse.Namespace, missing: dict[str, str | None]) -> list[dict]:
     height, width = size
-    shipped = [Case("rdn-shipped", height, width), Case("rdn-shipped", height, width, keep_freed_memory=True)]
+    shipped = [Case("rdn-shipped", height, width, weights=name) for name in args.weights]
+    shipped += [Case("rdn-shipped", height, width, keep_freed_memory=True)]
     shipped += [Case("rdn-shipped", height, width, huge_pages=True), Case("rdn-shipped-compiled", height, width)]
     rdn = [Case(method, height, width, mchan) for mchan in args.mchan for method in ("rdn-dense", "rdn-points")]
     xfeat = [] if missing["xfeat"] else [Case("xfeat", height, width, top_k=top_k) for top_k in args.xfeat_top_k]
@@ -312,6 +314,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", type=parse_size, nargs="*", default=[(480, 640), (1200, 1600)], help="HxW, or none")
     parser.add_argument("--mchan", type=int, nargs="*", default=[1, 2, 4], help="RDN widths (random weights), or none")
+    parser.add_argument(
+        "--weights", nargs="+", default=["builtin"], help="shipped weights for the reference rows (builtin, realphoto)"
+    )
     parser.add_argument("--xfeat-top-k", type=int, nargs="*", default=[XFEAT_TOP_K], help="XFeat budgets, or none")
     parser.add_argument("--repeats", type=int, default=5, help="timed calls after the warm-up (median reported)")
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads and cv2.setNumThreads")

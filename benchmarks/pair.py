@@ -88,6 +88,7 @@ class Case:
     height: int
     width: int
     top_k: int = TOP_K
+    weights: str = "builtin"  # the shipped RDN weights by name (rdn_kornia.weights.PRETRAINED)
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -129,9 +130,9 @@ def opencv_pipeline(image0: torch.Tensor, image1: torch.Tensor, top_k: int, thre
     return call
 
 
-def guided_pipeline(image0: torch.Tensor, image1: torch.Tensor, refine: bool) -> Callable[[], Matches]:
+def guided_pipeline(image0: torch.Tensor, image1: torch.Tensor, refine: bool, weights: str) -> Callable[[], Matches]:
     """``RDNMatcher`` with the shipped feature on the pair, as :class:`Matches`."""
-    matcher = RDNMatcher(RDNFeature.from_pretrained(), refine=refine)
+    matcher = RDNMatcher(RDNFeature.from_pretrained(weights), refine=refine)
     counts = [len(matcher.feature.detector.keypoints(*image.shape[-2:])) for image in (image0, image1)]
 
     def call() -> Matches:
@@ -146,10 +147,10 @@ def prepare(case: Case, image0: torch.Tensor, image1: torch.Tensor, threads: int
     if case.pipeline == "opencv-sift-bf":
         return opencv_pipeline(image0, image1, case.top_k, threads)
     if case.pipeline in ("rdn-guided", "rdn-guided-refined"):
-        return guided_pipeline(image0, image1, refine=case.pipeline == "rdn-guided-refined")
+        return guided_pipeline(image0, image1, case.pipeline == "rdn-guided-refined", case.weights)
     refiner = None
     if case.pipeline in ("rdn-mnn", "rdn-mnn-refined"):
-        feature = RDNFeature.from_pretrained()
+        feature = RDNFeature.from_pretrained(case.weights)
         if case.pipeline == "rdn-mnn-refined":
             refiner = GridMatchRefiner(feature.descriptor, detector=feature.detector)
     elif case.pipeline == "xfeat-mnn":
@@ -226,6 +227,7 @@ def main() -> None:
     parser.add_argument("--sizes", type=parse_size, nargs="+", default=[(480, 640)], help="HxW of the pair")
     parser.add_argument("--pipelines", nargs="+", choices=PIPELINES, default=list(PIPELINES))
     parser.add_argument("--top-k", type=int, default=TOP_K, help="keypoint budget of XFeat and OpenCV SIFT")
+    parser.add_argument("--weights", default="builtin", help="the shipped RDN weights by name (builtin, realphoto)")
     parser.add_argument("--repeats", type=int, default=5, help="timed pairs after the warm-up (median reported)")
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads and cv2.setNumThreads")
     parser.add_argument("--json", type=Path, help="write the raw numbers here")
@@ -248,7 +250,7 @@ def main() -> None:
     )
     results: list[dict] = []
     for height, width in args.sizes:
-        cases = [Case(pipeline, height, width, args.top_k) for pipeline in pipelines]
+        cases = [Case(pipeline, height, width, args.top_k, args.weights) for pipeline in pipelines]
         rows = [measure(case, args.threads, args.repeats) for case in cases]
         print(f"\n### Pair at {height}x{width}: astronaut and its fixed homography warp\n")
         print("\n".join(pair_table(rows, skipped)))

@@ -24,7 +24,10 @@ __all__ = [
 _LIGHTNING_PREFIX = "rdn."
 _PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 #: the weights that ship inside the package, by name (nothing is ever downloaded)
-PRETRAINED: dict[str, Path] = {"builtin": _PRETRAINED_DIR / "rdn_builtin.pt"}
+PRETRAINED: dict[str, Path] = {
+    "builtin": _PRETRAINED_DIR / "rdn_builtin.pt",  # the default: conf/rdn_builtin.yaml
+    "realphoto": _PRETRAINED_DIR / "rdn_realphoto.pt",  # a lattice model fine-tuned with conf/rdn_realphoto.yaml
+}
 #: the name of the shipped default: trained from scratch on the built-in photos with ``conf/rdn_builtin.yaml``
 DEFAULT_WEIGHTS = "builtin"
 _ZIP_MAGIC, _PICKLE_MAGIC = b"PK\x03\x04", b"\x80"
