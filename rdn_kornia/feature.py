@@ -171,6 +171,9 @@ class RDNDescriptor(nn.Module):
         """FEN's map and HFFM's pooled maps of an image batch :math:`(B, C, H, W)`, for :meth:`describe`
         (``dense``: FEN at every pixel even where only the grid is needed, for many points off the grid)."""
         check_image(image)
+        return self._encode(image, dense)
+
+    def _encode(self, image: torch.Tensor, dense: bool = False) -> RDNMaps:
         with self._autocast(image.device):
             return self.rdn.encode(image.float(), dense)
 
@@ -188,7 +191,7 @@ class RDNDescriptor(nn.Module):
         check_points(points, image.shape[0], "LAF centres")
         if points.shape[1] == 0:
             return image.new_zeros(image.shape[0], 0, RDN.descriptor_dim)
-        return self.describe(self.encode(image), points)
+        return self.describe(self._encode(image), points)  # the image was checked above
 
     def dense(self, image: torch.Tensor) -> torch.Tensor:
         """Dense descriptors :math:`(B, 256, H, W)` of an image :math:`(B, C, H, W)`, in the image's dtype."""
@@ -248,14 +251,6 @@ class RDNFeature(LocalFeature):
     ) -> None:
         descriptor = RDNDescriptor(weights, mchan, pool_sizes, lattice, bf16=bf16, optimize=optimize, compile=compile)
         super().__init__(DenseGridDetector(stride, border, max_keypoints), descriptor)
-
-    def forward(
-        self, image: torch.Tensor, mask: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """LAFs :math:`(B, N, 2, 3)`, responses :math:`(B, N)` and descriptors :math:`(B, N, 256)` of an image batch
-        :math:`(B, C, H, W)` in [0, 1] (``mask`` :math:`(B, 1, H, W)`: see :class:`DenseGridDetector`)."""
-        check_image(image)
-        return super().forward(image, mask)
 
     @classmethod
     def from_pretrained(
