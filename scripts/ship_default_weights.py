@@ -4,8 +4,9 @@
 
 1. Runs the built-in benchmark (``rdn-kornia evaluate --dataset builtin``, default settings) for the checkpoint
    through the default pipeline (RDNMatcher), through grid + mutual NN with and without refinement, a randomly
-   initialised RDN of the same width, XFeat, kornia SIFTFeature and the grid + DenseSIFT baseline, and writes ``benchmark.md`` (the tables the README quotes, viewpoint and
-   illumination apart). Existing outputs are refused unless ``--overwrite``.
+   initialised RDN of the same width, XFeat, kornia SIFTFeature and the grid + DenseSIFT baseline, and writes
+   ``benchmark.md`` (the tables the README quotes, viewpoint and illumination apart). Existing outputs are refused
+   unless ``--overwrite``.
 2. Exports the network to ``rdn_kornia/pretrained/rdn_builtin.pt`` (refusing to replace it without
    ``--overwrite``) with the run's config, the commit, steps, training time, the benchmark numbers and the MMA@3 of
    five fixed reference pairs, and the same record as ``rdn_builtin.json`` beside it.

@@ -81,7 +81,8 @@ def test_weights_digest_ignores_folding_and_follows_the_weights():
 def test_the_real_photo_lattice_weights_reproduce_their_record():
     feature = RDNFeature.from_pretrained("realphoto")
     record = weights_record("realphoto")
-    assert feature.descriptor.config["lattice"] and record["steps"] > 0 and "conf/rdn_realphoto.yaml" in record["recipe"]
+    assert feature.descriptor.config["lattice"] and record["steps"] > 0
+    assert "conf/rdn_realphoto.yaml" in record["recipe"]
     reference = record["reference_pair"]
     accuracy = reference_pair_accuracy(feature, reference["photo"], reference["seeds"], reference["crop_size"])
     assert accuracy == pytest.approx(reference["mma@3"], abs=0.02)
