@@ -1,13 +1,16 @@
-# A lattice model (HFFM pools FEN's stride-4 grid, so inference runs FEN on that grid only) fine-tuned from the
-# shipped weights on the real-photo corpus's train-split photographs (never its test photos, never the reserved
-# evaluation sets). Build the corpus first (rdn-kornia corpus data/corpus, about 7 minutes), then
+# The shipped model (from_pretrained(), weights "realphoto"): a lattice model (HFFM pools FEN's stride-4 grid, so
+# inference runs FEN on that grid only) trained from the "builtin" weights on the real-photo corpus's train-split
+# photographs (never its test photos, never the reserved evaluation sets), with warps and illumination changes that
+# cover the real-photo benchmark's range (its seeds differ): rotation to 45 degrees, scale 0.5-2, perspective 0.5,
+# exposure, gamma, colour casts, noise, blur, JPEG and night-like darkening. Build the corpus first
+# (rdn-kornia corpus data/corpus, about 7 minutes), then
 #   rdn-kornia fit --config conf/rdn_realphoto.yaml
-# One hour on 2 CPU cores. The warps are those of conf/rdn_builtin.yaml (30 degrees, scale 0.7-1.4).
+# 95 minutes on 2 CPU cores; resume with --ckpt_path runs/rdn_realphoto/checkpoints/last.ckpt.
 trainer:
   default_root_dir: runs/rdn_realphoto
   devices: 1
   max_epochs: 1000
-  max_time: "00:01:00:00"
+  max_time: "00:01:35:00"
   log_every_n_steps: 20
 optimizer:
   class_path: torch.optim.Adam
@@ -31,7 +34,8 @@ data:
     batch_size: 2
     train_pairs: 200
     val_pairs: 48
-    max_angle_deg: 30.0
-    min_scale: 0.7
-    max_scale: 1.4
-    perspective: 0.2
+    illumination: 0.5
+    max_angle_deg: 45.0
+    min_scale: 0.5
+    max_scale: 2.0
+    perspective: 0.5

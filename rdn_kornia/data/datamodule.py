@@ -153,6 +153,8 @@ class HomographyDataModule(_PairDataModule):
         val_fraction: the share of a folder's images that validate.
         seed: the seed of all draws (validation stays at epoch 0, so its pairs are fixed).
         photometric: whether each view gets a random photometric change.
+        illumination: the probability, per view, that the change is the strong one: exposure, gamma, colour cast,
+            noise, blur, JPEG or night (:func:`~rdn_kornia.data.illumination.illumination_change`).
         max_angle_deg: see :func:`~rdn_kornia.data.homography.random_homography`.
         min_scale: the smallest zoom factor.
         max_scale: the largest zoom factor.
@@ -173,6 +175,7 @@ class HomographyDataModule(_PairDataModule):
         val_fraction: float = 0.2,
         seed: int = 0,
         photometric: bool = True,
+        illumination: float = 0.0,
         max_angle_deg: float = 30.0,
         min_scale: float = 0.7,
         max_scale: float = 1.4,
@@ -204,6 +207,7 @@ class HomographyDataModule(_PairDataModule):
                 pairs_per_epoch=pairs,
                 seed=hp.seed,
                 photometric=hp.photometric,
+                illumination=hp.illumination,
                 max_angle_deg=hp.max_angle_deg,
                 scale_range=(hp.min_scale, hp.max_scale),
                 perspective=hp.perspective,

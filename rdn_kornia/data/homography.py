@@ -23,6 +23,7 @@ from torch.utils.data import Dataset
 from ..geometry import grid_points
 from ..image import list_images, read_image
 from .builtin import builtin_images
+from .illumination import ILLUMINATION_EFFECTS, illumination_change
 
 __all__ = [
     "HomographyPairDataset",
@@ -123,6 +124,17 @@ def _augment(image: torch.Tensor, augment: nn.Module, generator: torch.Generator
         return augment(image[None])[0].clamp(0.0, 1.0)
 
 
+def _change_view(image: torch.Tensor, generator: torch.Generator | None, illumination: float) -> torch.Tensor:
+    """One view's photometric change: :func:`illumination_change` with probability ``illumination``, else the mild one.
+
+    Nothing extra is drawn when ``illumination`` is 0, so pairs seeded before the option existed stay the same.
+    """
+    if illumination > 0 and float(torch.rand((), generator=generator, dtype=torch.float64)) < illumination:
+        effect = ILLUMINATION_EFFECTS[int(torch.randint(len(ILLUMINATION_EFFECTS), (), generator=generator))]
+        return illumination_change(image, effect, generator)
+    return _augment(image, photometric_augmentation(), generator)
+
+
 def _cover(image: torch.Tensor, crop_size: int) -> torch.Tensor:
     """Enlarge ``image`` (keeping its aspect) just enough for a crop of ``crop_size`` to fit; leave it otherwise."""
     height, width = image.shape[-2:]
@@ -138,6 +150,7 @@ def sample_homography_pair(
     crop_size: int = 256,
     generator: torch.Generator | None = None,
     photometric: bool = True,
+    illumination: float = 0.0,
     **homography: float | tuple[float, float],
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """A crop of ``image`` and a view of the same place under a random homography, with their ground truth.
@@ -150,7 +163,9 @@ def sample_homography_pair(
         image: the photo :math:`(3, H, W)`, float in [0, 1].
         crop_size: the side ``S`` of both views.
         generator: the only source of randomness; ``None`` uses torch's global generator.
-        photometric: whether to apply :func:`photometric_augmentation` to each view.
+        photometric: whether each view gets a photometric change: :func:`photometric_augmentation`, or with
+            probability ``illumination`` the strong :func:`~rdn_kornia.data.illumination.illumination_change`.
+        illumination: the probability, per view, of the strong change (the real-photo benchmark's range).
         **homography: keyword arguments of :func:`random_homography` (``max_angle_deg``, ``scale_range``, ...).
 
     Returns:
@@ -164,6 +179,8 @@ def sample_homography_pair(
     """
     if image.ndim != 3 or image.shape[0] != 3 or not image.is_floating_point():
         raise ValueError(f"image must be a float tensor (3, H, W) in [0, 1], got {image.dtype} {tuple(image.shape)}")
+    if not 0 <= illumination <= 1:
+        raise ValueError(f"illumination must be a probability in [0, 1], got {illumination}")
     image = _cover(image, crop_size)
     height, width = image.shape[-2:]
     x0 = int(torch.randint(width - crop_size + 1, (1,), generator=generator))
@@ -176,9 +193,8 @@ def sample_homography_pair(
     image1 = warp_perspective(image[None], (H_0to1 @ to_crop)[None], (crop_size, crop_size), align_corners=True)[0]
 
     if photometric:
-        augment = photometric_augmentation()
-        image0 = _augment(image0, augment, generator)
-        image1 = _augment(image1, augment, generator)
+        image0 = _change_view(image0, generator, illumination)
+        image1 = _change_view(image1, generator, illumination)
     return image0.contiguous(), image1, H_0to1
 
 
@@ -228,6 +244,8 @@ class HomographyPairDataset(Dataset):
         pairs_per_epoch: the number of samples (the dataset's length).
         seed: the seed of all draws.
         photometric: whether each view gets a random photometric change.
+        illumination: the probability, per view, that the change is the strong one (see
+            :func:`sample_homography_pair`).
         max_angle_deg, scale_range, perspective, max_corner_shift, max_translation: see :func:`random_homography`.
 
     Each sample is a dict:
@@ -252,6 +270,7 @@ class HomographyPairDataset(Dataset):
         pairs_per_epoch: int = 1000,
         seed: int = 0,
         photometric: bool = True,
+        illumination: float = 0.0,
         max_angle_deg: float = 30.0,
         scale_range: tuple[float, float] = (0.7, 1.4),
         perspective: float = 0.2,
@@ -275,7 +294,10 @@ class HomographyPairDataset(Dataset):
         self.pairs_per_epoch = pairs_per_epoch
         self.seed = seed
         self.epoch = 0
+        if not 0 <= illumination <= 1:
+            raise ValueError(f"illumination must be a probability in [0, 1], got {illumination}")
         self.photometric = photometric
+        self.illumination = illumination
         self.homography = {
             "max_angle_deg": max_angle_deg,
             "scale_range": tuple(scale_range),
@@ -300,7 +322,7 @@ class HomographyPairDataset(Dataset):
             image = read_image(image)[0]
         generator = seeded_generator(self.seed, self.epoch, index)
         image0, image1, H_0to1 = sample_homography_pair(
-            image, self.crop_size, generator, self.photometric, **self.homography
+            image, self.crop_size, generator, self.photometric, self.illumination, **self.homography
         )
         points1, valid = homography_correspondences(H_0to1, self.points0, self.crop_size, self.crop_size)
         return {

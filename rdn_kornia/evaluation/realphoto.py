@@ -11,19 +11,16 @@ reads the result.
 from __future__ import annotations
 
 import hashlib
-import io
 import json
-import math
 from pathlib import Path
 
 import numpy as np
 import torch
-from kornia.filters import gaussian_blur2d
 from kornia.geometry import transform_points, warp_perspective
-from PIL import Image
 
 from ..data.corpus import read_manifest
 from ..data.homography import random_homography, seeded_generator
+from ..data.illumination import ILLUMINATION_EFFECTS, illumination_change
 from ..files import atomic_folder
 from ..image import read_image, resize_max_side
 from .datasets import save_ppm
@@ -39,11 +36,6 @@ _CONTEXT = 1.5  # the photo's side over the reference's side
 _MIN_OVERLAP = 0.15  # both views must show at least this share of the other
 _MIN_COVER = 0.6  # and one of them this share
 _ATTEMPTS = 200
-_EFFECTS = ("none", "noise", "blur", "jpeg", "night")
-
-
-def _uniform(generator: torch.Generator, low: float, high: float) -> float:
-    return low + (high - low) * float(torch.rand((), generator=generator, dtype=torch.float64))
 
 
 def _overlap(H: torch.Tensor, height: int, width: int) -> tuple[float, float]:
@@ -79,39 +71,6 @@ def _viewpoint(height: int, width: int, strength: float, generator: torch.Genera
     raise RuntimeError(f"no homography of strength {strength} kept enough overlap in {_ATTEMPTS} draws")
 
 
-def _jpeg(image: torch.Tensor, quality: int) -> torch.Tensor:
-    array = (image.clamp(0, 1) * 255).round().to(torch.uint8).permute(1, 2, 0).numpy()
-    buffer = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(array)).save(buffer, format="JPEG", quality=quality)
-    decoded = np.asarray(Image.open(buffer).convert("RGB"))
-    return torch.from_numpy(decoded.copy()).permute(2, 0, 1).float() / 255.0
-
-
-def _illumination(image: torch.Tensor, effect: str, generator: torch.Generator) -> torch.Tensor:
-    """``image`` :math:`(3, H, W)` under another exposure, gamma and colour cast, then ``effect``; in [0, 1]."""
-    gain = 2.0 ** _uniform(generator, -1.2, 0.8)
-    gamma = math.exp(_uniform(generator, math.log(0.6), math.log(1.7)))
-    cast = torch.tensor([math.exp(_uniform(generator, -0.25, 0.25)) for _ in range(3)]).view(3, 1, 1)
-    image = (image.clamp(0, 1) ** gamma * gain * cast).clamp(0, 1)
-    if effect == "noise":
-        image = image + _uniform(generator, 0.01, 0.05) * torch.randn(image.shape, generator=generator)
-    elif effect == "blur":
-        sigma = _uniform(generator, 0.8, 2.5)
-        size = 2 * math.ceil(3 * sigma) + 1
-        image = gaussian_blur2d(image[None], (size, size), (sigma, sigma))[0]
-    elif effect == "jpeg":
-        image = _jpeg(image, int(_uniform(generator, 8, 30)))
-    elif effect == "night":
-        dark = image * _uniform(generator, 0.04, 0.15)
-        shot = (dark.clamp(min=0) * _uniform(generator, 0.002, 0.006)).sqrt()
-        image = (
-            dark
-            + shot * torch.randn(image.shape, generator=generator)
-            + 0.004 * torch.randn(image.shape, generator=generator)
-        )
-    return image.clamp(0, 1)
-
-
 def _write_sequence(folder: Path, photo: torch.Tensor, generator: torch.Generator, kind: str) -> None:
     """One sequence: the central crop of ``photo`` :math:`(3, H, W)` as ``1.ppm``, five views and their ``H_1_k``."""
     _, height, width = photo.shape
@@ -121,7 +80,7 @@ def _write_sequence(folder: Path, photo: torch.Tensor, generator: torch.Generato
     to_reference = torch.tensor([[1.0, 0.0, -left], [0.0, 1.0, -top], [0.0, 0.0, 1.0]], dtype=torch.float64)
     folder.mkdir()
     save_ppm(reference, folder / "1.ppm")
-    offset = int(torch.randint(len(_EFFECTS), (), generator=generator))
+    offset = int(torch.randint(len(ILLUMINATION_EFFECTS), (), generator=generator))
     for view in _VIEWS:
         if kind == "v":
             H = _viewpoint(crop_height, crop_width, (view - 1) / len(_VIEWS), generator)
@@ -131,7 +90,8 @@ def _write_sequence(folder: Path, photo: torch.Tensor, generator: torch.Generato
             )[0]
         else:
             H = torch.eye(3, dtype=torch.float64)
-            image = _illumination(reference, _EFFECTS[(view - 2 + offset) % len(_EFFECTS)], generator)
+            effect = ILLUMINATION_EFFECTS[(view - 2 + offset) % len(ILLUMINATION_EFFECTS)]
+            image = illumination_change(reference, effect, generator)
         save_ppm(image, folder / f"{view}.ppm")
         np.savetxt(folder / f"H_1_{view}", H.numpy(), fmt="%.17g")
 

@@ -156,6 +156,27 @@ def test_photometric_change_stays_in_range(smooth_image: torch.Tensor) -> None:
         assert image.min() >= 0.0 and image.max() <= 1.0
 
 
+def test_strong_illumination_changes_views_within_range_and_keeps_the_mild_pairs(smooth_image: torch.Tensor) -> None:
+    def pair(illumination: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return sample_homography_pair(smooth_image, 64, torch.Generator().manual_seed(3), True, illumination)
+
+    mild, unchanged, strong = (
+        pair(0.0),
+        sample_homography_pair(smooth_image, 64, torch.Generator().manual_seed(3)),
+        pair(1.0),
+    )
+    for a, b in zip(mild, unchanged):
+        assert torch.equal(a, b)  # illumination=0 draws nothing extra: pairs seeded before the option are the same
+    torch.testing.assert_close(strong[2], mild[2])  # the geometry comes first
+    assert (strong[1] - mild[1]).abs().mean() > 1e-2
+    for image in strong[:2]:
+        assert image.min() >= 0.0 and image.max() <= 1.0
+    with pytest.raises(ValueError, match="illumination must be a probability"):
+        pair(1.5)
+    with pytest.raises(ValueError, match="illumination must be a probability"):
+        HomographyPairDataset([smooth_image], crop_size=48, illumination=-0.1)
+
+
 def test_small_photo_is_enlarged_to_the_crop() -> None:
     image0, image1, _ = sample_homography_pair(torch.rand(3, 40, 50), 64, torch.Generator().manual_seed(0))
     assert image0.shape == image1.shape == (3, 64, 64)
