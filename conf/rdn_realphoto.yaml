@@ -2,7 +2,8 @@
 # inference runs FEN on that grid only) trained from the "builtin" weights on the real-photo corpus's train-split
 # photographs (never its test photos, never the reserved evaluation sets), with warps and illumination changes that
 # cover the real-photo benchmark's range (its seeds differ): rotation to 45 degrees, scale 0.5-2, perspective 0.5,
-# exposure, gamma, colour casts, noise, blur, JPEG and night-like darkening. Build the corpus first
+# exposure, gamma, colour casts, noise, blur, JPEG and night-like darkening; with the learned sub-pixel offset head
+# trained beside the descriptors (a second loss). Build the corpus first
 # (rdn-kornia corpus data/corpus, about 7 minutes), then
 #   rdn-kornia fit --config conf/rdn_realphoto.yaml
 # 95 minutes on 2 CPU cores; resume with --ckpt_path runs/rdn_realphoto/checkpoints/last.ckpt.
@@ -24,6 +25,8 @@ lr_scheduler:
 model:
   mchan: 1
   lattice: true
+  offset_head: true
+  offset_weight: 0.5
   init_weights: builtin
   safe_radius: 1
 data:

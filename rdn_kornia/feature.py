@@ -182,6 +182,17 @@ class RDNDescriptor(nn.Module):
         with self._autocast(points.device):
             return self.rdn.describe(maps, points.float()).to(points.dtype)
 
+    @property
+    def has_offset_head(self) -> bool:
+        """Whether the weights carry the learned sub-pixel head (:meth:`refine`)."""
+        return self.rdn.offset_head is not None
+
+    def refine(self, maps1: RDNMaps, queries: torch.Tensor, points1: torch.Tensor) -> torch.Tensor:
+        """Matched image-1 points :math:`(M, 2)` moved to sub-pixel positions by the offset head, from image 1's
+        :meth:`encode` maps and the matches' image-0 descriptors :math:`(M, 256)` (:meth:`RDN.refine`)."""
+        with self._autocast(points1.device):
+            return self.rdn.refine(maps1, queries.float(), points1.float()).to(points1.dtype)
+
     def forward(self, image: torch.Tensor, lafs: torch.Tensor) -> torch.Tensor:
         check_image(image)
         KORNIA_CHECK_LAF(lafs)

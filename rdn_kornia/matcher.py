@@ -7,9 +7,11 @@ Grid keypoints let matching use the grid's structure instead of all-pairs distan
 2. guided: every block of image 0 is moved by the median translation of its ``neighbours`` nearest coarse matches, and
    each of its grid points is matched against the image-1 grid points of a window around the moved block
    (``radius`` grid points of margin); the same from image 1 to image 0, and a match is kept when it is mutual;
-3. refined: each match's image-1 point moves to the sub-pixel peak of descriptor similarity, first by a parabola
-   through the similarities of its grid neighbours (already described), then by one through the pixels of a small
-   window around that (:class:`~rdn_kornia.refinement.GridMatchRefiner`'s peak fit, reusing image 1's encoded maps).
+3. refined: each match's image-1 point moves to a sub-pixel position: by the learned offset head where the weights
+   carry one (:meth:`~rdn_kornia.models.RDN.refine`, from the descriptors of its stride-4 grid neighbourhood, which
+   need no FEN run off the grid); else to the sub-pixel peak of descriptor similarity, first by a parabola through
+   the similarities of its grid neighbours (already described), then by one through the pixels of a small window
+   around that (:class:`~rdn_kornia.refinement.GridMatchRefiner`'s peak fit, reusing image 1's encoded maps).
 """
 
 from __future__ import annotations
@@ -40,8 +42,8 @@ class RDNMatcher(nn.Module):
         radius: the margin of the guided window around a moved block, in grid points.
         neighbours: the coarse matches whose median translation moves a block.
         refine: refine the image-1 keypoints to sub-pixel positions (else they stay on the grid).
-        refine_radius: the half-side in pixels of the refinement's second window (0: the grid parabola only, which
-            needs no more descriptors).
+        refine_radius: without an offset head, the half-side in pixels of the refinement's second window (0: the
+            grid parabola only, which needs no more descriptors).
         chunk_size: blocks matched, and matches refined, at once (bounds the memory).
 
     Shape:
@@ -109,7 +111,8 @@ class RDNMatcher(nn.Module):
         descriptor = self.feature.descriptor
         points0, points1 = (self.grid(image) for image in (image0, image1))
         maps0 = descriptor.encode(image0)
-        maps1 = descriptor.encode(image1, dense=self.refine_radius > 0)  # refinement windows lie off the grid
+        windows = self.refine_radius > 0 and not descriptor.has_offset_head
+        maps1 = descriptor.encode(image1, dense=windows)  # refinement windows lie off the grid
         descriptors0 = descriptor.describe(maps0, points0.reshape(1, -1, 2)).reshape(*points0.shape[:2], -1)
         descriptors1 = descriptor.describe(maps1, points1.reshape(1, -1, 2)).reshape(*points1.shape[:2], -1)
         index0, index1, similarity = self.match_grids(descriptors0, points0, descriptors1, points1)
@@ -187,7 +190,9 @@ class RDNMatcher(nn.Module):
     def _refine(self, maps1, queries, descriptors1, points1, index1) -> torch.Tensor:
         """Image-1 keypoints of the matches :math:`(M, 2)` at the sub-pixel peak of similarity to their image-0
         descriptors ``queries`` :math:`(M, D)`: a parabola through the grid neighbours of the image-1 grid point
-        ``index1`` :math:`(M,)`, then one through the pixels within ``refine_radius`` of that."""
+        ``index1`` :math:`(M,)`, then one through the pixels within ``refine_radius`` of that; or by the offset head."""
+        if self.feature.descriptor.has_offset_head:
+            return self.feature.descriptor.refine(maps1, queries, points1.reshape(-1, 2)[index1])
         (rows, cols, dim), stride = descriptors1.shape, _stride(points1)
         step = torch.arange(-1, 2, device=index1.device)
         row = (index1 // cols)[:, None, None] + step[:, None]

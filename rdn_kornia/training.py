@@ -15,11 +15,12 @@ import warnings
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jsonargparse
 import lightning as L
 import torch
+import torch.nn.functional as F
 from kornia.feature import match_mnn
 from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, ProgressBar, TQDMProgressBar
 from lightning.pytorch.cli import LightningCLI, LRSchedulerTypeTuple, instantiate_class
@@ -32,6 +33,7 @@ from .files import atomic_output
 from .geometry import grid_points
 from .losses import TripletMarginRankingLoss
 from .models import RDN, load_r2d2_weights
+from .models.fen import LATTICE_STRIDE
 from .weights import load_rdn, read_checkpoint
 
 __all__ = [
@@ -55,6 +57,16 @@ ADAM = {"class_path": "torch.optim.Adam", "init_args": {"lr": 1e-3}}
 STEP_LR = {"class_path": "torch.optim.lr_scheduler.StepLR", "init_args": {"step_size": 10, "gamma": 0.5}}
 
 
+class StepOutput(NamedTuple):
+    """What one training / evaluation step computes (see :meth:`RDNTraining._step`)."""
+
+    loss: torch.Tensor
+    anchors: torch.Tensor
+    candidates1: torch.Tensor
+    grid: torch.Tensor
+    offset_errors: tuple[torch.Tensor, torch.Tensor] | None  # mean pixel error before and after the offset head
+
+
 class RDNTraining(L.LightningModule):
     """RDN trained on image pairs with known correspondences (MegaDepth or homography pairs).
 
@@ -68,9 +80,13 @@ class RDNTraining(L.LightningModule):
         pool_sizes: HFFM's pooling cell sizes.
         lattice: HFFM pools FEN's stride-4 grid samples only, so that inference runs FEN on that grid alone
             (:class:`~rdn_kornia.models.RDN`); training still runs FEN at every pixel.
+        offset_head: train the learned sub-pixel head too (:meth:`~rdn_kornia.models.RDN.refine`): for each anchor,
+            the stride-4 grid point of image 1 nearest its true match (in training, moved by a grid step with
+            probability 1/4 per axis, as a match one point off would be) must be moved onto the true match.
+        offset_weight: the weight of the head's smooth-L1 loss (in pixels) beside the triplet loss.
         init_weights: RDN weights to start from (a shipped name such as ``"builtin"``, or a file of this library):
             fine-tuning; their ``mchan`` and ``pool_sizes`` must be this model's (``lattice`` may differ: the same
-            parameters, another pooling).
+            parameters, another pooling; a missing offset head starts untrained).
         r2d2_weights: an R2D2 checkpoint to initialise FEN from (the paper's recipe).
         freeze_fen: train HFFM only; FEN also keeps its BatchNorm statistics.
         margin: the triplet margin.
@@ -93,6 +109,8 @@ class RDNTraining(L.LightningModule):
         mchan: int = 4,
         pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
         lattice: bool = False,
+        offset_head: bool = False,
+        offset_weight: float = 0.5,
         init_weights: str | None = None,
         r2d2_weights: str | None = None,
         freeze_fen: bool = False,
@@ -107,16 +125,21 @@ class RDNTraining(L.LightningModule):
         super().__init__()
         if mchan < 1:
             raise ValueError(f"mchan must be >= 1, got {mchan}")
+        if not offset_weight >= 0:
+            raise ValueError(f"offset_weight must be >= 0, got {offset_weight}")
         if not precision_threshold > 0:
             raise ValueError(f"precision_threshold must be > 0 pixels, got {precision_threshold}")
         _check_optimizer(optimizer or ADAM, lr_scheduler or STEP_LR)
         self.save_hyperparameters()
-        self.rdn = RDN(mchan=mchan, pool_sizes=tuple(pool_sizes), lattice=lattice)
+        self.rdn = RDN(mchan=mchan, pool_sizes=tuple(pool_sizes), lattice=lattice, offset_head=offset_head)
         if init_weights is not None:
             start = load_rdn(init_weights)
-            if {**start.config, "lattice": lattice} != self.rdn.config:
+            shape = ("mchan", "pool_sizes")
+            if any(start.config[key] != self.rdn.config[key] for key in shape) or (
+                start.offset_head is not None and self.rdn.offset_head is None
+            ):
                 raise ValueError(f"init_weights {init_weights} hold {start.config}, this model is {self.rdn.config}")
-            self.rdn.load_state_dict(start.state_dict())
+            self.rdn.load_state_dict(start.state_dict(), strict=start.offset_head is not None)
         if r2d2_weights is not None:
             load_r2d2_weights(self.rdn.fen, r2d2_weights)
         if freeze_fen:
@@ -137,34 +160,66 @@ class RDNTraining(L.LightningModule):
         """Dense descriptors :math:`(B, 256, H, W)`."""
         return self.rdn(image)
 
-    def _step(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The loss, plus the anchors :math:`(B, M, D)`, image 1's grid descriptors :math:`(B, G, D)` and the grid.
+    def _step(self, batch: dict[str, torch.Tensor]) -> StepOutput:
+        """The losses, the anchors :math:`(B, M, D)`, image 1's grid descriptors :math:`(B, G, D)`, the grid, and the
+        offset head's errors.
 
-        Only the descriptors the loss reads are computed (the ``at_points`` path): FEN runs densely, the HFFM head
-        at the anchors, the warped positions and the loss grid.
+        Only the descriptors the losses read are computed (the ``at_points`` path): FEN runs densely, the HFFM head
+        at the anchors, the warped positions, the loss grid and the neighbourhoods the offset head reads.
         """
         image0, image1 = batch["image0"], batch["image1"]
-        batch_size, num_points = batch["points0"].shape[:2]
+        points0, points1, valid = batch["points0"], batch["points1"], batch["valid"]
+        batch_size, num_points = points0.shape[:2]
         grid = grid_points(*image0.shape[-2:], self.hparams.loss_stride, device=image0.device)
         grids = grid[None].expand(batch_size, -1, -1)
-        points = torch.cat([torch.cat([batch["points0"], grids], 1), torch.cat([batch["points1"], grids], 1)])
+        extra0, extra1 = points0[:, :0], points1[:, :0]
+        if self.rdn.offset_head is not None:
+            starts = self._offset_starts(points1, image1.shape[-2:])
+            extra1 = self.rdn.neighbourhood(starts.flatten(0, 1), image1.shape[-2:]).view(batch_size, -1, 2)
+            extra0 = extra1.new_zeros(extra1.shape)  # image 0 needs none; a pixel each keeps the batch rectangular
+        points = torch.cat([torch.cat([points0, grids, extra0], 1), torch.cat([points1, grids, extra1], 1)])
         descriptors0, descriptors1 = self.rdn.at_points(torch.cat([image0, image1]), points).chunk(2)
-        anchors, candidates0 = descriptors0.split([num_points, grid.shape[0]], dim=1)
-        positives, candidates1 = descriptors1.split([num_points, grid.shape[0]], dim=1)
-        loss = self.loss(
-            anchors, positives, candidates0, candidates1, batch["points0"], batch["points1"], grid, batch["valid"]
-        )
-        return loss, anchors, candidates1, grid
+        sizes = [num_points, grid.shape[0], extra1.shape[1]]
+        anchors, candidates0, _ = descriptors0.split(sizes, dim=1)
+        positives, candidates1, neighbours = descriptors1.split(sizes, dim=1)
+        loss = self.loss(anchors, positives, candidates0, candidates1, points0, points1, grid, valid)
+        errors = None
+        if self.rdn.offset_head is not None and bool(valid.any()):
+            neighbours = neighbours.reshape(batch_size, num_points, 9, -1)[valid]
+            refined = starts[valid] + self.rdn.offset_head(anchors[valid], neighbours)
+            offset_loss = F.smooth_l1_loss(refined, points1[valid], beta=1.0)
+            loss = loss + self.hparams.offset_weight * offset_loss
+            errors = (
+                (starts[valid] - points1[valid]).norm(dim=-1).mean(),
+                (refined - points1[valid]).norm(dim=-1).mean(),
+            )
+        return StepOutput(loss, anchors, candidates1, grid, errors)
+
+    def _offset_starts(self, points1: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        """Where the offset head starts for true matches :math:`(B, M, 2)`: the nearest stride-4 grid point (in
+        training moved up to one grid step with probability 1/4 per axis), inside the grid of an image of ``size``."""
+        stride, half = LATTICE_STRIDE, LATTICE_STRIDE // 2
+        nearest = ((points1.nan_to_num(0.0, 0.0, 0.0) - half) / stride).round()  # no true match: any start
+        if self.training:
+            nearest = nearest + torch.randint_like(nearest, -1, 2) * (torch.rand_like(nearest) < 0.25)
+        last = points1.new_tensor([(size[1] - 1 - half) // stride, (size[0] - 1 - half) // stride])
+        return torch.minimum(nearest.clamp(min=0), last) * stride + half
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
-        loss = self._step(batch)[0]
-        self.log("train/loss", loss, prog_bar=True, batch_size=batch["image0"].shape[0])
-        return loss
+        step = self._step(batch)
+        self.log("train/loss", step.loss, prog_bar=True, batch_size=batch["image0"].shape[0])
+        if step.offset_errors is not None:
+            self.log("train/refined_error", step.offset_errors[1], batch_size=batch["image0"].shape[0])
+        return step.loss
 
     def _evaluate(self, batch: dict[str, torch.Tensor], stage: str, precision: MatchingPrecision) -> None:
         """Loss and mutual-NN matching precision of the anchors against image 1's grid, logged as ``stage/...``."""
-        loss, anchors, candidates1, grid = self._step(batch)
-        self.log(f"{stage}/loss", loss, prog_bar=True, batch_size=batch["image0"].shape[0], sync_dist=True)
+        loss, anchors, candidates1, grid, errors = self._step(batch)
+        batch_size = batch["image0"].shape[0]
+        self.log(f"{stage}/loss", loss, prog_bar=True, batch_size=batch_size, sync_dist=True)
+        if errors is not None:  # mean distances to the true matches, in pixels
+            self.log(f"{stage}/grid_error", errors[0], batch_size=batch_size, sync_dist=True)
+            self.log(f"{stage}/refined_error", errors[1], batch_size=batch_size, sync_dist=True)
         for b, pairs in enumerate(self._matches(anchors, candidates1)):
             pairs = pairs[batch["valid"][b, pairs[:, 0]]]  # only matches whose anchor has a ground truth
             precision.update(grid[pairs[:, 1]], batch["points1"][b, pairs[:, 0]])
@@ -182,7 +237,7 @@ class RDNTraining(L.LightningModule):
 
     def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> list[dict[str, torch.Tensor]]:
         """Mutual-NN matches of each pair: ``points0`` :math:`(K, 2)` and the matched grid points ``points1``."""
-        _, anchors, candidates1, grid = self._step(batch)
+        _, anchors, candidates1, grid, _ = self._step(batch)
         return [
             {"points0": batch["points0"][b, pairs[:, 0]], "points1": grid[pairs[:, 1]]}
             for b, pairs in enumerate(self._matches(anchors, candidates1))

@@ -117,7 +117,7 @@ def load_rdn(weights: str | Path = DEFAULT_WEIGHTS) -> RDN:
         config, state = checkpoint["config"], checkpoint["state_dict"]
     else:  # a Lightning checkpoint: the module keeps the network as `self.rdn`
         hparams = checkpoint.get("hyper_parameters", {})
-        config = {key: hparams[key] for key in ("mchan", "pool_sizes", "lattice") if key in hparams}
+        config = {key: hparams[key] for key in ("mchan", "pool_sizes", "lattice", "offset_head") if key in hparams}
         state = {
             key.removeprefix(_LIGHTNING_PREFIX): value
             for key, value in checkpoint["state_dict"].items()
@@ -127,6 +127,7 @@ def load_rdn(weights: str | Path = DEFAULT_WEIGHTS) -> RDN:
         mchan=int(config.get("mchan", 4)),
         pool_sizes=tuple(config.get("pool_sizes", (64, 32, 16, 8))),
         lattice=bool(config.get("lattice", False)),  # files from before the option pool every pixel
+        offset_head=bool(config.get("offset_head", False)),  # and have no offset head
     )
     try:
         result = rdn.load_state_dict(state, strict=False)

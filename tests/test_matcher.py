@@ -138,3 +138,32 @@ def test_match_pair_and_evaluation_take_the_pair_matcher(photo):
     matches = match_pair(matcher, image0, image1)
     assert isinstance(matcher, RDNMatcher) and matches.num_keypoints0 == matches.num_keypoints1 == 12 * 16
     assert matches.points0.shape == matches.points1.shape and matches.points0.dtype == torch.float32
+
+
+def test_offset_head_moves_matches_and_needs_no_dense_encoding(tmp_path, photo, monkeypatch):
+    from rdn_kornia import RDN, save_rdn
+
+    rdn = RDN(mchan=1, pool_sizes=(8,), lattice=True, offset_head=True).eval()
+    torch.nn.init.zeros_(rdn.offset_head.mlp[-1].weight)
+    rdn.offset_head.mlp[-1].bias.data = torch.tensor([0.75, -0.5])  # a known, constant offset
+    feature = RDNFeature(weights=save_rdn(rdn, tmp_path / "head.pt")).eval()
+    assert feature.descriptor.has_offset_head
+    image = photo[..., 100:196, 150:246].contiguous()
+    dense_calls = []
+    encode = feature.descriptor.encode
+    monkeypatch.setattr(
+        feature.descriptor, "encode", lambda im, dense=False: dense_calls.append(dense) or encode(im, dense)
+    )
+    grid, moved = RDNMatcher(feature, refine=False), RDNMatcher(feature)
+    plain, refined = grid({"image0": image, "image1": image}), moved({"image0": image, "image1": image})
+    assert not any(dense_calls)  # FEN on the stride-4 grid only, even for refinement
+    assert torch.equal(plain["keypoints0"], refined["keypoints0"]) and len(plain["keypoints0"]) > 100
+    torch.testing.assert_close(
+        refined["keypoints1"] - plain["keypoints1"], torch.tensor([0.75, -0.5]).expand_as(plain["keypoints1"])
+    )
+
+
+def test_refine_without_an_offset_head_says_so(random_feature):
+    maps = random_feature.descriptor.encode(torch.rand(1, 3, 32, 32))
+    with pytest.raises(ValueError, match="no offset head"):
+        random_feature.descriptor.refine(maps, torch.rand(3, 256), torch.full((3, 2), 6.0))

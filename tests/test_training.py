@@ -58,6 +58,7 @@ def test_r2d2_initialisation(tmp_path, r2d2_state_dict):
         ({"loss_stride": 0}, "loss_stride"),
         ({"min_correspondences": 0}, "min_correspondences"),
         ({"precision_threshold": 0.0}, "precision_threshold"),
+        ({"offset_weight": -1.0}, "offset_weight"),
         ({"pool_sizes": (64, 0)}, "pool_sizes"),
         ({"optimizer": {"class_path": "torch.optim.Adam", "init_args": {"lr": 0.0}}}, "lr"),
         ({"optimizer": {"class_path": "torch.optim.Adam", "init_args": {"lr": 1e-3, "betas": (2.0, 0.9)}}}, "Adam"),
@@ -78,3 +79,20 @@ def test_fine_tuning_starts_from_the_given_weights_with_another_pooling():
     assert all(torch.equal(a, b) for a, b in zip(module.rdn.state_dict().values(), shipped.state_dict().values()))
     with pytest.raises(ValueError, match="init_weights builtin hold"):
         RDNTraining(mchan=2, init_weights="builtin")
+
+
+def test_offset_head_loss_starts_at_the_nearest_grid_point_and_adds_to_the_triplet_loss(photo):
+    batch = next(iter(one_pair(photo, 96)))
+    torch.manual_seed(0)
+    with_head = RDNTraining(mchan=1, lattice=True, offset_head=True, min_correspondences=16).eval()
+    without = RDNTraining(mchan=1, lattice=True, min_correspondences=16).eval()
+    without.rdn.load_state_dict(with_head.rdn.state_dict(), strict=False)
+    with torch.no_grad():
+        step, plain = with_head._step(batch), without._step(batch)
+    valid = batch["valid"]
+    truth = batch["points1"][valid]
+    nearest = ((truth - 2) / 4).round().clamp(0, 23) * 4 + 2  # the stride-4 grid of a 96-px crop: 2, 6, ..., 94
+    torch.testing.assert_close(step.offset_errors[0], (nearest - truth).norm(dim=-1).mean())
+    assert plain.offset_errors is None
+    assert step.loss > plain.loss  # the head's smooth-L1 term, near its start (offsets about 0)
+    torch.testing.assert_close(step.offset_errors[1], step.offset_errors[0], atol=0.05, rtol=0)

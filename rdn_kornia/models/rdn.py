@@ -11,6 +11,7 @@ from torch import nn
 from ..checks import check_image, check_points
 from .fen import FEN, LATTICE_STRIDE, is_channels_last
 from .hffm import HFFM, sample_upsampled, size_tensor
+from .offset import OffsetHead, neighbourhood
 
 __all__ = ["RDN", "RDNMaps", "sample_descriptors"]
 
@@ -89,6 +90,8 @@ class RDN(nn.Module):
         pool_sizes: HFFM's pooling cell sizes in pixels (multiples of 4 with ``lattice``).
         tile_size: FEN's tile side in eval mode (see :class:`FEN`); ``None`` never tiles.
         lattice: pool the stride-4 grid samples of FEN's output only; images need a side of at least 3 px.
+        offset_head: add the learned sub-pixel head (:class:`~rdn_kornia.models.offset.OffsetHead`) that
+            :meth:`refine` runs on matches.
 
     Example:
         >>> rdn = RDN(mchan=1).eval()
@@ -109,10 +112,12 @@ class RDN(nn.Module):
         pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
         tile_size: int | None = 1024,
         lattice: bool = False,
+        offset_head: bool = False,
     ) -> None:
         super().__init__()
         self.fen = FEN(mchan=mchan, dim=128, tile_size=tile_size)
         self.hffm = HFFM(in_dim=128, pool_sizes=pool_sizes, out_dim=128, lattice=lattice)
+        self.offset_head = OffsetHead() if offset_head else None
 
     @property
     def lattice(self) -> bool:
@@ -122,7 +127,12 @@ class RDN(nn.Module):
     @property
     def config(self) -> dict:
         """The constructor arguments, stored beside the weights."""
-        return {"mchan": self.fen.mchan, "pool_sizes": list(self.hffm.pool_sizes), "lattice": self.lattice}
+        return {
+            "mchan": self.fen.mchan,
+            "pool_sizes": list(self.hffm.pool_sizes),
+            "lattice": self.lattice,
+            "offset_head": self.offset_head is not None,
+        }
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         """Dense descriptors.
@@ -227,6 +237,33 @@ class RDN(nn.Module):
             return descriptors
         descriptors = descriptors.reshape(batch, num_points, num_used, self.descriptor_dim)
         return F.normalize((descriptors * weights.unsqueeze(-1)).sum(dim=2), dim=-1)
+
+    def refine(self, maps1: RDNMaps, queries: torch.Tensor, points1: torch.Tensor) -> torch.Tensor:
+        """Sub-pixel positions of matches in image 1 by the offset head (``offset_head=True``).
+
+        Args:
+            maps1: ``self.encode(image1)`` of one image.
+            queries: the image-0 descriptors of the matches :math:`(M, 256)`.
+            points1: their matched image-1 points :math:`(M, 2)`, best on the stride-4 grid (pixels ``4 i + 2``), where
+                the neighbourhood the head reads needs no FEN run.
+
+        Returns:
+            :math:`(M, 2)`, ``points1`` moved by the predicted offsets.
+        """
+        if self.offset_head is None:
+            raise ValueError("this RDN has no offset head: build it with offset_head=True and train it")
+        neighbours = self.describe(maps1, self.neighbourhood(points1, maps1.size)[None])[0]
+        return points1 + self.offset_head(queries, neighbours.reshape(len(points1), 9, -1))
+
+    @staticmethod
+    def neighbourhood(points: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        """:func:`~rdn_kornia.models.offset.neighbourhood` of points :math:`(M, 2)` at stride 4, kept on the
+        stride-4 grid of an image of ``size`` ``(H, W)`` (edge points repeat their row or column): :math:`(9 M, 2)`."""
+        half = LATTICE_STRIDE // 2
+        last = torch.tensor([size[1] - 1 - half, size[0] - 1 - half], device=points.device)
+        last = (last.div(LATTICE_STRIDE, rounding_mode="floor") * LATTICE_STRIDE + half).clamp(min=half)
+        window = neighbourhood(points, LATTICE_STRIDE)
+        return torch.minimum(window.clamp(min=half), last.to(points.dtype)).reshape(-1, 2)
 
     def _d_low_at(self, maps: RDNMaps, pixels: torch.Tensor) -> torch.Tensor:
         """FEN's descriptors :math:`(B, K, 128)` at integer pixels :math:`(B, K, 2)` inside the image."""
