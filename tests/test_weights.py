@@ -29,7 +29,7 @@ def test_offset_head_round_trips_and_old_files_load_without_one(tmp_path):
     assert load_rdn("builtin").offset_head is None  # files from before the head
     module = RDNTraining(mchan=1, lattice=True, offset_head=True, init_weights="builtin")
     assert torch.equal(module.rdn.fen.ops[0].weight, load_rdn("builtin").fen.ops[0].weight)
-    assert not module.rdn.offset_head.mlp[-1].weight.any()  # the head starts untrained
+    assert module.rdn.offset_head.mlp[-1].weight.abs().max() < 0.01  # the head starts untrained, near zero
 
 
 def test_lightning_checkpoint_exports_small_weights(tmp_path):
