@@ -20,6 +20,8 @@ What stays in Python (or in the host application):
   an empty keypoint set (``N = 0``), and the input checks of :func:`rdn_kornia.checks.check_image`;
 - tiling: :class:`~rdn_kornia.models.FEN` tiles large images in Python; the graph never tiles, so its activation
   memory grows with ``H * W``;
+- FEN only on the stride-4 grid (:meth:`~rdn_kornia.models.FEN.lattice`): the graph runs FEN at every pixel; for a
+  lattice model (``RDN(lattice=True)``) it pools FEN's stride-4 samples, so the descriptors are the same;
 - bfloat16: the graph computes in float32 whatever the descriptor's ``bf16`` flag;
 - matching (e.g. kornia's ``DescriptorMatcher("mnn")``, :func:`rdn_kornia.matching.descriptor_matcher`) and any
   refinement or geometric verification.
@@ -66,6 +68,7 @@ from torch import nn
 from .feature import RDNDescriptor
 from .files import atomic_output, refuse_existing
 from .models import RDN, RDNMaps, optimize_for_inference
+from .models.fen import LATTICE_STRIDE
 
 __all__ = ["INPUT_NAMES", "OUTPUT_NAMES", "export_onnx"]
 
@@ -170,16 +173,26 @@ class _PointDescriber(nn.Module):
 
     def __init__(self, rdn: RDN) -> None:
         super().__init__()
-        if rdn.lattice:
-            raise ValueError("ONNX export of lattice models (RDN(lattice=True)) is not supported yet")
         self.rdn = optimize_for_inference(rdn).cpu()
         self.rdn.fen.tile_size = None
 
     def forward(self, image: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
         d_low = self.rdn.fen(image)
         # HFFM's cells pooled directly (its pool() reuses finer cell sums, which ties the sizes in ways the exporter
-        # cannot solve); the same means
+        # cannot solve); the same means. A lattice model pools the stride-4 grid samples of the dense FEN.
         hffm = self.rdn.hffm
-        cells = [F.avg_pool2d(d_low, size, size, ceil_mode=True) for size in hffm.pool_sizes]
+        if hffm.lattice:
+            height, width = image.shape[-2:]
+            samples = d_low[..., LATTICE_STRIDE // 2 :: LATTICE_STRIDE, LATTICE_STRIDE // 2 :: LATTICE_STRIDE]
+            cells = []
+            for size in hffm.pool_sizes:
+                means = F.avg_pool2d(samples, size // LATTICE_STRIDE, size // LATTICE_STRIDE, ceil_mode=True)
+                rows, columns = (
+                    (height + size - 1) // size - means.shape[-2],
+                    (width + size - 1) // size - means.shape[-1],
+                )
+                cells.append(F.pad(means, (0, columns, 0, rows), mode="replicate"))  # a sample-less last cell
+        else:
+            cells = [F.avg_pool2d(d_low, size, size, ceil_mode=True) for size in hffm.pool_sizes]
         pooled = tuple(branch(means) for means, branch in zip(cells, hffm.branches))
         return self.rdn.describe(RDNMaps(d_low, pooled), keypoints, all_neighbours=True)

@@ -1,15 +1,18 @@
-"""Turn a finished ``conf/rdn_builtin.yaml`` run into the shipped default weights, with the record of how.
+"""Turn a finished training run into shipped named weights, with the record of how.
 
     python scripts/ship_default_weights.py runs/rdn_builtin/checkpoints/last.ckpt --output-dir runs/rdn_builtin/ship
+    python scripts/ship_default_weights.py runs/rdn_realphoto/checkpoints/<best>.ckpt --name realphoto \
+        --realphoto-root data/realphoto --output-dir runs/rdn_realphoto/ship
 
 1. Runs the built-in benchmark (``rdn-kornia evaluate --dataset builtin``, default settings) for the checkpoint
    through the default pipeline (RDNMatcher), through grid + mutual NN with and without refinement, a randomly
-   initialised RDN of the same width, XFeat, kornia SIFTFeature and the grid + DenseSIFT baseline, and writes
-   ``benchmark.md`` (the tables the README quotes, viewpoint and illumination apart). Existing outputs are refused
-   unless ``--overwrite``.
-2. Exports the network to ``rdn_kornia/pretrained/rdn_builtin.pt`` (refusing to replace it without
+   initialised RDN of the same width, XFeat, kornia SIFTFeature and the grid + DenseSIFT baseline; with
+   ``--realphoto-root``, also the real-photo benchmark for ``--realphoto-methods`` of the checkpoint (its baselines
+   do not depend on the weights and take long: run them apart). Writes ``benchmark.md`` (the tables the README
+   quotes, viewpoint and illumination apart). Existing outputs are refused unless ``--overwrite``.
+2. Exports the network to ``rdn_kornia/pretrained/rdn_<name>.pt`` (refusing to replace it without
    ``--overwrite``) with the run's config, the commit, steps, training time, the benchmark numbers and the MMA@3 of
-   five fixed reference pairs, and the same record as ``rdn_builtin.json`` beside it.
+   five fixed reference pairs, and the same record as ``rdn_<name>.json`` beside it.
 """
 
 from __future__ import annotations
@@ -44,46 +47,57 @@ def main() -> None:
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("--output-dir", type=Path, required=True, help="benchmark outputs")
     parser.add_argument("--benchmark-root", type=Path, default=Path("data/builtin_benchmark"))
-    parser.add_argument("--weights", type=Path, default=PRETRAINED["builtin"], help="where to write the weights")
+    parser.add_argument("--name", choices=sorted(PRETRAINED), default="builtin", help="the shipped weights to write")
+    parser.add_argument("--realphoto-root", type=Path, help="also run the real-photo benchmark written there")
+    parser.add_argument("--realphoto-methods", nargs="+", default=["rdn"], help="RDN methods on the real-photo one")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
+    args.weights = PRETRAINED[args.name]
 
     if args.weights.exists() and not args.overwrite:  # before the benchmark, not after it
         raise SystemExit(f"{args.weights} exists; pass --overwrite to replace it")
     mchan = load_rdn(args.checkpoint).config["mchan"]
-    common = ["evaluate", "--dataset", "builtin", "--root", str(args.benchmark_root), "--no-progress"]
-    common += ["--overwrite"] if args.overwrite else []
-    runs = {  # output folder: (label of each method, evaluate arguments)
-        "trained": (
-            {"rdn": "RDN (trained), RDNMatcher", "rdn_mnn": "RDN (trained), grid + mutual NN",
-             "rdn_refined": "RDN (trained), grid + mutual NN + refinement", "xfeat": "XFeat",
-             "kornia_sift": "kornia SIFTFeature", "grid_densesift": "grid + DenseSIFT"},
-            ["--method", "rdn", "rdn_mnn", "rdn_refined", "xfeat", "kornia_sift", "grid_densesift", "--weights",
-             str(args.checkpoint)],
-        ),
-        "random": (
-            {"rdn_mnn": f"RDN random init (mchan={mchan})"}, ["--method", "rdn_mnn", "--random-init", str(mchan)]
+    labels = {
+        "rdn": "RDN (trained), RDNMatcher", "rdn_mnn": "RDN (trained), grid + mutual NN",
+        "rdn_refined": "RDN (trained), grid + mutual NN + refinement", "xfeat": "XFeat",
+        "kornia_sift": "kornia SIFTFeature", "grid_densesift": "grid + DenseSIFT",
+    }  # fmt: skip
+    builtin = ["--dataset", "builtin", "--root", str(args.benchmark_root)]
+    runs = {  # (benchmark, output folder): (label of each method, evaluate arguments)
+        ("builtin", "trained"): (labels, [*builtin, "--method", *labels, "--weights", str(args.checkpoint)]),
+        ("builtin", "random"): (
+            {"rdn_mnn": f"RDN random init (mchan={mchan})"},
+            [*builtin, "--method", "rdn_mnn", "--random-init", str(mchan)],
         ),
     }  # fmt: skip
-    table: dict[str, dict[str, dict[str, float]]] = {}
-    for name, (labels, method) in runs.items():
+    if args.realphoto_root is not None:
+        runs["realphoto", "realphoto"] = (
+            {method: labels[method] for method in args.realphoto_methods},
+            ["--dataset", "realphoto", "--root", str(args.realphoto_root), "--method", *args.realphoto_methods,
+             "--weights", str(args.checkpoint)],
+        )  # fmt: skip
+    tables: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
+    for (benchmark, name), (method_labels, arguments) in runs.items():
         folder = args.output_dir / name
-        if cli([*common, *method, "--output", str(folder)]) != 0:
-            raise SystemExit(f"evaluation of {', '.join(labels.values())} failed")
-        for method_name, label in labels.items():
-            path = folder / method_name / "summary.json" if len(labels) > 1 else folder / "summary.json"
+        common = ["evaluate", "--no-progress", *(["--overwrite"] if args.overwrite else [])]
+        if cli([*common, *arguments, "--output", str(folder)]) != 0:
+            raise SystemExit(f"evaluation of {', '.join(method_labels.values())} failed")
+        for method_name, label in method_labels.items():
+            path = folder / method_name / "summary.json" if len(method_labels) > 1 else folder / "summary.json"
             summary = json.loads(path.read_text())
-            table[label] = {split: row(summary, split) for split in SPLITS}
+            tables.setdefault(benchmark, {})[label] = {split: row(summary, split) for split in SPLITS}
     lines = []
-    for split in SPLITS:
-        columns = list(next(iter(table.values()))[split])
-        lines += [f"\n{split}\n", "| method | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
-        for label, values in table.items():
-            cells = [
-                f"{v:.3f}" if k.startswith(("MMA", "H acc", "coverage")) else f"{v:.1f}"
-                for k, v in values[split].items()
-            ]
-            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    for benchmark, table in tables.items():
+        for split in SPLITS:
+            columns = list(next(iter(table.values()))[split])
+            lines += [f"\n{benchmark}, {split}\n", "| method | " + " | ".join(columns) + " |"]
+            lines.append("|---" * (len(columns) + 1) + "|")
+            for label, values in table.items():
+                cells = [
+                    f"{v:.3f}" if k.startswith(("MMA", "H acc", "coverage")) else f"{v:.1f}"
+                    for k, v in values[split].items()
+                ]
+                lines.append(f"| {label} | " + " | ".join(cells) + " |")
     markdown = "\n".join(lines) + "\n"
     (args.output_dir / "benchmark.md").write_text(markdown)
     print(markdown)
@@ -95,7 +109,7 @@ def main() -> None:
         "config": config.read_text() if config else None,
         "commit": subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip(),
         "checkpoint": str(args.checkpoint),
-        "benchmark": table,
+        "benchmark": tables,
         "reference_pair": {"photo": "coffee", "seeds": 5, "crop_size": 256, "mma@3": reference},
         "grid": {"stride": GRID_STRIDE, "max_keypoints": MAX_KEYPOINTS},
     }

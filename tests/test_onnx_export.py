@@ -1,4 +1,5 @@
-"""ONNX export: onnxruntime's descriptors equal PyTorch's at grid and sub-pixel points, at two image sizes."""
+"""ONNX export: onnxruntime's descriptors equal PyTorch's at grid and sub-pixel points, at two image sizes, for
+models that pool every pixel and lattice models."""
 
 import json
 
@@ -77,6 +78,18 @@ def test_random_weights_dynamic_and_static(tmp_path, random_rdn):
         static.run(
             None, {"image": torch.rand(1, 3, *SIZES[0]).numpy(), "keypoints": _points(*SIZES[0], "grid").numpy()}
         )
+
+
+@pytest.mark.parametrize("kind", ["grid", "subpixel"])
+def test_lattice_model_exports_and_pools_its_grid_samples(tmp_path_factory, kind):
+    """A lattice model's graph runs FEN densely and pools its stride-4 samples; 66 x 97 has cells without a sample
+    (the last 2 rows and 1 column of 8-px cells), which repeat the cell before them as in PyTorch."""
+    rdn = load_rdn("realphoto").eval()
+    assert rdn.lattice
+    path = export_onnx(rdn, tmp_path_factory.mktemp("onnx") / "lattice.onnx", *SIZES[0])
+    session = _session(path)
+    for size in (SIZES[0], (66, 97)):
+        _assert_parity(rdn, session, size, kind)
 
 
 def test_graph_axes_and_names(shipped):
