@@ -18,6 +18,10 @@ get from RDN:
   into image 1, -1 unmatched; int16 as hloc writes it, int32 when image 1 has more keypoints than int16 can index)
   and ``matching_scores0`` :math:`(N_0)` float16 (cosine similarity of the matched descriptors, 0 unmatched).
 - Both files carry a root attribute ``rdn_kornia_settings`` (JSON; hloc ignores it): what the results depend on.
+- :func:`match_dense` (``rdn-kornia match-dense``) instead matches each pair from the images with
+  :class:`~rdn_kornia.RDNMatcher` (guided matching, sub-pixel refinement) and writes both files, as hloc's dense
+  matchers do: each image's keypoints of all its pairs merged into one set (:func:`merge_keypoints`), no
+  descriptors, ``matches0`` indexing the merged keypoints (:mod:`rdn_kornia.hloc.dense`).
 
 Extraction runs as Lightning ``predict``, so ``devices`` / ``strategy='ddp'`` / ``num_nodes`` spread it over
 processes, GPUs and nodes (with several nodes the output folder must be shared). Both steps resume and survive a
@@ -30,6 +34,7 @@ Examples:
     rdn-kornia extract --image-dir images/ --output feats-rdn-r1024.h5
     rdn-kornia extract --image-dir images/ --output feats.h5 --weights rdn.ckpt --devices 4 --strategy ddp
     rdn-kornia match-pairs --features feats-rdn-r1024.h5 --pairs pairs.txt --output matches.h5 --matcher mnn
+    rdn-kornia match-dense --image-dir images/ --pairs pairs.txt --features feats-dense.h5 --matches matches.h5
 
 From Python::
 
@@ -40,6 +45,7 @@ From Python::
     match_pairs("feats.h5", "pairs.txt", "matches.h5", matcher="mnn")
 """
 
+from .dense import match_dense, merge_keypoints
 from .extract import FeatureExtraction, ImageFolder, ShardedFeatureWriter, extract_features, feature_settings
 from .h5 import list_h5_names, names_to_pair
 from .match import match_descriptors, match_pairs, read_pairs
@@ -51,8 +57,10 @@ __all__ = [
     "extract_features",
     "feature_settings",
     "list_h5_names",
+    "match_dense",
     "match_descriptors",
     "match_pairs",
+    "merge_keypoints",
     "names_to_pair",
     "read_pairs",
 ]
