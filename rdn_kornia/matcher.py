@@ -4,9 +4,12 @@ Grid keypoints let matching use the grid's structure instead of all-pairs distan
 
 1. coarse: the descriptors of each ``cell x cell`` block of grid points are averaged and the blocks of the two images
    are matched exhaustively by a kornia ``DescriptorMatcher`` (few blocks, so cheap);
-2. guided: every block of image 0 is moved by the median translation of its ``neighbours`` nearest coarse matches, and
-   each of its grid points is matched against the image-1 grid points of a window around the moved block
-   (``radius`` grid points of margin); the same from image 1 to image 0, and a match is kept when it is mutual;
+2. guided: every block of image 0 is mapped by a similarity (rotation, zoom, shift) fitted to its ``neighbours``
+   nearest coarse matches, robust to wrong ones (their median translation where no similarity fits), and each of its
+   grid points is matched against the image-1 grid points of the window that covers where the block's corners land,
+   plus ``radius`` grid points of margin (the blocks of one window size are matched together); the same from image 1
+   to image 0, and a match is kept when it is mutual (so the true matches of a rotated or zoomed block stay in its
+   window, where a translation would move them out);
 3. refined: each match's image-1 point moves to a sub-pixel position: by the learned offset head where the weights
    carry one (:meth:`~rdn_kornia.models.RDN.refine`, from the descriptors of its stride-4 grid neighbourhood, which
    need no FEN run off the grid); else to the sub-pixel peak of descriptor similarity, first by a parabola through
@@ -28,6 +31,9 @@ from .refinement import subpixel_peak
 
 __all__ = ["RDNMatcher"]
 
+MAX_ZOOM = 4.0  # the most a block's similarity may zoom, up or down (bounds the guided windows)
+GUIDANCE = "similarity"  # the guided stage's model of a block's motion, recorded in stored settings
+
 
 class RDNMatcher(nn.Module):
     r"""Extract RDN on both images' grids, match them coarse-to-fine and refine the matches to sub-pixel positions.
@@ -39,8 +45,8 @@ class RDNMatcher(nn.Module):
         matcher: the coarse stage's kornia ``DescriptorMatcher``, or a mode of
             :data:`~rdn_kornia.matching.MATCHER_MODES` (through :func:`~rdn_kornia.matching.descriptor_matcher`).
         cell: the side of a coarse block, in grid points.
-        radius: the margin of the guided window around a moved block, in grid points.
-        neighbours: the coarse matches whose median translation moves a block.
+        radius: the margin of the guided window around where a block lands, in grid points.
+        neighbours: the nearest coarse matches a block's similarity is fitted to (1: the nearest one's translation).
         refine: refine the image-1 keypoints to sub-pixel positions (else they stay on the grid).
         refine_radius: without an offset head, the half-side in pixels of the refinement's second window (0: the
             grid parabola only, which needs no more descriptors).
@@ -64,7 +70,7 @@ class RDNMatcher(nn.Module):
         matcher: DescriptorMatcher | str = "mnn",
         cell: int = 4,
         radius: int = 3,
-        neighbours: int = 4,
+        neighbours: int = 16,
         refine: bool = True,
         refine_radius: int = 1,
         chunk_size: int = 256,
@@ -151,34 +157,61 @@ class RDNMatcher(nn.Module):
         to1: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """For each image-0 grid point, the flat index :math:`(N_0,)` of its nearest image-1 descriptor within the
-        window where the coarse matches ``from0 -> to1`` :math:`(K, 2)` move its block, and their similarity."""
+        window around where the coarse matches ``from0 -> to1`` :math:`(K, 2)` map its block, and their similarity."""
         (rows0, cols0, dim), (rows1, cols1) = descriptors0.shape, descriptors1.shape[:2]
-        cell, device = self.cell, descriptors0.device
-        origins = points0[::cell, ::cell]  # the first grid point of each block (Rb, Cb, 2)
-        nearest = torch.cdist(origins.reshape(-1, 2), from0).topk(min(self.neighbours, len(from0)), largest=False)[1]
-        moved = origins.reshape(-1, 2) + (to1 - from0)[nearest].median(dim=1).values
-        stride1 = _stride(points1)
-        span = [int(-(-cell * float(s0) // float(s1))) for s0, s1 in zip(_stride(points0), stride1)]
-        start = ((moved - points1[0, 0]) / stride1).round().long() - self.radius  # (Nb, 2) as (column, row)
-        sides = [span[0] + 2 * self.radius, span[1] + 2 * self.radius]
-        start = torch.minimum(start.clamp(min=0), torch.tensor([cols1 - sides[0], rows1 - sides[1]]).clamp(min=0))
-        steps = [torch.arange(side, device=device) for side in sides]
-        window_x = (start[:, 0, None] + steps[0]).clamp(max=cols1 - 1)
-        window_y = (start[:, 1, None] + steps[1]).clamp(max=rows1 - 1)
-        window = (window_y[:, :, None] * cols1 + window_x[:, None, :]).flatten(1)  # (Nb, W) flat image-1 indices
+        cell, device, stride1 = self.cell, descriptors0.device, _stride(points1)
+        top, left = torch.arange(0, rows0, cell, device=device), torch.arange(0, cols0, cell, device=device)
+        bottom, right = (top + cell - 1).clamp(max=rows0 - 1), (left + cell - 1).clamp(max=cols0 - 1)
+        corners = torch.stack([points0[r][:, c] for r in (top, bottom) for c in (left, right)], 2).flatten(0, 1)
+        tolerance = cell * float(stride1.max())  # an image-1 block
+        landed = torch.cat([self._land(part, from0, to1, tolerance) for part in corners.split(self.chunk_size)])
+        landed = (landed - points1[0, 0]) / stride1  # (Nb, 4, 2) in image-1 grid steps
+        low = landed.amin(1).round().long() - self.radius  # (Nb, 2) as (column, row)
+        limit = torch.tensor([cols1, rows1], device=device)
+        sides = torch.minimum(landed.amax(1).round().long() + self.radius - low + 1, limit)
+        start = torch.minimum(low.clamp(min=0), limit - sides)
         block = torch.arange(cell, device=device)
-        block_y = (torch.arange(0, rows0, cell, device=device)[:, None] + block).clamp(max=rows0 - 1)
-        block_x = (torch.arange(0, cols0, cell, device=device)[:, None] + block).clamp(max=cols0 - 1)
+        block_y, block_x = (top[:, None] + block).clamp(max=rows0 - 1), (left[:, None] + block).clamp(max=cols0 - 1)
         members = (block_y[:, None, :, None] * cols0 + block_x[None, :, None, :]).flatten(2).flatten(0, 1)  # (Nb, k²)
         flat0, flat1 = descriptors0.reshape(-1, dim), descriptors1.reshape(-1, dim)
         nearest1 = torch.empty(rows0 * cols0, dtype=torch.long, device=device)
         similarity = descriptors0.new_empty(rows0 * cols0)
-        for chunk in range(0, len(window), self.chunk_size):  # edge blocks repeat points, with the same answer
-            indices, candidates = members[chunk : chunk + self.chunk_size], window[chunk : chunk + self.chunk_size]
-            scores = torch.bmm(flat0[indices], flat1[candidates].transpose(1, 2))  # (n, k², W)
-            best, where = scores.max(dim=-1)
-            nearest1[indices], similarity[indices] = candidates.gather(1, where), best
+        kinds, kind = sides.unique(dim=0, return_inverse=True)  # the blocks of one window size share chunks
+        for (width, height), group in zip(kinds.tolist(), kind.argsort(stable=True).split(kind.bincount().tolist())):
+            for chunk in group.split(self.chunk_size):  # edge blocks repeat points, with the same answer
+                window_x = start[chunk, 0, None] + torch.arange(width, device=device)
+                window_y = start[chunk, 1, None] + torch.arange(height, device=device)
+                candidates = (window_y[:, :, None] * cols1 + window_x[:, None, :]).flatten(1)  # (n, W) image-1 indices
+                indices = members[chunk]
+                scores = torch.bmm(flat0[indices], flat1[candidates].transpose(1, 2))  # (n, k², W)
+                best, where = scores.max(dim=-1)
+                nearest1[indices], similarity[indices] = candidates.gather(1, where), best
         return nearest1, similarity
+
+    def _land(self, corners: torch.Tensor, from0: torch.Tensor, to1: torch.Tensor, tolerance: float) -> torch.Tensor:
+        """Where blocks' corners :math:`(N_b, 4, 2)` land in image 1, by a similarity fitted to each block's
+        ``neighbours`` nearest coarse matches ``from0 -> to1`` :math:`(K, 2)`, robust to wrong ones: of the
+        similarities through two of them, the one of least squared error capped at ``tolerance`` pixels, refitted by
+        least squares to the matches within ``tolerance`` of it. By their median translation where there are fewer
+        than two, or no similarity zooms by at most ``MAX_ZOOM``."""
+        centres = corners.mean(1)
+        count = min(self.neighbours, len(from0))
+        nearest = torch.cdist(centres, from0).topk(count, largest=False)[1]
+        source, target = from0[nearest] - centres[:, None], to1[nearest]  # (Nb, k, 2), source about the centres
+        offsets = F.pad(corners - centres[:, None], (0, 1), value=1.0)  # (Nb, 4, 3) homogeneous
+        translated = corners + (to1 - from0)[nearest].median(dim=1).values[:, None]
+        if count < 2:
+            return translated
+        pairs = torch.triu_indices(count, count, 1, device=from0.device).T  # (P, 2)
+        candidates = _similarity(source[:, pairs], target[:, pairs])  # (Nb, P, 2, 3)
+        mapped = candidates.flatten(1, 2) @ F.pad(source, (0, 1), value=1.0).transpose(1, 2)  # (Nb, 2P, k)
+        error = (mapped.unflatten(1, (-1, 2)) - target.transpose(1, 2)[:, None]).square().sum(2)  # (Nb, P, k)
+        cost = error.clamp(max=tolerance**2).sum(-1).masked_fill(~_bounded(candidates), float("inf"))
+        least, best = cost.min(1)
+        agree = error[torch.arange(len(best), device=best.device), best] < tolerance**2  # (Nb, k)
+        fitted = _similarity(source, target, agree.to(source.dtype))  # (Nb, 2, 3)
+        valid = least.isfinite() & _bounded(fitted)
+        return torch.where(valid[:, None, None], offsets @ fitted.transpose(1, 2), translated)
 
     def _blocks(self, descriptors: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The unit mean descriptors :math:`(N_b, D)` and mean pixels :math:`(N_b, 2)` of the ``cell x cell`` blocks
@@ -238,6 +271,28 @@ class RDNMatcher(nn.Module):
         return laf_from_center_scale_ori(
             centres, centres.new_full((*centres.shape[:2], 1, 1), scale), centres.new_zeros(*centres.shape[:2], 1)
         )
+
+
+def _similarity(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """The least-squares similarity :math:`(..., 2, 3)` (``[[a, -b, x], [b, a, y]]``, a rotation and zoom then a
+    shift) taking points ``source`` to ``target`` :math:`(..., n, 2)`, weighted by ``weights`` :math:`(..., n)`."""
+    weights = torch.ones_like(source[..., 0]) if weights is None else weights
+    total = weights.sum(-1, keepdim=True).clamp(min=1e-12)
+    mean_source = (weights[..., None] * source).sum(-2) / total
+    mean_target = (weights[..., None] * target).sum(-2) / total
+    sx, sy = (source - mean_source[..., None, :]).unbind(-1)
+    tx, ty = (target - mean_target[..., None, :]).unbind(-1)
+    norm = (weights * (sx * sx + sy * sy)).sum(-1).clamp(min=1e-12)
+    a, b = (weights * (sx * tx + sy * ty)).sum(-1) / norm, (weights * (sx * ty - sy * tx)).sum(-1) / norm
+    rotation = torch.stack([a, -b, b, a], -1).unflatten(-1, (2, 2))
+    shift = mean_target - (rotation * mean_source[..., None, :]).sum(-1)
+    return torch.cat([rotation, shift[..., None]], -1)
+
+
+def _bounded(similarity: torch.Tensor) -> torch.Tensor:
+    """Whether similarities :math:`(..., 2, 3)` zoom by at most ``MAX_ZOOM``, up or down."""
+    zoom = similarity[..., 0].norm(dim=-1)
+    return (zoom <= MAX_ZOOM) & (zoom >= 1 / MAX_ZOOM)
 
 
 def _stride(points: torch.Tensor) -> torch.Tensor:

@@ -22,6 +22,11 @@ def shipped_feature():
     return RDNFeature.from_pretrained()
 
 
+@pytest.fixture(scope="module")
+def realphoto_feature():
+    return RDNFeature.from_pretrained("realphoto")
+
+
 def brute_force(descriptors0: torch.Tensor, descriptors1: torch.Tensor) -> set[tuple[int, int]]:
     """Mutual nearest neighbours (highest cosine similarity) of two grids (R, C, D) as flat index pairs."""
     similarity = descriptors0.flatten(0, 1) @ descriptors1.flatten(0, 1).T
@@ -33,6 +38,27 @@ def brute_force(descriptors0: torch.Tensor, descriptors1: torch.Tensor) -> set[t
 def guided(matcher: RDNMatcher, descriptors0, points0, descriptors1, points1) -> set[tuple[int, int]]:
     index0, index1, _ = matcher.match_grids(descriptors0, points0, descriptors1, points1)
     return set(zip(index0.tolist(), index1.tolist()))
+
+
+def grid_descriptors(feature: RDNFeature, image: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """The descriptors (R, C, D) of an image (1, 3, H, W) at grid points (R, C, 2)."""
+    descriptor = feature.descriptor
+    with torch.inference_mode():
+        return descriptor.describe(descriptor.encode(image), points.reshape(1, -1, 2)).reshape(*points.shape[:2], -1)
+
+
+def rotated_and_zoomed(
+    photo: torch.Tensor, angle: float, zoom: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A 256 x 256 crop of the photo, the photo rotated by ``angle`` degrees and zoomed by ``zoom`` about the crop's
+    centre into a 256 x 256 view, and the homography (3, 3) from crop to view."""
+    corner, size = 128, 256
+    centre = torch.full((1, 2), (size - 1) / 2)
+    rotation = kornia.geometry.get_rotation_matrix2d(centre, torch.tensor([angle]), torch.full((1, 2), zoom))
+    homography = kornia.geometry.convert_affinematrix_to_homography(rotation)
+    crop = torch.tensor([[[1.0, 0.0, -corner], [0.0, 1.0, -corner], [0.0, 0.0, 1.0]]])
+    view = kornia.geometry.warp_perspective(photo, homography @ crop, (size, size))
+    return photo[..., corner : corner + size, corner : corner + size].contiguous(), view, homography[0]
 
 
 def test_guided_equals_brute_force_on_shifted_random_descriptors(random_feature):
@@ -57,14 +83,9 @@ def test_guided_equals_brute_force_on_a_photo_shifted_by_grid_steps(photo, shipp
     """Shifted by (24, 8) px, multiples of the stride: the grid points' twins are the answer, where unambiguous."""
     image0, image1 = photo[..., 100:292, 100:356], photo[..., 92:284, 76:332]  # content moves by (+24, +8)
     matcher = RDNMatcher(shipped_feature, refine=False)
-    descriptor = shipped_feature.descriptor
-    with torch.inference_mode():
-        points = matcher.grid(image0)
-        descriptors = [
-            descriptor.describe(descriptor.encode(image), points.reshape(1, -1, 2)).reshape(*points.shape[:2], -1)
-            for image in (image0, image1)
-        ]
-        found_guided = guided(matcher, descriptors[0], points, descriptors[1], points)
+    points = matcher.grid(image0)
+    descriptors = [grid_descriptors(shipped_feature, image, points) for image in (image0, image1)]
+    found_guided = guided(matcher, descriptors[0], points, descriptors[1], points)
     rows, cols = points.shape[:2]
     index = torch.arange(rows * cols).reshape(rows, cols)
     pairs0, pairs1 = index[: rows - 2, : cols - 6].flatten(), index[2:, 6:].flatten()  # (dy, dx) = (2, 6) grid steps
@@ -78,6 +99,47 @@ def test_guided_equals_brute_force_on_a_photo_shifted_by_grid_steps(photo, shipp
     assert len(known) > 0.5 * rows * cols
     assert known <= brute_force(*descriptors)
     assert len(known - found_guided) <= 0.005 * len(known)  # a coarse prediction may miss at the edge
+
+
+@pytest.mark.parametrize(("angle", "zoom"), [(45.0, 1.0), (0.0, 1.6), (0.0, 1 / 1.6)])
+def test_guided_keeps_brute_force_correct_matches_under_rotation_and_zoom(photo, realphoto_feature, angle, zoom):
+    """The correct matches (within 3 px of the truth) of mutual NN over all pairs, found by the guided matching: the
+    similarity guidance keeps a rotated or zoomed block's twins in its window (a median translation of 4 neighbours,
+    the guidance before, kept 64 %, 75 % and 68 % of them)."""
+    image0, image1, homography = rotated_and_zoomed(photo, angle, zoom)
+    matcher = RDNMatcher(realphoto_feature, refine=False)
+    points = matcher.grid(image0)
+    descriptors = [grid_descriptors(realphoto_feature, image, points) for image in (image0, image1)]
+
+    def correct(found: set[tuple[int, int]]) -> set[tuple[int, int]]:
+        pairs = sorted(found)
+        keypoints0, keypoints1 = (points.reshape(-1, 2)[list(index)] for index in zip(*pairs))
+        error = (kornia.geometry.transform_points(homography[None], keypoints0[None])[0] - keypoints1).norm(dim=-1)
+        return {pair for pair, near in zip(pairs, (error < 3.0).tolist()) if near}
+
+    known = correct(brute_force(*descriptors))
+    assert len(known) > 300
+    assert len(known & correct(guided(matcher, descriptors[0], points, descriptors[1], points))) >= 0.95 * len(known)
+
+
+def test_land_fits_a_similarity_through_wrong_coarse_matches(random_feature):
+    """Blocks' corners land where the similarity of the right coarse matches takes them, though a third are wrong, the
+    blocks' own among them; by the median translation where the only similarity zooms too much or with one match."""
+    grid = torch.stack(torch.meshgrid(torch.arange(8.0), torch.arange(8.0), indexing="xy"), -1).reshape(-1, 2) * 16 + 8
+    angle, shift = torch.tensor(0.7), torch.tensor([30.0, -20.0])
+    matrix = 1.6 * torch.stack([torch.stack([angle.cos(), -angle.sin()]), torch.stack([angle.sin(), angle.cos()])])
+    to1 = grid @ matrix.T + shift
+    wrong = torch.arange(0, len(grid), 3)
+    to1[wrong] = torch.rand(len(wrong), 2) * 300
+    blocks = torch.tensor([9, 27, 45])  # wrong matches
+    corners = grid[blocks, None] + torch.tensor([[-6.0, -6.0], [6.0, -6.0], [-6.0, 6.0], [6.0, 6.0]])  # (3, 4, 2)
+    landed = RDNMatcher(random_feature)._land(corners, grid, to1, 16.0)
+    torch.testing.assert_close(landed, corners @ matrix.T + shift)
+    one = RDNMatcher(random_feature, neighbours=1)._land(corners, grid, to1, 16.0)
+    torch.testing.assert_close(one, corners + (to1 - grid)[blocks, None])
+    two = torch.tensor([[0.0, 0.0], [10.0, 0.0]])
+    zoomed = RDNMatcher(random_feature)._land(corners, two, 5 * two, 16.0)
+    torch.testing.assert_close(zoomed, corners + (4 * two).median(0).values)
 
 
 def test_refined_positions_on_a_known_subpixel_shift(photo, shipped_feature):

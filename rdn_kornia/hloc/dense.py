@@ -45,7 +45,7 @@ from tqdm import tqdm
 from ..files import atomic_output
 from ..geometry import scale_points
 from ..image import image_size, read_image
-from ..matcher import RDNMatcher
+from ..matcher import GUIDANCE, RDNMatcher
 from ..matching import RATIO_MODES
 from .extract import feature_settings
 from .h5 import (
@@ -168,6 +168,7 @@ def _matcher_settings(matcher: RDNMatcher) -> dict[str, Any]:
         "cell": matcher.cell,
         "radius": matcher.radius,
         "neighbours": matcher.neighbours,
+        "guidance": GUIDANCE,
         "refine": matcher.refine,
         "refine_radius": matcher.refine_radius,
     }
