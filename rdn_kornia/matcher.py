@@ -50,6 +50,7 @@ class RDNMatcher(nn.Module):
         refine: refine the image-1 keypoints to sub-pixel positions (else they stay on the grid).
         refine_radius: without an offset head, the half-side in pixels of the refinement's second window (0: the
             grid parabola only, which needs no more descriptors).
+        offset_head: refine by the weights' learned offset head where they carry one (else by the parabola fits).
         chunk_size: blocks matched, and matches refined, at once (bounds the memory).
 
     Shape:
@@ -73,6 +74,7 @@ class RDNMatcher(nn.Module):
         neighbours: int = 16,
         refine: bool = True,
         refine_radius: int = 1,
+        offset_head: bool = True,
         chunk_size: int = 256,
     ) -> None:
         super().__init__()
@@ -87,6 +89,7 @@ class RDNMatcher(nn.Module):
         self.feature = RDNFeature.from_pretrained() if feature is None else feature
         self.matcher = descriptor_matcher(matcher) if isinstance(matcher, str) else matcher
         self.refine, self.refine_radius = refine, refine_radius if refine else 0
+        self.offset_head = refine and offset_head and self.feature.descriptor.has_offset_head
         self.cell, self.radius, self.neighbours, self.chunk_size = cell, radius, neighbours, chunk_size
 
     @torch.inference_mode()
@@ -117,7 +120,7 @@ class RDNMatcher(nn.Module):
         descriptor = self.feature.descriptor
         points0, points1 = (self.grid(image) for image in (image0, image1))
         maps0 = descriptor.encode(image0)
-        windows = self.refine_radius > 0 and not descriptor.has_offset_head
+        windows = self.refine_radius > 0 and not self.offset_head
         maps1 = descriptor.encode(image1, dense=windows)  # refinement windows lie off the grid
         descriptors0 = descriptor.describe(maps0, points0.reshape(1, -1, 2)).reshape(*points0.shape[:2], -1)
         descriptors1 = descriptor.describe(maps1, points1.reshape(1, -1, 2)).reshape(*points1.shape[:2], -1)
@@ -224,7 +227,7 @@ class RDNMatcher(nn.Module):
         """Image-1 keypoints of the matches :math:`(M, 2)` at the sub-pixel peak of similarity to their image-0
         descriptors ``queries`` :math:`(M, D)`: a parabola through the grid neighbours of the image-1 grid point
         ``index1`` :math:`(M,)`, then one through the pixels within ``refine_radius`` of that; or by the offset head."""
-        if self.feature.descriptor.has_offset_head:
+        if self.offset_head:
             return self.feature.descriptor.refine(maps1, queries, points1.reshape(-1, 2)[index1])
         (rows, cols, dim), stride = descriptors1.shape, _stride(points1)
         step = torch.arange(-1, 2, device=index1.device)

@@ -219,6 +219,8 @@ def test_offset_head_moves_matches_and_needs_no_dense_encoding(tmp_path, photo, 
     grid, moved = RDNMatcher(feature, refine=False), RDNMatcher(feature)
     plain, refined = grid({"image0": image, "image1": image}), moved({"image0": image, "image1": image})
     assert not any(dense_calls)  # FEN on the stride-4 grid only, even for refinement
+    parabola = RDNMatcher(feature, offset_head=False)({"image0": image, "image1": image})
+    assert dense_calls[-1] and not torch.equal(parabola["keypoints1"], refined["keypoints1"])  # the pixel windows
     assert torch.equal(plain["keypoints0"], refined["keypoints0"]) and len(plain["keypoints0"]) > 100
     torch.testing.assert_close(
         refined["keypoints1"] - plain["keypoints1"], torch.tensor([0.75, -0.5]).expand_as(plain["keypoints1"])

@@ -171,6 +171,7 @@ def _matcher_settings(matcher: RDNMatcher) -> dict[str, Any]:
         "guidance": GUIDANCE,
         "refine": matcher.refine,
         "refine_radius": matcher.refine_radius,
+        "offset_head": matcher.offset_head,
     }
 
 
