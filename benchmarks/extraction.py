@@ -76,6 +76,7 @@ from kornia.color import rgb_to_grayscale
 from rdn_kornia import FEN, DenseGridDetector, RDNFeature, sample_descriptors
 from rdn_kornia.feature import GRID_STRIDE, MAX_KEYPOINTS
 from rdn_kornia.memory import keep_freed_memory
+from rdn_kornia.weights import DEFAULT_WEIGHTS
 
 BASELINES = ("disk", "kornia-sift", "opencv-sift")
 MATCHERS = ("match-mnn", "match-smnn")
@@ -97,7 +98,7 @@ class Case:
     top_k: int = 0  # XFeat's keypoint budget
     warmup: bool = True
     keep_freed_memory: bool = False  # call rdn_kornia.memory.keep_freed_memory() first, as the rdn-kornia command
-    weights: str = "builtin"  # the shipped rows' weights by name (rdn_kornia.weights.PRETRAINED)
+    weights: str = DEFAULT_WEIGHTS  # the shipped rows' weights by name (rdn_kornia.weights.PRETRAINED)
     huge_pages: bool = False  # run with THP_MEM_ALLOC_ENABLE=1
 
     @property
@@ -315,7 +316,7 @@ def main() -> None:
     parser.add_argument("--sizes", type=parse_size, nargs="*", default=[(480, 640), (1200, 1600)], help="HxW, or none")
     parser.add_argument("--mchan", type=int, nargs="*", default=[1, 2, 4], help="RDN widths (random weights), or none")
     parser.add_argument(
-        "--weights", nargs="+", default=["builtin"], help="shipped weights for the reference rows (builtin, realphoto)"
+        "--weights", nargs="+", default=[DEFAULT_WEIGHTS], help="shipped weights of the reference rows"
     )
     parser.add_argument("--xfeat-top-k", type=int, nargs="*", default=[XFEAT_TOP_K], help="XFeat budgets, or none")
     parser.add_argument("--repeats", type=int, default=5, help="timed calls after the warm-up (median reported)")

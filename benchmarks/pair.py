@@ -63,6 +63,7 @@ from rdn_kornia import RDNFeature
 from rdn_kornia.matcher import RDNMatcher
 from rdn_kornia.matching import Matches, descriptor_matcher, match_pair
 from rdn_kornia.refinement import GridMatchRefiner
+from rdn_kornia.weights import DEFAULT_WEIGHTS
 
 PIPELINES = ("rdn-mnn", "rdn-mnn-refined", "rdn-guided", "rdn-guided-refined", "xfeat-mnn", "opencv-sift-bf")
 LABELS = {
@@ -88,7 +89,7 @@ class Case:
     height: int
     width: int
     top_k: int = TOP_K
-    weights: str = "builtin"  # the shipped RDN weights by name (rdn_kornia.weights.PRETRAINED)
+    weights: str = DEFAULT_WEIGHTS  # the shipped RDN weights by name (rdn_kornia.weights.PRETRAINED)
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -227,7 +228,7 @@ def main() -> None:
     parser.add_argument("--sizes", type=parse_size, nargs="+", default=[(480, 640)], help="HxW of the pair")
     parser.add_argument("--pipelines", nargs="+", choices=PIPELINES, default=list(PIPELINES))
     parser.add_argument("--top-k", type=int, default=TOP_K, help="keypoint budget of XFeat and OpenCV SIFT")
-    parser.add_argument("--weights", default="builtin", help="the shipped RDN weights by name (builtin, realphoto)")
+    parser.add_argument("--weights", default=DEFAULT_WEIGHTS, help="the shipped RDN weights by name")
     parser.add_argument("--repeats", type=int, default=5, help="timed pairs after the warm-up (median reported)")
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads and cv2.setNumThreads")
     parser.add_argument("--json", type=Path, help="write the raw numbers here")

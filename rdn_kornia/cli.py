@@ -63,7 +63,7 @@ class FeatureOptions:
     ``match-dense``, ``export-onnx``), parsed the same way everywhere.
 
     Attributes:
-        weights: a shipped name (``"builtin"``) or a checkpoint path.
+        weights: a shipped name (``"realphoto"``, ``"builtin"``) or a checkpoint path.
         random_init: the width (``mchan``) of an untrained, seeded RDN to use instead of ``weights``.
         stride: grid spacing in pixels (of the resized image).
         max_keypoints: at most this many keypoints per image (the grid widens evenly above it); ``None`` is each
@@ -85,7 +85,9 @@ class FeatureOptions:
     def add_arguments(parser: argparse.ArgumentParser, max_size: int | None, note: str = "") -> None:
         group = parser.add_argument_group("feature")
         group.add_argument(
-            "--weights", default=DEFAULT_WEIGHTS, help="shipped weights by name ('builtin') or a .ckpt / .pt path"
+            "--weights",
+            default=DEFAULT_WEIGHTS,
+            help="shipped weights by name ('realphoto', 'builtin') or a .ckpt / .pt path",
         )
         group.add_argument("--random-init", type=_positive, metavar="MCHAN", help="an untrained RDN of this width")
         group.add_argument("--stride", type=_positive, default=GRID_STRIDE, help="grid spacing in pixels")

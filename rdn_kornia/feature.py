@@ -111,8 +111,9 @@ class RDNDescriptor(nn.Module):
 
     Args:
         weights: ``None`` for an untrained network of ``mchan`` / ``pool_sizes``; a name of
-            :data:`~rdn_kornia.weights.PRETRAINED` (``"builtin"``, the shipped default) or the path of a checkpoint
-            of this library (exported or a Lightning ``.ckpt``), whose own ``mchan`` and ``pool_sizes`` are used.
+            :data:`~rdn_kornia.weights.PRETRAINED` (``"realphoto"``, the shipped default, or ``"builtin"``) or the
+            path of a checkpoint of this library (exported or a Lightning ``.ckpt``), whose own ``mchan`` and
+            ``pool_sizes`` are used.
         mchan: FEN width multiplier (4 = R2D2 and the paper); with ``weights`` it must match the file or be ``None``.
         pool_sizes: HFFM's pooling cell sizes in pixels; with ``weights`` likewise.
         lattice: HFFM pools FEN's stride-4 grid samples only, so that FEN runs on that grid alone (see
@@ -229,7 +230,7 @@ class RDNFeature(LocalFeature):
     r"""RDN on a uniform grid as one kornia ``LocalFeature``: ``lafs, responses, descriptors = feature(image)``.
 
     Args:
-        weights: ``None`` (untrained), a shipped name (``"builtin"``) or a checkpoint path (see
+        weights: ``None`` (untrained), a shipped name (``"realphoto"``) or a checkpoint path (see
             :class:`RDNDescriptor`); :meth:`from_pretrained` is the usual way to load weights.
         stride: grid spacing in pixels (default :data:`GRID_STRIDE`).
         border: grid points closer than this to the edge are dropped.
@@ -278,7 +279,7 @@ class RDNFeature(LocalFeature):
         ``rdn-kornia`` command also keeps freed memory for reuse: :func:`rdn_kornia.memory.keep_freed_memory`).
 
         Args:
-            weights: a shipped name (``"builtin"``) or the path of a checkpoint written by this library.
+            weights: a shipped name (``"realphoto"``) or the path of a checkpoint written by this library.
             optimize: fold BatchNorm and use channels-last memory (inference only; same descriptors, faster).
             bf16: bfloat16 autocast (see :class:`RDNDescriptor`).
             compile: with ``optimize``, also compile FEN.

@@ -25,11 +25,12 @@ _LIGHTNING_PREFIX = "rdn."
 _PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 #: the weights that ship inside the package, by name (nothing is ever downloaded)
 PRETRAINED: dict[str, Path] = {
-    "builtin": _PRETRAINED_DIR / "rdn_builtin.pt",  # the default: conf/rdn_builtin.yaml
+    "builtin": _PRETRAINED_DIR / "rdn_builtin.pt",  # from scratch on the built-in photos: conf/rdn_builtin.yaml
     "realphoto": _PRETRAINED_DIR / "rdn_realphoto.pt",  # a lattice model fine-tuned with conf/rdn_realphoto.yaml
 }
-#: the name of the shipped default: trained from scratch on the built-in photos with ``conf/rdn_builtin.yaml``
-DEFAULT_WEIGHTS = "builtin"
+#: the name of the shipped default: the lattice model with the offset head, trained on real photographs from the
+#: ``"builtin"`` weights with ``conf/rdn_realphoto.yaml``
+DEFAULT_WEIGHTS = "realphoto"
 _ZIP_MAGIC, _PICKLE_MAGIC = b"PK\x03\x04", b"\x80"
 
 
@@ -102,7 +103,7 @@ def load_rdn(weights: str | Path = DEFAULT_WEIGHTS) -> RDN:
     """Build an :class:`RDN` from a file written by :func:`save_rdn` or a Lightning checkpoint of ``RDNTraining``.
 
     Args:
-        weights: a name of :data:`PRETRAINED` (default: the shipped ``"builtin"``) or a file path; nothing is
+        weights: a name of :data:`PRETRAINED` (default: the shipped ``"realphoto"``) or a file path; nothing is
             ever downloaded.
 
     Raises:

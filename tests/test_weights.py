@@ -4,7 +4,7 @@ import torch
 from rdn_kornia import RDN, RDNDescriptor, RDNFeature, load_rdn, save_rdn
 from rdn_kornia.evaluation.protocol import reference_pair_accuracy
 from rdn_kornia.training import RDNTraining
-from rdn_kornia.weights import PRETRAINED, export_checkpoint, weights_record
+from rdn_kornia.weights import DEFAULT_WEIGHTS, PRETRAINED, export_checkpoint, weights_record
 
 
 def test_save_and_load_round_trip(tmp_path):
@@ -71,7 +71,7 @@ def test_pretrained_descriptor_equals_optimized_from_pretrained():
     image = torch.rand(1, 3, 48, 64)
     lafs, _ = RDNFeature().detector(image)
     with torch.no_grad():
-        plain = RDNDescriptor("builtin").eval()(image, lafs)
+        plain = RDNDescriptor(DEFAULT_WEIGHTS).eval()(image, lafs)
         optimized = RDNFeature.from_pretrained().descriptor(image, lafs)
     assert torch.allclose(plain, optimized, atol=1e-5)
 
@@ -86,7 +86,7 @@ def test_weights_name_the_shipped_file_or_a_path(tmp_path):
 
 
 def test_weights_digest_ignores_folding_and_follows_the_weights():
-    plain, optimized = RDNFeature("builtin"), RDNFeature.from_pretrained()
+    plain, optimized = RDNFeature(DEFAULT_WEIGHTS), RDNFeature.from_pretrained()
     assert plain.settings == optimized.settings
     assert RDNFeature(mchan=1).settings["weights_sha256"] != plain.settings["weights_sha256"]
 
