@@ -1,17 +1,15 @@
-# The shipped model (from_pretrained(), weights "realphoto"): a lattice model (HFFM pools FEN's stride-4 grid, so
-# inference runs FEN on that grid only) trained from the "builtin" weights on the real-photo corpus's train-split
-# photographs (never its test photos, never the reserved evaluation sets), with warps and illumination changes that
-# cover the real-photo benchmark's range (its seeds differ): rotation to 45 degrees, scale 0.5-2, perspective 0.5,
-# exposure, gamma, colour casts, noise, blur, JPEG and night-like darkening; with the learned sub-pixel offset head
-# trained beside the descriptors (a second loss). Build the corpus first
+# The shipped default weights (from_pretrained(), name "realphoto"): a lattice model (HFFM pools FEN's stride-4 grid,
+# so inference runs FEN on that grid only) fine-tuned from the "builtin" weights on the real-photo corpus's
+# train-split photographs (never its test photos, never the reserved evaluation sets). Build the corpus first
 # (rdn-kornia corpus data/corpus, about 7 minutes), then
 #   rdn-kornia fit --config conf/rdn_realphoto.yaml
-# 95 minutes on 2 CPU cores; resume with --ckpt_path runs/rdn_realphoto/checkpoints/last.ckpt.
+# One hour on 2 CPU cores (the shipped weights: 1,800 steps, 50 min). The warps are those of conf/rdn_builtin.yaml
+# (30 degrees, scale 0.7-1.4); conf/rdn_realphoto_wide.yaml is a wider experiment that did worse.
 trainer:
   default_root_dir: runs/rdn_realphoto
   devices: 1
   max_epochs: 1000
-  max_time: "00:01:35:00"
+  max_time: "00:01:00:00"
   log_every_n_steps: 20
 optimizer:
   class_path: torch.optim.Adam
@@ -25,8 +23,6 @@ lr_scheduler:
 model:
   mchan: 1
   lattice: true
-  offset_head: true
-  offset_weight: 0.5
   init_weights: builtin
   safe_radius: 1
 data:
@@ -37,8 +33,7 @@ data:
     batch_size: 2
     train_pairs: 200
     val_pairs: 48
-    illumination: 0.5
-    max_angle_deg: 45.0
-    min_scale: 0.5
-    max_scale: 2.0
-    perspective: 0.5
+    max_angle_deg: 30.0
+    min_scale: 0.7
+    max_scale: 1.4
+    perspective: 0.2
