@@ -14,6 +14,7 @@ from torch import nn
 from .checks import check_image, check_points
 from .geometry import grid_points, grid_shape
 from .models import RDN, RDNMaps, optimize_for_inference
+from .models.fen import LATTICE_STRIDE
 from .weights import DEFAULT_WEIGHTS, load_rdn
 
 __all__ = ["GRID_STRIDE", "MAX_KEYPOINTS", "DenseGridDetector", "RDNDescriptor", "RDNFeature", "build_rdn_feature"]
@@ -29,13 +30,18 @@ MAX_KEYPOINTS = 20_000
 class DenseGridDetector(nn.Module):
     r"""Keypoints on a uniform grid instead of detected ones: pixel ``stride * i + stride // 2`` in x and y.
 
+    A grid on FEN's stride-4 lattice (pixels ``4 j + 2``: strides 4, 12, 20, ..., the default 4 included), where a
+    lattice model has FEN without running it anywhere else, stays on it when ``max_keypoints`` widens it: the
+    spacing grows in steps of 4 and the grid starts at the lattice pixel at or just below ``stride / 2`` (2 for
+    stride 8, 6 for 16). Other grids widen in 1-pixel steps.
+
     The LAF scale is ``stride`` and the orientation 0. All images of a batch get the same grid; where ``mask`` is 0
     the slot is filled with a zero LAF and response 0 (kornia's padding, dropped by ``LocalFeatureMatcher``).
 
     Args:
         stride: grid spacing in pixels.
         border: drop grid points closer than this many pixels to the image edge.
-        max_keypoints: widen the spacing (in 1-pixel steps) until the grid has at most this many points.
+        max_keypoints: widen the spacing until the grid has at most this many points (see above).
 
     Shape:
         - Input: :math:`(B, C, H, W)` (only the size is read), mask :math:`(B, 1, H, W)`.
@@ -62,14 +68,30 @@ class DenseGridDetector(nn.Module):
     def effective_stride(self, height: int, width: int) -> int:
         """The spacing used for an image of ``height`` x ``width`` once ``max_keypoints`` is applied."""
         stride = self.stride
+        step = LATTICE_STRIDE if self.on_lattice else 1
         if self.max_keypoints is not None:
-            while stride < max(height, width) and _count(grid_shape(height, width, stride)) > self.max_keypoints:
-                stride += 1
+            while stride < max(height, width) and _count(grid_shape(height, width, stride, self.offset(stride))) > (
+                self.max_keypoints
+            ):
+                stride += step
         return stride
+
+    @property
+    def on_lattice(self) -> bool:
+        """Whether the grid lies on FEN's stride-4 lattice (see the class)."""
+        return self.stride % (2 * LATTICE_STRIDE) == LATTICE_STRIDE
+
+    def offset(self, stride: int) -> int:
+        """Where the grid of spacing ``stride`` starts in x and y (see the class)."""
+        if not self.on_lattice:
+            return stride // 2
+        half = LATTICE_STRIDE // 2
+        return (stride // 2 - half) // LATTICE_STRIDE * LATTICE_STRIDE + half
 
     def keypoints(self, height: int, width: int, device: torch.device | None = None) -> torch.Tensor:
         """The grid ``(x, y)`` of an image of ``height`` x ``width``, :math:`(N, 2)`."""
-        points = grid_points(height, width, self.effective_stride(height, width), device=device)
+        stride = self.effective_stride(height, width)
+        points = grid_points(height, width, stride, device=device, offset=self.offset(stride))
         if self.border > 0:
             inside = (points >= self.border).all(-1)
             inside &= (points[:, 0] <= width - 1 - self.border) & (points[:, 1] <= height - 1 - self.border)

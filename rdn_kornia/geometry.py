@@ -12,17 +12,24 @@ import torch
 __all__ = ["grid_points", "grid_shape", "from_pixel_corner", "scale_points", "scaling_homography", "to_pixel_corner"]
 
 
-def grid_shape(height: int, width: int, stride: int) -> tuple[int, int]:
+def grid_shape(height: int, width: int, stride: int, offset: int | None = None) -> tuple[int, int]:
     """Number of grid rows and columns of :func:`grid_points` for an image of ``height`` x ``width``."""
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
-    return max(0, (height - stride // 2 + stride - 1) // stride), max(0, (width - stride // 2 + stride - 1) // stride)
+    offset = stride // 2 if offset is None else offset
+    return max(0, (height - offset + stride - 1) // stride), max(0, (width - offset + stride - 1) // stride)
 
 
 def grid_points(
-    height: int, width: int, stride: int, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32
+    height: int,
+    width: int,
+    stride: int,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype = torch.float32,
+    offset: int | None = None,
 ) -> torch.Tensor:
-    """Integer pixel positions of a uniform grid: ``stride * i + stride // 2`` inside the image.
+    """Integer pixel positions of a uniform grid: ``stride * i + offset`` inside the image (``offset`` defaults to
+    ``stride // 2``).
 
     Grid points are integer pixels so that a descriptor sampled at one equals the dense map at that pixel, and two
     images shifted by a multiple of ``stride`` share their grid.
@@ -30,9 +37,10 @@ def grid_points(
     Returns:
         Points ``(x, y)`` in row-major order, shape :math:`(N, 2)` with ``N = rows * cols`` of :func:`grid_shape`.
     """
-    rows, cols = grid_shape(height, width, stride)
-    ys = torch.arange(rows, device=device, dtype=dtype) * stride + stride // 2
-    xs = torch.arange(cols, device=device, dtype=dtype) * stride + stride // 2
+    offset = stride // 2 if offset is None else offset
+    rows, cols = grid_shape(height, width, stride, offset)
+    ys = torch.arange(rows, device=device, dtype=dtype) * stride + offset
+    xs = torch.arange(cols, device=device, dtype=dtype) * stride + offset
     gy, gx = torch.meshgrid(ys, xs, indexing="ij")
     return torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=-1)
 

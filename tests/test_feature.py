@@ -14,12 +14,32 @@ def feature() -> RDNFeature:
 
 
 def test_grid_keypoints_are_cell_centres():
-    lafs, responses = DenseGridDetector(stride=8)(torch.rand(2, 3, 20, 33))
+    lafs, responses = DenseGridDetector(stride=6)(torch.rand(2, 3, 14, 25))
     centers = KF.get_laf_center(lafs)
-    assert lafs.shape == (2, 2 * 4, 2, 3) and responses.shape == (2, 8)  # rows at y = 4, 12; columns at x = 4..28
-    assert centers[0, :4].tolist() == [[4, 4], [12, 4], [20, 4], [28, 4]]
-    assert torch.allclose(KF.get_laf_scale(lafs), torch.full((2, 8, 1, 1), 8.0))
+    assert lafs.shape == (2, 2 * 4, 2, 3) and responses.shape == (2, 8)  # rows at y = 3, 9; columns at x = 3..21
+    assert centers[0, :4].tolist() == [[3, 3], [9, 3], [15, 3], [21, 3]]
+    assert torch.allclose(KF.get_laf_scale(lafs), torch.full((2, 8, 1, 1), 6.0))
     assert torch.allclose(KF.get_laf_orientation(lafs), torch.zeros(2, 8, 1))
+
+
+@pytest.mark.parametrize(("stride", "cap"), [(4, 40), (12, 10)])
+def test_grids_on_the_lattice_stay_on_it_when_widened(stride, cap):
+    detector = DenseGridDetector(stride=stride, max_keypoints=cap)
+    assert detector.on_lattice and not DenseGridDetector(stride=8).on_lattice
+    points = detector.keypoints(50, 70)
+    widened = detector.effective_stride(50, 70)
+    assert widened > stride and widened % 4 == 0 and len(points) <= cap
+    assert bool((points.remainder(4) == 2).all())  # pixels 4 j + 2, where a lattice model has FEN
+    assert points.min() <= widened // 2 and bool((points.diff(dim=0)[:, 0].abs().remainder(widened) == 0).all())
+
+
+def test_the_default_grid_widens_on_the_lattice_at_large_sizes():
+    detector = RDNFeature(mchan=1).detector
+    for height, width in ((1200, 1600), (720, 1280), (3000, 4000)):
+        points = detector.keypoints(height, width)
+        assert bool((points.remainder(4) == 2).all()) and len(points) <= MAX_KEYPOINTS
+        assert detector.effective_stride(height, width) % 4 == 0
+    assert detector.effective_stride(720, 1280) == 8  # 14,400 points, where stride 4 gives 57,600
 
 
 def test_border_and_max_keypoints():
@@ -38,7 +58,7 @@ def test_default_grid_is_within_three_pixels_of_any_point_and_capped():
     inner = ((queries >= 2) & (queries <= torch.tensor([637.0, 477.0]))).all(-1)  # nearest grid point on all sides
     assert torch.cdist(queries[inner], points).min(1).values.max() <= GRID_STRIDE / 2**0.5 < 3
     large = detector.keypoints(1200, 1600)
-    assert MAX_KEYPOINTS * 0.8 < large.shape[0] <= MAX_KEYPOINTS
+    assert MAX_KEYPOINTS * 0.6 < large.shape[0] <= MAX_KEYPOINTS  # stride 12: 100 x 133
 
 
 def test_mask_zeroes_the_masked_slots():
