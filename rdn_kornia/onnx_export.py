@@ -14,8 +14,9 @@ are the same).
 
 What stays in Python (or in the host application):
 
-- the keypoints: RDN's detector is a grid, pixel ``stride * i + stride // 2`` (:func:`rdn_kornia.geometry.grid_points`,
-  or :class:`~rdn_kornia.feature.DenseGridDetector` for ``border`` and ``max_keypoints``);
+- the keypoints: RDN's detector is a grid, pixel ``stride * i + stride // 2`` (:func:`rdn_kornia.geometry.grid_points`;
+  :class:`~rdn_kornia.feature.DenseGridDetector` for ``border`` and ``max_keypoints``, whose widened grids stay on
+  the stride-4 lattice);
 - reading and resizing the image, grey to RGB (repeat the channel), a batch of several images (one run per image),
   an empty keypoint set (``N = 0``), and the input checks of :func:`rdn_kornia.checks.check_image`;
 - tiling: :class:`~rdn_kornia.models.FEN` tiles large images in Python; the graph never tiles, so its activation
