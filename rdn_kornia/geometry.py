@@ -9,7 +9,15 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["grid_points", "grid_shape", "from_pixel_corner", "scale_points", "scaling_homography", "to_pixel_corner"]
+__all__ = [
+    "from_pixel_corner",
+    "grid_points",
+    "grid_shape",
+    "neighbourhood",
+    "scale_points",
+    "scaling_homography",
+    "to_pixel_corner",
+]
 
 
 def grid_shape(height: int, width: int, stride: int, offset: int | None = None) -> tuple[int, int]:
@@ -43,6 +51,14 @@ def grid_points(
     xs = torch.arange(cols, device=device, dtype=dtype) * stride + offset
     gy, gx = torch.meshgrid(ys, xs, indexing="ij")
     return torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=-1)
+
+
+def neighbourhood(points: torch.Tensor, step: int = 1, radius: int = 1) -> torch.Tensor:
+    """The ``(2 radius + 1)^2`` points ``step`` pixels apart centred on each point :math:`(..., 2)`, row-major (rows
+    of equal ``y``): :math:`(..., (2 radius + 1)^2, 2)`."""
+    side = torch.arange(-radius, radius + 1, dtype=points.dtype, device=points.device) * step
+    offsets = torch.stack(torch.meshgrid(side, side, indexing="xy"), dim=-1).reshape(-1, 2)
+    return points.unsqueeze(-2) + offsets
 
 
 def from_pixel_corner(points: torch.Tensor) -> torch.Tensor:

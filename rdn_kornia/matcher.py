@@ -27,7 +27,7 @@ from torch import nn
 from .checks import check_image
 from .feature import RDNFeature
 from .matching import descriptor_matcher
-from .refinement import subpixel_peak
+from .refinement import subpixel_peak, window_peaks
 
 __all__ = ["RDNMatcher"]
 
@@ -238,21 +238,7 @@ class RDNMatcher(nn.Module):
         keypoints1 = subpixel_peak(scores, points1.reshape(-1, 2)[neighbours] / stride, 3) * stride
         if self.refine_radius == 0:
             return keypoints1
-        height, width = maps1.size
-        side = torch.arange(-self.refine_radius, self.refine_radius + 1, dtype=queries.dtype, device=queries.device)
-        offsets = torch.stack(torch.meshgrid(side, side, indexing="xy"), dim=-1).reshape(-1, 2)  # row-major (y, x)
-        limit = keypoints1.new_tensor([width - 1, height - 1])
-        refined = []
-        for chunk in range(0, len(keypoints1), self.chunk_size):
-            window = torch.minimum(
-                (keypoints1[chunk : chunk + self.chunk_size, None].round() + offsets).clamp(min=0), limit
-            )
-            candidates = self.feature.descriptor.describe(maps1, window.reshape(1, -1, 2)).reshape(
-                *window.shape[:2], -1
-            )
-            scores = (candidates * queries[chunk : chunk + self.chunk_size, None]).sum(-1)
-            refined.append(subpixel_peak(scores, window, 2 * self.refine_radius + 1))
-        return torch.cat(refined)
+        return window_peaks(self.feature.descriptor, maps1, queries, keypoints1, self.refine_radius, self.chunk_size)
 
     def num_keypoints(self, image: torch.Tensor) -> int:
         """The grid points of an image :math:`(B, C, H, W)`: the keypoints this matcher matches."""

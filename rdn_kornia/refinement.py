@@ -7,8 +7,10 @@ from torch import nn
 
 from .checks import check_image
 from .feature import GRID_STRIDE, DenseGridDetector, RDNDescriptor
+from .geometry import neighbourhood
+from .models import RDNMaps
 
-__all__ = ["GridMatchRefiner", "subpixel_peak"]
+__all__ = ["GridMatchRefiner", "subpixel_peak", "window_peaks"]
 
 
 class GridMatchRefiner(nn.Module):
@@ -78,19 +80,31 @@ class GridMatchRefiner(nn.Module):
             return keypoints1.clone()
         queries = self.descriptor.describe(self.descriptor.encode(image0), keypoints0[None].to(image0.dtype))[0]
         maps1 = self.descriptor.encode(image1, dense=True)  # the windows are mostly off the grid
-        height, width = image1.shape[-2:]
-        limit = keypoints1.new_tensor([width - 1, height - 1])
-        radius = self.radius_for(height, width)
-        side = torch.arange(-radius, radius + 1, dtype=keypoints1.dtype, device=keypoints1.device)
-        offsets = torch.stack(torch.meshgrid(side, side, indexing="xy"), dim=-1).reshape(-1, 2)  # row-major (y, x)
-        refined = []
-        for start in range(0, keypoints0.shape[0], self.chunk_size):
-            centres = keypoints1[start : start + self.chunk_size].round()
-            window = torch.minimum((centres[:, None] + offsets).clamp(min=0), limit)  # (m, K, 2)
-            candidates = self.descriptor.describe(maps1, window.reshape(1, -1, 2)).reshape(*window.shape[:2], -1)
-            similarity = (candidates * queries[start : start + self.chunk_size, None]).sum(-1)
-            refined.append(subpixel_peak(similarity, window, 2 * radius + 1))
-        return torch.cat(refined)
+        radius = self.radius_for(*image1.shape[-2:])
+        return window_peaks(self.descriptor, maps1, queries, keypoints1, radius, self.chunk_size)
+
+
+def window_peaks(
+    descriptor: RDNDescriptor,
+    maps1: RDNMaps,
+    queries: torch.Tensor,
+    centres: torch.Tensor,
+    radius: int,
+    chunk_size: int,
+) -> torch.Tensor:
+    """The sub-pixel peaks :math:`(M, 2)` of similarity to ``queries`` :math:`(M, D)` over the pixels within
+    ``radius`` of ``centres`` :math:`(M, 2)` (rounded, kept inside image 1), described from image 1's ``maps1``
+    (:func:`subpixel_peak`), ``chunk_size`` windows at a time."""
+    height, width = maps1.size
+    limit = centres.new_tensor([width - 1, height - 1])
+    refined = []
+    for start in range(0, len(centres), chunk_size):
+        window = neighbourhood(centres[start : start + chunk_size].round(), radius=radius)  # (m, K, 2)
+        window = torch.minimum(window.clamp(min=0), limit)
+        candidates = descriptor.describe(maps1, window.reshape(1, -1, 2)).reshape(*window.shape[:2], -1)
+        similarity = (candidates * queries[start : start + chunk_size, None]).sum(-1)
+        refined.append(subpixel_peak(similarity, window, 2 * radius + 1))
+    return torch.cat(refined)
 
 
 def subpixel_peak(similarity: torch.Tensor, window: torch.Tensor, side: int) -> torch.Tensor:

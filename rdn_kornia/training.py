@@ -34,6 +34,7 @@ from .geometry import grid_points
 from .losses import TripletMarginRankingLoss
 from .models import RDN, load_r2d2_weights
 from .models.fen import LATTICE_STRIDE
+from .models.rdn import clamp_to_lattice
 from .weights import load_rdn, read_checkpoint
 
 __all__ = [
@@ -202,8 +203,7 @@ class RDNTraining(L.LightningModule):
         nearest = ((points1.nan_to_num(0.0, 0.0, 0.0) - half) / stride).round()  # no true match: any start
         if self.training:
             nearest = nearest + torch.randint_like(nearest, -1, 2) * (torch.rand_like(nearest) < 0.25)
-        last = points1.new_tensor([(size[1] - 1 - half) // stride, (size[0] - 1 - half) // stride])
-        return torch.minimum(nearest.clamp(min=0), last) * stride + half
+        return clamp_to_lattice(nearest * stride + half, size)
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         step = self._step(batch)

@@ -28,8 +28,8 @@ PRETRAINED: dict[str, Path] = {
     "builtin": _PRETRAINED_DIR / "rdn_builtin.pt",  # from scratch on the built-in photos: conf/rdn_builtin.yaml
     "realphoto": _PRETRAINED_DIR / "rdn_realphoto.pt",  # a lattice model fine-tuned with conf/rdn_realphoto.yaml
 }
-#: the name of the shipped default: the lattice model with the offset head, trained on real photographs from the
-#: ``"builtin"`` weights with ``conf/rdn_realphoto.yaml``
+#: the name of the shipped default: the lattice model fine-tuned on real photographs from the ``"builtin"`` weights
+#: with ``conf/rdn_realphoto.yaml``
 DEFAULT_WEIGHTS = "realphoto"
 _ZIP_MAGIC, _PICKLE_MAGIC = b"PK\x03\x04", b"\x80"
 

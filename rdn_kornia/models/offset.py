@@ -5,24 +5,17 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["OffsetHead", "neighbourhood"]
-
-
-def neighbourhood(points: torch.Tensor, step: int) -> torch.Tensor:
-    """The 3 x 3 points ``step`` pixels apart centred on each point :math:`(..., 2)`, row-major: :math:`(..., 9, 2)`."""
-    side = torch.tensor([-step, 0, step], dtype=points.dtype, device=points.device)
-    offsets = torch.stack(torch.meshgrid(side, side, indexing="xy"), dim=-1).reshape(9, 2)
-    return points.unsqueeze(-2) + offsets
+__all__ = ["OffsetHead"]
 
 
 class OffsetHead(nn.Module):
     r"""Predicts the offset in pixels from a matched image-1 point ``q`` to the true match of an image-0 point ``p``.
 
     An MLP on the correlation of ``p``'s descriptor with the descriptors of the 3 x 3 neighbourhood of ``q`` on
-    FEN's stride-4 grid (:func:`neighbourhood`): the correlations relative to ``q``'s, and ``q``'s itself (how
-    reliable the match is). Like XFeat*'s offset MLP it is trained beside the descriptors, whose correlation surface
-    it shapes; reading correlations only (not the descriptors) keeps it small and hard to overfit. The last layer
-    starts near zero, so an untrained head leaves matches about where they are.
+    FEN's stride-4 grid (:meth:`~rdn_kornia.models.RDN.neighbourhood`): the correlations relative to ``q``'s, and
+    ``q``'s itself (how reliable the match is). Like XFeat*'s offset MLP it is trained beside the descriptors, whose
+    correlation surface it shapes; reading correlations only (not the descriptors) keeps it small and hard to
+    overfit. The last layer starts near zero, so an untrained head leaves matches about where they are.
 
     Args:
         hidden: the width of the two hidden layers.

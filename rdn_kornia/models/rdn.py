@@ -9,11 +9,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..checks import check_image, check_points
+from ..geometry import neighbourhood
 from .fen import FEN, LATTICE_STRIDE, is_channels_last
 from .hffm import HFFM, sample_upsampled, size_tensor
-from .offset import OffsetHead, neighbourhood
+from .offset import OffsetHead
 
-__all__ = ["RDN", "RDNMaps", "sample_descriptors"]
+__all__ = ["RDN", "RDNMaps", "clamp_to_lattice", "sample_descriptors"]
 
 
 def sample_descriptors(dense: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -33,6 +34,15 @@ def sample_descriptors(dense: torch.Tensor, points: torch.Tensor) -> torch.Tenso
     grid = (2.0 * points / scale - 1.0).unsqueeze(2)
     samples = F.grid_sample(dense, grid, mode="bilinear", padding_mode="border", align_corners=True)
     return F.normalize(samples.squeeze(-1).transpose(1, 2), dim=-1)
+
+
+def clamp_to_lattice(points: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Points of the stride-4 grid (pixels ``4 i + 2``) :math:`(..., 2)` moved onto its nearest point inside an
+    image of ``size`` ``(H, W)``."""
+    half = LATTICE_STRIDE // 2
+    last = torch.tensor([size[1] - 1 - half, size[0] - 1 - half], device=points.device)
+    last = (last.div(LATTICE_STRIDE, rounding_mode="floor") * LATTICE_STRIDE + half).clamp(min=half)
+    return torch.minimum(points.clamp(min=half), last.to(points.dtype))
 
 
 def _gather_pixels(feature_map: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -257,13 +267,9 @@ class RDN(nn.Module):
 
     @staticmethod
     def neighbourhood(points: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        """:func:`~rdn_kornia.models.offset.neighbourhood` of points :math:`(M, 2)` at stride 4, kept on the
+        """:func:`~rdn_kornia.geometry.neighbourhood` of points :math:`(M, 2)` at stride 4, kept on the
         stride-4 grid of an image of ``size`` ``(H, W)`` (edge points repeat their row or column): :math:`(9 M, 2)`."""
-        half = LATTICE_STRIDE // 2
-        last = torch.tensor([size[1] - 1 - half, size[0] - 1 - half], device=points.device)
-        last = (last.div(LATTICE_STRIDE, rounding_mode="floor") * LATTICE_STRIDE + half).clamp(min=half)
-        window = neighbourhood(points, LATTICE_STRIDE)
-        return torch.minimum(window.clamp(min=half), last.to(points.dtype)).reshape(-1, 2)
+        return clamp_to_lattice(neighbourhood(points, LATTICE_STRIDE), size).reshape(-1, 2)
 
     def _d_low_at(self, maps: RDNMaps, pixels: torch.Tensor) -> torch.Tensor:
         """FEN's descriptors :math:`(B, K, 128)` at integer pixels :math:`(B, K, 2)` inside the image."""

@@ -6,8 +6,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from rdn_kornia.geometry import neighbourhood
 from rdn_kornia.models import RDN
-from rdn_kornia.models.offset import OffsetHead, neighbourhood
+from rdn_kornia.models.offset import OffsetHead
 
 
 def test_neighbourhood_is_row_major_and_stays_on_the_grid_inside_the_image() -> None:
