@@ -5,9 +5,10 @@ the shipped weights (``--weights``), grid keypoints (no refinement): correct mat
 homography), matches, precision, how many of brute force's correct matches each keeps, and the wall time of
 ``match_grids`` (one thread, best of ``--repeats``; descriptors computed beforehand). Brute force is kornia's
 ``match_mnn`` on the flattened grids. ``--against REV`` adds the ``RDNMatcher`` of ``rdn_kornia/matcher.py`` at a
-git revision (e.g. ``0170402``, the last translation-only guidance).
+git revision (e.g. ``0170402``, the last translation-only guidance); ``--radius`` compares window margins.
 
     python benchmarks/guidance.py --root data/realphoto --view 6 --against 0170402
+    python benchmarks/guidance.py --radius 1 2 3   # the guided windows' margin, in grid points
 """
 
 from __future__ import annotations
@@ -59,10 +60,11 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=10, help="sequences, one per photo")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs, best reported")
     parser.add_argument("--against", help="also the RDNMatcher of this git revision")
+    parser.add_argument("--radius", type=int, nargs="+", default=[3], help="guided windows' margins to compare")
     args = parser.parse_args()
     torch.set_num_threads(1)
     feature = RDNFeature.from_pretrained(args.weights)
-    methods = {"guided": RDNMatcher(feature, refine=False)}
+    methods = {f"guided r={radius}": RDNMatcher(feature, refine=False, radius=radius) for radius in args.radius}
     if args.against:
         methods[args.against] = matcher_at(args.against)(feature, refine=False)
     sequences = sorted(args.root.glob("v_*_0"))[: args.pairs]
@@ -76,7 +78,7 @@ def main() -> None:
         image0, image1 = read_image(sequence / "1.ppm"), read_image(sequence / f"{args.view}.ppm")
         homography = torch.from_numpy(np.loadtxt(sequence / f"H_1_{args.view}")).float()
         with torch.inference_mode():
-            points = [methods["guided"].grid(image) for image in (image0, image1)]
+            points = [next(iter(methods.values())).grid(image) for image in (image0, image1)]
             descriptors = [
                 feature.descriptor.describe(feature.descriptor.encode(image), grid.reshape(1, -1, 2)).reshape(
                     *grid.shape[:2], -1

@@ -139,6 +139,13 @@ def _add_matcher_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("matcher")
     group.add_argument("--matcher", choices=MATCHER_MODES, default="mnn", help="kornia DescriptorMatcher mode")
     group.add_argument("--threshold", type=float, help="ratio threshold of smnn / snn (default 0.9)")
+    group.add_argument(
+        "--refine-radius",
+        type=int,
+        default=0,
+        choices=(0, 1, 2),
+        help="RDNMatcher's pixel window after the grid parabola (0: none, the fast default; 1: more precise, slower)",
+    )
 
 
 def _add_output_arguments(
@@ -155,7 +162,7 @@ def _pair_matcher(feature: torch.nn.Module, args: argparse.Namespace) -> torch.n
     """The default pipeline on ``feature``: :class:`~rdn_kornia.matcher.RDNMatcher` with ``--matcher`` coarse."""
     from .matcher import RDNMatcher
 
-    return RDNMatcher(feature, descriptor_matcher(args.matcher, args.threshold))
+    return RDNMatcher(feature, descriptor_matcher(args.matcher, args.threshold), refine_radius=args.refine_radius)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -225,13 +232,15 @@ def _evaluate(args: argparse.Namespace) -> int:
     methods = {}
     for method in dict.fromkeys(args.method):
         feature = options.build(method)
-        pair_matcher = build_pair_matcher(method, feature, descriptor_matcher(args.matcher, args.threshold))
+        matcher = descriptor_matcher(args.matcher, args.threshold)
+        pair_matcher = build_pair_matcher(method, feature, matcher, refine_radius=args.refine_radius)
         methods[method] = (pair_matcher, build_refiner(method, feature))
     pairs = _benchmark(args, options.max_size)
     run = {
         "dataset": args.dataset,
         "root": str(args.root),
         "matcher": {"mode": args.matcher, "threshold": methods[next(iter(methods))][0].matcher.th},
+        "refine_radius": args.refine_radius,
         "max_size": options.max_size,
         "max_pairs": args.max_pairs,
         "stride": options.stride,

@@ -12,9 +12,11 @@ Grid keypoints let matching use the grid's structure instead of all-pairs distan
    window, where a translation would move them out);
 3. refined: each match's image-1 point moves to a sub-pixel position: by the learned offset head where the weights
    carry one (:meth:`~rdn_kornia.models.RDN.refine`, from the descriptors of its stride-4 grid neighbourhood, which
-   need no FEN run off the grid); else to the sub-pixel peak of descriptor similarity, first by a parabola through
-   the similarities of its grid neighbours (already described), then by one through the pixels of a small window
-   around that (:class:`~rdn_kornia.refinement.GridMatchRefiner`'s peak fit, reusing image 1's encoded maps).
+   need no FEN run off the grid); else to the sub-pixel peak of descriptor similarity by a parabola in x and one in
+   y through the similarities of the grid point and its grid neighbours (already described, so nearly free), and
+   with ``refine_radius`` then by one through the pixels of a small window around that
+   (:class:`~rdn_kornia.refinement.GridMatchRefiner`'s peak fit, reusing image 1's encoded maps; it needs FEN at
+   every pixel of image 1, about 3x the pair's time, for about 0.02-0.03 more MMA@1, see ``benchmarks/RESULTS.md``).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from torch import nn
 from .checks import check_image
 from .feature import RDNFeature
 from .matching import descriptor_matcher
-from .refinement import subpixel_peak, window_peaks
+from .refinement import parabola_offset, window_peaks
 
 __all__ = ["RDNMatcher"]
 
@@ -49,7 +51,7 @@ class RDNMatcher(nn.Module):
         neighbours: the nearest coarse matches a block's similarity is fitted to (1: the nearest one's translation).
         refine: refine the image-1 keypoints to sub-pixel positions (else they stay on the grid).
         refine_radius: without an offset head, the half-side in pixels of the refinement's second window (0: the
-            grid parabola only, which needs no more descriptors).
+            grid parabola only, which needs no more descriptors; 1 is slower and slightly more precise).
         offset_head: refine by the weights' learned offset head where they carry one (else by the parabola fits).
         chunk_size: blocks matched, and matches refined, at once (bounds the memory).
 
@@ -73,7 +75,7 @@ class RDNMatcher(nn.Module):
         radius: int = 3,
         neighbours: int = 16,
         refine: bool = True,
-        refine_radius: int = 1,
+        refine_radius: int = 0,
         offset_head: bool = True,
         chunk_size: int = 256,
     ) -> None:
@@ -128,7 +130,7 @@ class RDNMatcher(nn.Module):
         keypoints0, keypoints1 = points0.reshape(-1, 2)[index0], points1.reshape(-1, 2)[index1]
         if self.refine and len(index0):
             queries = descriptors0.reshape(-1, descriptors0.shape[-1])[index0]
-            keypoints1 = self._refine(maps1, queries, descriptors1, points1, index1)
+            keypoints1 = self._refine(maps1, queries, similarity, descriptors1, points1, index1)
         confidence = 1 - (2 - 2 * similarity).clamp(min=0).sqrt()
         return keypoints0.to(image0.dtype), keypoints1.to(image0.dtype), confidence.to(image0.dtype)
 
@@ -179,14 +181,18 @@ class RDNMatcher(nn.Module):
         flat0, flat1 = descriptors0.reshape(-1, dim), descriptors1.reshape(-1, dim)
         nearest1 = torch.empty(rows0 * cols0, dtype=torch.long, device=device)
         similarity = descriptors0.new_empty(rows0 * cols0)
-        kinds, kind = sides.unique(dim=0, return_inverse=True)  # the blocks of one window size share chunks
+        # the blocks of one window size share chunks (sizes as one integer: unique over rows is slow)
+        kinds, kind = (sides[:, 0] * (rows1 + 1) + sides[:, 1]).unique(return_inverse=True)
+        kinds = torch.stack([kinds // (rows1 + 1), kinds % (rows1 + 1)], -1)
         for (width, height), group in zip(kinds.tolist(), kind.argsort(stable=True).split(kind.bincount().tolist())):
             for chunk in group.split(self.chunk_size):  # edge blocks repeat points, with the same answer
                 window_x = start[chunk, 0, None] + torch.arange(width, device=device)
                 window_y = start[chunk, 1, None] + torch.arange(height, device=device)
                 candidates = (window_y[:, :, None] * cols1 + window_x[:, None, :]).flatten(1)  # (n, W) image-1 indices
                 indices = members[chunk]
-                scores = torch.bmm(flat0[indices], flat1[candidates].transpose(1, 2))  # (n, k², W)
+                queries = flat0.index_select(0, indices.flatten()).view(*indices.shape, dim)
+                keys = flat1.index_select(0, candidates.flatten()).view(*candidates.shape, dim)
+                scores = torch.bmm(queries, keys.transpose(1, 2))  # (n, k², W)
                 best, where = scores.max(dim=-1)
                 nearest1[indices], similarity[indices] = candidates.gather(1, where), best
         return nearest1, similarity
@@ -219,23 +225,25 @@ class RDNMatcher(nn.Module):
     def _blocks(self, descriptors: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The unit mean descriptors :math:`(N_b, D)` and mean pixels :math:`(N_b, 2)` of the ``cell x cell`` blocks
         of a grid :math:`(R, C, D)`, :math:`(R, C, 2)` (edge blocks hold fewer points)."""
-        pooled = F.avg_pool2d(torch.cat([descriptors, points], -1).permute(2, 0, 1), self.cell, ceil_mode=True)
-        pooled = pooled.flatten(1).T
-        return F.normalize(pooled[:, :-2], dim=-1), pooled[:, -2:]
+        counts = _block_sums(torch.ones_like(points[..., :1]), self.cell)
+        return F.normalize(_block_sums(descriptors, self.cell), dim=-1), _block_sums(points, self.cell) / counts
 
-    def _refine(self, maps1, queries, descriptors1, points1, index1) -> torch.Tensor:
+    def _refine(self, maps1, queries, similarity, descriptors1, points1, index1) -> torch.Tensor:
         """Image-1 keypoints of the matches :math:`(M, 2)` at the sub-pixel peak of similarity to their image-0
-        descriptors ``queries`` :math:`(M, D)`: a parabola through the grid neighbours of the image-1 grid point
-        ``index1`` :math:`(M,)`, then one through the pixels within ``refine_radius`` of that; or by the offset head."""
+        descriptors ``queries`` :math:`(M, D)`: a parabola in x and one in y through the similarities of the image-1
+        grid point ``index1`` :math:`(M,)` (``similarity`` :math:`(M,)`) and of its grid neighbours on either side,
+        then one through the pixels within ``refine_radius`` of that; or by the offset head."""
+        keypoints1 = points1.reshape(-1, 2)[index1]
         if self.offset_head:
-            return self.feature.descriptor.refine(maps1, queries, points1.reshape(-1, 2)[index1])
+            return self.feature.descriptor.refine(maps1, queries, keypoints1)
         (rows, cols, dim), stride = descriptors1.shape, _stride(points1)
-        step = torch.arange(-1, 2, device=index1.device)
-        row = (index1 // cols)[:, None, None] + step[:, None]
-        col = (index1 % cols)[:, None, None] + step
-        neighbours = (row.clamp(0, rows - 1) * cols + col.clamp(0, cols - 1)).flatten(1)  # (M, 9)
-        scores = (descriptors1.reshape(-1, dim)[neighbours] * queries[:, None]).sum(-1)
-        keypoints1 = subpixel_peak(scores, points1.reshape(-1, 2)[neighbours] / stride, 3) * stride
+        flat1 = descriptors1.reshape(-1, dim)
+        shift = []
+        for index, size, step in ((index1 % cols, cols, 1), (index1 // cols, rows, cols)):
+            inner = (index > 0) & (index < size - 1)
+            before, after = ((flat1.index_select(0, index1 + sign * step * inner) * queries).sum(-1) for sign in (-1, 1))
+            shift.append(torch.where(inner, parabola_offset(before, similarity, after), 0.0))
+        keypoints1 = keypoints1 + torch.stack(shift, -1) * stride
         if self.refine_radius == 0:
             return keypoints1
         return window_peaks(self.feature.descriptor, maps1, queries, keypoints1, self.refine_radius, self.chunk_size)
@@ -280,8 +288,17 @@ def _similarity(source: torch.Tensor, target: torch.Tensor, weights: torch.Tenso
 
 def _bounded(similarity: torch.Tensor) -> torch.Tensor:
     """Whether similarities :math:`(..., 2, 3)` zoom by at most ``MAX_ZOOM``, up or down."""
-    zoom = similarity[..., 0].norm(dim=-1)
-    return (zoom <= MAX_ZOOM) & (zoom >= 1 / MAX_ZOOM)
+    zoom2 = similarity[..., 0, 0].square() + similarity[..., 1, 0].square()  # cheaper than a norm over a strided dim
+    return (zoom2 <= MAX_ZOOM**2) & (zoom2 >= MAX_ZOOM**-2)
+
+
+def _block_sums(grid: torch.Tensor, cell: int) -> torch.Tensor:
+    """The sums :math:`(N_b, K)` over the ``cell x cell`` blocks of a grid :math:`(R, C, K)` (zero-padded to whole
+    blocks), blocks row-major: rows first, then columns, each a reduction over contiguous memory."""
+    rows, cols, size = grid.shape
+    grid = F.pad(grid, (0, 0, 0, -cols % cell, 0, -rows % cell))
+    grid = grid.view(-1, cell, grid.shape[1], size).sum(1)
+    return grid.view(grid.shape[0], -1, cell, size).sum(2).flatten(0, 1)
 
 
 def _stride(points: torch.Tensor) -> torch.Tensor:

@@ -10,7 +10,7 @@ from .feature import GRID_STRIDE, DenseGridDetector, RDNDescriptor
 from .geometry import neighbourhood
 from .models import RDNMaps
 
-__all__ = ["GridMatchRefiner", "subpixel_peak", "window_peaks"]
+__all__ = ["GridMatchRefiner", "parabola_offset", "subpixel_peak", "window_peaks"]
 
 
 class GridMatchRefiner(nn.Module):
@@ -124,7 +124,13 @@ def subpixel_peak(similarity: torch.Tensor, window: torch.Tensor, side: int) -> 
             before, centre, after = scores[rows, row, low], scores[rows, row, col], scores[rows, row, high]
         else:
             before, centre, after = scores[rows, low, col], scores[rows, row, col], scores[rows, high, col]
-        curvature = before - 2 * centre + after
-        delta = torch.where(curvature < 0, 0.5 * (before - after) / curvature.clamp(max=-1e-12), 0.0)
-        shift.append(torch.where(inner, delta.clamp(-0.5, 0.5), 0.0))
+        shift.append(torch.where(inner, parabola_offset(before, centre, after), 0.0))
     return position + torch.stack(shift, dim=-1)
+
+
+def parabola_offset(before: torch.Tensor, centre: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
+    """The peak of the parabola through the scores at steps -1, 0, +1 (any equal shapes), in steps from 0, clamped to
+    half a step; 0 where the scores do not curve down."""
+    curvature = before - 2 * centre + after
+    delta = torch.where(curvature < 0, 0.5 * (before - after) / curvature.clamp(max=-1e-12), 0.0)
+    return delta.clamp(-0.5, 0.5)

@@ -152,14 +152,18 @@ def test_refined_positions_on_a_known_subpixel_shift(photo, shipped_feature):
     shift = torch.tensor([[[1.0, 0.0, SUBPIXEL_SHIFT[0] - 10.0], [0.0, 1.0, SUBPIXEL_SHIFT[1] - 10.0]]])
     image1 = kornia.geometry.warp_affine(source, shift, (192, 192))
     pair = {"image0": image0, "image1": image1}
-    grid, refined = RDNMatcher(shipped_feature, refine=False)(pair), RDNMatcher(shipped_feature)(pair)
-    assert torch.equal(grid["keypoints0"], refined["keypoints0"])
+    grid = RDNMatcher(shipped_feature, refine=False)(pair)
     grid_errors = (grid["keypoints1"] - grid["keypoints0"] - SUBPIXEL_SHIFT).norm(dim=-1)
-    errors = (refined["keypoints1"] - refined["keypoints0"] - SUBPIXEL_SHIFT).norm(dim=-1)
     near = grid_errors < 3.0
     assert near.float().mean() > 0.9 and grid_errors[near].min() > 0.5  # no grid point is on the truth
-    assert errors[near].median() < 0.5  # the stated error: median under half a pixel, 80 % within one pixel
-    assert (errors[near] < 1.0).float().mean() > 0.8
+    # the stated errors: the default grid parabola halves the grid's median error (0.67 px measured); the pixel
+    # window (refine_radius=1) has a median under half a pixel and 80 % within one pixel (0.38 px, 89 % measured)
+    for refine_radius, median, within_1px in ((0, 0.8, 0.6), (1, 0.5, 0.8)):
+        refined = RDNMatcher(shipped_feature, refine_radius=refine_radius)(pair)
+        assert torch.equal(grid["keypoints0"], refined["keypoints0"])
+        errors = (refined["keypoints1"] - refined["keypoints0"] - SUBPIXEL_SHIFT).norm(dim=-1)[near]
+        assert errors.median() < min(median, 0.5 * grid_errors[near].median())
+        assert (errors < 1.0).float().mean() > within_1px
 
 
 def test_output_like_local_feature_matcher(random_feature):
@@ -224,7 +228,9 @@ def test_offset_head_moves_matches_and_needs_no_dense_encoding(tmp_path, photo, 
     plain, refined = grid({"image0": image, "image1": image}), moved({"image0": image, "image1": image})
     assert not any(dense_calls)  # FEN on the stride-4 grid only, even for refinement
     parabola = RDNMatcher(feature, offset_head=False)({"image0": image, "image1": image})
-    assert dense_calls[-1] and not torch.equal(parabola["keypoints1"], refined["keypoints1"])  # the pixel windows
+    assert not dense_calls[-1] and not torch.equal(parabola["keypoints1"], refined["keypoints1"])  # grid parabola
+    RDNMatcher(feature, offset_head=False, refine_radius=1)({"image0": image, "image1": image})
+    assert dense_calls[-1]  # the pixel windows need FEN off the grid
     assert torch.equal(plain["keypoints0"], refined["keypoints0"]) and len(plain["keypoints0"]) > 100
     torch.testing.assert_close(
         refined["keypoints1"] - plain["keypoints1"], torch.tensor([0.75, -0.5]).expand_as(plain["keypoints1"])

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from rdn_kornia import RDNFeature
-from rdn_kornia.refinement import GridMatchRefiner
+from rdn_kornia.refinement import GridMatchRefiner, parabola_offset
 
 SHIFT = torch.tensor([2.6, 1.3])  # sub-pixel, and far from the stride-8 grid
 
@@ -50,3 +50,15 @@ def test_no_matches_and_bad_shapes():
         refiner(image, image, torch.zeros(3, 2), torch.zeros(2, 2))
     with pytest.raises(ValueError, match="one image"):
         refiner(torch.rand(2, 3, 16, 16), image, torch.zeros(1, 2), torch.zeros(1, 2))
+
+
+def test_parabola_offset_finds_the_vertex_of_known_parabolas():
+    vertex = torch.tensor([-0.4, -0.1, 0.0, 0.25, 0.45])
+    steps = torch.tensor([-1.0, 0.0, 1.0])
+    scores = 1.0 - 0.3 * (steps[:, None] - vertex).square()  # rows: the scores at steps -1, 0, +1
+    torch.testing.assert_close(parabola_offset(*scores), vertex)
+    # beyond half a step it is clamped; flat or upward scores have no peak
+    assert parabola_offset(torch.tensor(0.0), torch.tensor(1.0), torch.tensor(1.2)).item() == 0.5  # vertex 0.75
+    flat = torch.tensor([1.0, 0.5])
+    assert parabola_offset(flat, flat, flat).eq(0).all()
+    assert parabola_offset(torch.tensor(1.0), torch.tensor(0.0), torch.tensor(2.0)).item() == 0.0

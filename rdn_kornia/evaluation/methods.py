@@ -185,11 +185,13 @@ def build_feature(
     raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
 
 
-def build_pair_matcher(method: str, feature: nn.Module, matcher: DescriptorMatcher) -> nn.Module:
+def build_pair_matcher(
+    method: str, feature: nn.Module, matcher: DescriptorMatcher, refine_radius: int = 0
+) -> nn.Module:
     """What ``method`` matches a pair with: :class:`~rdn_kornia.matcher.RDNMatcher` for ``rdn`` (``matcher`` in its
-    coarse stage), else ``LocalFeatureMatcher(feature, matcher)``."""
+    coarse stage, ``refine_radius`` its pixel window), else ``LocalFeatureMatcher(feature, matcher)``."""
     if method == "rdn":
-        return RDNMatcher(feature, matcher)
+        return RDNMatcher(feature, matcher, refine_radius=refine_radius)
     return LocalFeatureMatcher(feature, matcher)
 
 
