@@ -16,7 +16,8 @@ peak RSS minus that baseline. That call is the warm-up; the time is the median o
 Configurations, all on the same image (scikit-image's ``astronaut`` resized to each size, contiguous NCHW):
 
 - the shipped default, ``RDNFeature.from_pretrained()`` with the library's defaults and no process-wide setting
-  (its width, BatchNorm folded, channels-last, the default grid): the reference row; the same with
+  (its width, BatchNorm folded, channels-last, the default grid, bfloat16 autocast where the CPU has native bf16):
+  the reference row; the same with ``bf16=False`` (float32: what a CPU without native bf16 runs); the same with
   ``compile=True`` (FEN compiled by inductor with frozen weights: its compilation is part of the first call, so of
   its peak memory, not of its time);
 - the shipped default in a process that first calls ``rdn_kornia.memory.keep_freed_memory()``, as the
@@ -100,6 +101,7 @@ class Case:
     keep_freed_memory: bool = False  # call rdn_kornia.memory.keep_freed_memory() first, as the rdn-kornia command
     weights: str = DEFAULT_WEIGHTS  # the shipped rows' weights by name (rdn_kornia.weights.PRETRAINED)
     huge_pages: bool = False  # run with THP_MEM_ALLOC_ENABLE=1
+    bf16: bool | None = None  # the shipped rows' bf16 (None: from_pretrained's default, native bf16 only)
 
     @property
     def label(self) -> str:
@@ -116,7 +118,8 @@ class Case:
             "match-smnn": f"match_smnn {SMNN_THRESHOLD}",
         }
         kept = " + keep_freed_memory() (the rdn-kornia command)" if self.keep_freed_memory else ""
-        return names[self.method] + kept + (" + THP_MEM_ALLOC_ENABLE=1" if self.huge_pages else "")
+        precision = {None: "", False: ", bf16=False (float32)", True: ", bf16=True"}[self.bf16]
+        return names[self.method] + precision + kept + (" + THP_MEM_ALLOC_ENABLE=1" if self.huge_pages else "")
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -141,7 +144,8 @@ def prepare(case: Case, threads: int) -> Callable[[], int]:
     image = astronaut(case.height, case.width)
     budget = grid_size(case.height, case.width)
     if case.method in ("rdn-shipped", "rdn-shipped-compiled"):
-        shipped = RDNFeature.from_pretrained(case.weights, compile=case.method == "rdn-shipped-compiled")
+        compiled = case.method == "rdn-shipped-compiled"
+        shipped = RDNFeature.from_pretrained(case.weights, bf16=case.bf16, compile=compiled)
         return lambda: shipped(image)[2].shape[1]
     if case.method in ("rdn-dense", "rdn-points"):
         feature = RDNFeature(mchan=case.mchan).eval()
@@ -276,6 +280,7 @@ def matching_table(rows: list[dict]) -> list[str]:
 def report_extraction(size: tuple[int, int], args: argparse.Namespace, missing: dict[str, str | None]) -> list[dict]:
     height, width = size
     shipped = [Case("rdn-shipped", height, width, weights=name) for name in args.weights]
+    shipped += [Case("rdn-shipped", height, width, bf16=False)]
     shipped += [Case("rdn-shipped", height, width, keep_freed_memory=True)]
     shipped += [Case("rdn-shipped", height, width, huge_pages=True), Case("rdn-shipped-compiled", height, width)]
     rdn = [Case(method, height, width, mchan) for mchan in args.mchan for method in ("rdn-dense", "rdn-points")]

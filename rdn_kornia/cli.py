@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from .feature import GRID_STRIDE, MAX_KEYPOINTS, build_rdn_feature
+from .feature import GRID_STRIDE, MAX_KEYPOINTS, build_rdn_feature, native_bf16
 from .matching import MATCHER_MODES, descriptor_matcher
 from .memory import keep_freed_memory
 from .weights import DEFAULT_WEIGHTS
@@ -68,7 +68,7 @@ class FeatureOptions:
         stride: grid spacing in pixels (of the resized image).
         max_keypoints: at most this many keypoints per image (the grid widens evenly above it); ``None`` is each
             method's default (:data:`~rdn_kornia.feature.MAX_KEYPOINTS` for the grid).
-        bf16: RDN under bfloat16 autocast.
+        bf16: RDN under bfloat16 autocast; ``None``: where the CPU has native bf16 (the library's default).
         max_size: shrink images whose long side is longer than this (area interpolation); ``None`` keeps them.
         device: where the network runs.
     """
@@ -77,7 +77,7 @@ class FeatureOptions:
     random_init: int | None = None
     stride: int = GRID_STRIDE
     max_keypoints: int | None = None
-    bf16: bool = False
+    bf16: bool | None = None
     max_size: int | None = None
     device: str = "cpu"
 
@@ -96,7 +96,11 @@ class FeatureOptions:
             type=_positive,
             help=f"at most this many keypoints per image (default: {MAX_KEYPOINTS} on the grid, 8000 for detectors)",
         )
-        group.add_argument("--bf16", action="store_true", help="RDN under bfloat16 autocast")
+        group.add_argument(
+            "--bf16",
+            action=argparse.BooleanOptionalAction,
+            help="RDN under bfloat16 autocast, or float32 with --no-bf16 (default: bf16 where the CPU has it natively)",
+        )
         group.add_argument(
             "--max-size",
             type=_size,
@@ -130,7 +134,7 @@ class FeatureOptions:
             mchan=self.random_init or 4,
             stride=self.stride,
             max_keypoints=self.max_keypoints,
-            bf16=self.bf16 and rdn,
+            bf16=self.bf16 if rdn else False,
         )
         return feature.to(self.device)
 
@@ -245,7 +249,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         "max_pairs": args.max_pairs,
         "stride": options.stride,
         "max_keypoints": options.max_keypoints,
-        "bf16": options.bf16,
+        "bf16": native_bf16() if options.bf16 is None else options.bf16,
         "weights": options.weights_label,
     }
     summaries = evaluate_methods(

@@ -7,6 +7,7 @@ from contextlib import nullcontext
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from kornia.core.check import KORNIA_CHECK_LAF
 from kornia.feature import LocalFeature, get_laf_center, laf_from_center_scale_ori
 from torch import nn
@@ -17,7 +18,15 @@ from .models import RDN, RDNMaps, optimize_for_inference
 from .models.fen import LATTICE_STRIDE
 from .weights import DEFAULT_WEIGHTS, load_rdn
 
-__all__ = ["GRID_STRIDE", "MAX_KEYPOINTS", "DenseGridDetector", "RDNDescriptor", "RDNFeature", "build_rdn_feature"]
+__all__ = [
+    "GRID_STRIDE",
+    "MAX_KEYPOINTS",
+    "DenseGridDetector",
+    "RDNDescriptor",
+    "RDNFeature",
+    "build_rdn_feature",
+    "native_bf16",
+]
 
 #: :class:`RDNFeature`'s grid spacing: the largest stride whose worst quantisation error, ``stride / sqrt(2)`` = 2.8 px,
 #: stays within the 3-px correctness threshold (README, "Why stride 4").
@@ -25,6 +34,15 @@ GRID_STRIDE = 4
 #: :class:`RDNFeature`'s cap on keypoints per image (the grid widens evenly above it): mutual-NN matching of two
 #: images then needs at most ``20000**2`` float32 distances. A 480 x 640 image keeps its full stride-4 grid.
 MAX_KEYPOINTS = 20_000
+
+
+def native_bf16() -> bool:
+    """Whether this machine's CPU computes bfloat16 natively (AMX or AVX512-BF16), where bf16 autocast runs RDN about
+    twice as fast as float32; elsewhere bf16 is emulated and slower (``benchmarks/RESULTS.md``)."""
+    try:
+        return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+    except AttributeError:  # torch.cpu's probes (torch >= 2.1) are private: without them, assume no
+        return False
 
 
 class DenseGridDetector(nn.Module):
@@ -142,6 +160,8 @@ class RDNDescriptor(nn.Module):
             :class:`~rdn_kornia.models.RDN`); with ``weights`` likewise.
         bf16: compute under bfloat16 autocast (descriptors returned in the input's dtype): faster on CPUs with
             AMX / AVX512-BF16, slower elsewhere; descriptors differ slightly (``benchmarks/RESULTS.md`` has the cost).
+            ``None``: on where this machine's CPU has native bf16 (:func:`native_bf16`, the default of
+            :meth:`RDNFeature.from_pretrained`); :attr:`bf16` holds the choice made.
         optimize: inference only: fold BatchNorm into the convolutions and use channels-last memory
             (:func:`~rdn_kornia.models.optimize_for_inference`): the same descriptors, faster.
         compile: with ``optimize``, also compile FEN with inductor (seconds per new image size).
@@ -162,7 +182,7 @@ class RDNDescriptor(nn.Module):
         mchan: int | None = None,
         pool_sizes: tuple[int, ...] | None = None,
         lattice: bool | None = None,
-        bf16: bool = False,
+        bf16: bool | None = False,
         optimize: bool = False,
         compile: bool = False,
     ) -> None:
@@ -184,7 +204,7 @@ class RDNDescriptor(nn.Module):
             _refuse_mismatch(weights, "lattice", lattice, rdn.config["lattice"])
         self.config = rdn.config
         self.weights_sha256 = _digest(rdn)
-        self.bf16 = bf16
+        self.bf16 = native_bf16() if bf16 is None else bool(bf16)
         self.rdn = optimize_for_inference(rdn, compile=compile) if optimize else rdn
 
     def _autocast(self, device: torch.device):
@@ -203,7 +223,10 @@ class RDNDescriptor(nn.Module):
     def describe(self, maps: RDNMaps, points: torch.Tensor) -> torch.Tensor:
         """Descriptors :math:`(B, N, 256)` at sub-pixel points :math:`(B, N, 2)` from :meth:`encode`'s maps."""
         with self._autocast(points.device):
-            return self.rdn.describe(maps, points.float()).to(points.dtype)
+            descriptors = self.rdn.describe(maps, points.float())
+        if self.bf16:  # unit length to float32 precision, not bfloat16's
+            descriptors = F.normalize(descriptors.float(), dim=-1)
+        return descriptors.to(points.dtype)
 
     @property
     def has_offset_head(self) -> bool:
@@ -231,7 +254,8 @@ class RDNDescriptor(nn.Module):
         """Dense descriptors :math:`(B, 256, H, W)` of an image :math:`(B, C, H, W)`, in the image's dtype."""
         check_image(image)
         with self._autocast(image.device):
-            return self.rdn(image.float()).to(image.dtype)
+            dense = self.rdn(image.float())
+        return (F.normalize(dense.float(), dim=1) if self.bf16 else dense).to(image.dtype)
 
 
 def _refuse_mismatch(weights: str | Path, name: str, asked: object, stored: object) -> None:
@@ -279,7 +303,7 @@ class RDNFeature(LocalFeature):
         mchan: int | None = None,
         pool_sizes: tuple[int, ...] | None = None,
         lattice: bool | None = None,
-        bf16: bool = False,
+        bf16: bool | None = False,
         optimize: bool = False,
         compile: bool = False,
     ) -> None:
@@ -291,7 +315,7 @@ class RDNFeature(LocalFeature):
         cls,
         weights: str | Path = DEFAULT_WEIGHTS,
         optimize: bool = True,
-        bf16: bool = False,
+        bf16: bool | None = None,
         compile: bool = False,
         **detector_kwargs,
     ) -> RDNFeature:
@@ -303,7 +327,9 @@ class RDNFeature(LocalFeature):
         Args:
             weights: a shipped name (``"realphoto"``) or the path of a checkpoint written by this library.
             optimize: fold BatchNorm and use channels-last memory (inference only; same descriptors, faster).
-            bf16: bfloat16 autocast (see :class:`RDNDescriptor`).
+            bf16: bfloat16 autocast; by default where the CPU has native bf16 (:func:`native_bf16`): about twice as
+                fast there, with the same benchmark results; ``False`` gives float32 descriptors on every machine
+                (see :class:`RDNDescriptor`).
             compile: with ``optimize``, also compile FEN.
             detector_kwargs: ``stride``, ``border``, ``max_keypoints`` of the grid.
         """
@@ -324,7 +350,7 @@ class RDNFeature(LocalFeature):
 
 
 def build_rdn_feature(
-    weights: str | Path = DEFAULT_WEIGHTS, random_init: int | None = None, bf16: bool = False, **detector_kwargs
+    weights: str | Path = DEFAULT_WEIGHTS, random_init: int | None = None, bf16: bool | None = None, **detector_kwargs
 ) -> RDNFeature:
     """:meth:`RDNFeature.from_pretrained` of ``weights``, or with ``random_init=mchan`` an untrained network of that
     width, seeded so that every run and process builds the same one, in eval mode.

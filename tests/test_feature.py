@@ -163,6 +163,7 @@ def test_bf16_descriptors_are_close_and_float32(feature):
         low = low_precision(image, lafs)
     assert low.dtype == torch.float32
     assert (low - reference).abs().max() < 0.05 and not torch.equal(low, reference)
+    torch.testing.assert_close(low.norm(dim=-1), torch.ones(low.shape[:2]))  # unit length in float32
 
 
 def test_float64_images_are_described_in_float32_and_returned_as_float64(feature):

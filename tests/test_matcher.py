@@ -166,6 +166,20 @@ def test_refined_positions_on_a_known_subpixel_shift(photo, shipped_feature):
         assert (errors < 1.0).float().mean() > within_1px
 
 
+@pytest.mark.parametrize(("angle", "zoom", "median"), [(10.0, 1.0, 0.8), (20.0, 1.2, 1.5), (0.0, 0.8, 1.0)])
+def test_refined_positions_under_rotation_and_zoom(photo, shipped_feature, angle, zoom, median):
+    """The stated errors of the default refinement on rotated and zoomed views: median within ``median`` px and
+    below 0.8x the grid's (measured 0.68 / 1.32 / 0.90 px against the grid's 1.51 / 1.69 / 1.26)."""
+    image0, image1, homography = rotated_and_zoomed(photo, angle, zoom)
+    pair = {"image0": image0, "image1": image1}
+    grid, refined = RDNMatcher(shipped_feature, refine=False)(pair), RDNMatcher(shipped_feature)(pair)
+    truth = kornia.geometry.transform_points(homography[None], grid["keypoints0"][None])[0]
+    grid_errors = (grid["keypoints1"] - truth).norm(dim=-1)
+    near = grid_errors < 3.0
+    errors = (refined["keypoints1"] - truth).norm(dim=-1)[near]
+    assert near.sum() > 500 and errors.median() < min(median, 0.8 * grid_errors[near].median())
+
+
 def test_output_like_local_feature_matcher(random_feature):
     images = {"image0": torch.rand(2, 3, 48, 64), "image1": torch.rand(2, 3, 40, 56)}
     out = RDNMatcher(random_feature, matcher=KF.DescriptorMatcher("smnn", 0.95))(images)

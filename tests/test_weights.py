@@ -72,8 +72,19 @@ def test_pretrained_descriptor_equals_optimized_from_pretrained():
     lafs, _ = RDNFeature().detector(image)
     with torch.no_grad():
         plain = RDNDescriptor(DEFAULT_WEIGHTS).eval()(image, lafs)
-        optimized = RDNFeature.from_pretrained().descriptor(image, lafs)
+        optimized = RDNFeature.from_pretrained(bf16=False).descriptor(image, lafs)
     assert torch.allclose(plain, optimized, atol=1e-5)
+
+
+def test_from_pretrained_takes_bf16_where_the_cpu_has_it_and_records_the_choice(monkeypatch):
+    import rdn_kornia.feature
+
+    for native in (True, False):
+        monkeypatch.setattr(rdn_kornia.feature, "native_bf16", lambda native=native: native)
+        feature = RDNFeature.from_pretrained()
+        assert feature.descriptor.bf16 is native and feature.settings["bf16"] is native
+        assert RDNFeature.from_pretrained(bf16=not native).descriptor.bf16 is (not native)
+    assert RDNDescriptor().bf16 is False  # the constructors stay float32 unless asked
 
 
 def test_weights_name_the_shipped_file_or_a_path(tmp_path):
@@ -86,7 +97,7 @@ def test_weights_name_the_shipped_file_or_a_path(tmp_path):
 
 
 def test_weights_digest_ignores_folding_and_follows_the_weights():
-    plain, optimized = RDNFeature(DEFAULT_WEIGHTS), RDNFeature.from_pretrained()
+    plain, optimized = RDNFeature(DEFAULT_WEIGHTS), RDNFeature.from_pretrained(bf16=False)
     assert plain.settings == optimized.settings
     assert RDNFeature(mchan=1).settings["weights_sha256"] != plain.settings["weights_sha256"]
 

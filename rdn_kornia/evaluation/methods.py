@@ -151,7 +151,7 @@ def build_feature(
     mchan: int = 4,
     stride: int = GRID_STRIDE,
     max_keypoints: int | None = None,
-    bf16: bool = False,
+    bf16: bool | None = None,
 ) -> nn.Module:
     """Build one of :data:`METHODS` in eval mode.
 
@@ -164,7 +164,7 @@ def build_feature(
         max_keypoints: at most this many keypoints per image; ``None`` is :data:`BASELINE_KEYPOINTS` for ``xfeat``
             and ``kornia_sift``, and
             :data:`~rdn_kornia.feature.MAX_KEYPOINTS` for the grid methods.
-        bf16: RDN under bfloat16 autocast (RDN methods only).
+        bf16: RDN under bfloat16 autocast (RDN methods only); ``None``: where the CPU has native bf16.
 
     Raises:
         ValueError: an unknown method, or weights for a method that takes none.
