@@ -5,10 +5,12 @@ the shipped weights (``--weights``), grid keypoints (no refinement): correct mat
 homography), matches, precision, how many of brute force's correct matches each keeps, and the wall time of
 ``match_grids`` (one thread, best of ``--repeats``; descriptors computed beforehand). Brute force is kornia's
 ``match_mnn`` on the flattened grids. ``--against REV`` adds the ``RDNMatcher`` of ``rdn_kornia/matcher.py`` at a
-git revision (e.g. ``0170402``, the last translation-only guidance); ``--radius`` compares window margins.
+git revision (e.g. ``0170402``, the last translation-only guidance); ``--radius`` and ``--neighbours`` compare
+settings (every combination).
 
     python benchmarks/guidance.py --root data/realphoto --view 6 --against 0170402
     python benchmarks/guidance.py --radius 1 2 3   # the guided windows' margin, in grid points
+    python benchmarks/guidance.py --neighbours 8 12 16   # the coarse matches each block's similarity is fitted to
 """
 
 from __future__ import annotations
@@ -61,10 +63,15 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed runs, best reported")
     parser.add_argument("--against", help="also the RDNMatcher of this git revision")
     parser.add_argument("--radius", type=int, nargs="+", default=[3], help="guided windows' margins to compare")
+    parser.add_argument("--neighbours", type=int, nargs="+", default=[16], help="coarse matches per block's fit")
     args = parser.parse_args()
     torch.set_num_threads(1)
     feature = RDNFeature.from_pretrained(args.weights)
-    methods = {f"guided r={radius}": RDNMatcher(feature, refine=False, radius=radius) for radius in args.radius}
+    methods = {
+        f"guided r={radius} k={count}": RDNMatcher(feature, refine=False, radius=radius, neighbours=count)
+        for radius in args.radius
+        for count in args.neighbours
+    }
     if args.against:
         methods[args.against] = matcher_at(args.against)(feature, refine=False)
     sequences = sorted(args.root.glob("v_*_0"))[: args.pairs]
@@ -110,7 +117,7 @@ def main() -> None:
     print(f"total over {len(sequences)} pairs:")
     for name, (correct, matches, kept, seconds) in totals.items():
         print(
-            f"  {name:11s} correct {int(correct):6d}  matches {int(matches):6d}  precision {correct / matches:5.1%}  "
+            f"  {name:16s} correct {int(correct):6d}  matches {int(matches):6d}  precision {correct / matches:5.1%}  "
             f"keeps {kept / totals['brute'][0]:6.1%} of brute force's correct  "
             f"match_grids {seconds / len(sequences):.3f} s/pair"
         )

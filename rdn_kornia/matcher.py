@@ -146,25 +146,31 @@ class RDNMatcher(nn.Module):
             empty = torch.zeros(0, dtype=torch.long, device=descriptors0.device)
             return empty, empty, descriptors0.new_zeros(0)
         from0, from1 = centres0[coarse[:, 0]], centres1[coarse[:, 1]]
-        nearest0, similarity = self._guided(descriptors0, points0, descriptors1, points1, from0, from1)
-        nearest1, _ = self._guided(descriptors1, points1, descriptors0, points0, from1, from0)
+        # the windows score in bfloat16 where the descriptors were computed in it (twice as fast here, AMX), and the
+        # similarities of the matches kept are then recomputed in the descriptors' dtype
+        scoring = torch.bfloat16 if self.feature.descriptor.bf16 else descriptors0.dtype
+        flat0, flat1 = descriptors0.flatten(0, 1), descriptors1.flatten(0, 1)
+        nearest0 = self._guided(flat0.to(scoring), points0, flat1.to(scoring), points1, from0, from1)
+        nearest1 = self._guided(flat1.to(scoring), points1, flat0.to(scoring), points0, from1, from0)
         index0 = torch.arange(len(nearest0), device=nearest0.device)
         mutual = nearest1[nearest0] == index0
-        return index0[mutual], nearest0[mutual], similarity[mutual]
+        index0, index1 = index0[mutual], nearest0[mutual]
+        return index0, index1, (flat0[index0] * flat1[index1]).sum(-1)
 
     def _guided(
         self,
-        descriptors0: torch.Tensor,
+        flat0: torch.Tensor,
         points0: torch.Tensor,
-        descriptors1: torch.Tensor,
+        flat1: torch.Tensor,
         points1: torch.Tensor,
         from0: torch.Tensor,
         to1: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    ) -> torch.Tensor:
         """For each image-0 grid point, the flat index :math:`(N_0,)` of its nearest image-1 descriptor within the
-        window around where the coarse matches ``from0 -> to1`` :math:`(K, 2)` map its block, and their similarity."""
-        (rows0, cols0, dim), (rows1, cols1) = descriptors0.shape, descriptors1.shape[:2]
-        cell, device, stride1 = self.cell, descriptors0.device, _stride(points1)
+        window around where the coarse matches ``from0 -> to1`` :math:`(K, 2)` map its block; descriptors of the
+        grids :math:`(R_i, C_i, 2)` ``points0`` / ``points1`` flattened row-major, :math:`(R_i C_i, D)`."""
+        (rows0, cols0), (rows1, cols1), dim = points0.shape[:2], points1.shape[:2], flat0.shape[-1]
+        cell, device, stride1 = self.cell, flat0.device, _stride(points1)
         top, left = torch.arange(0, rows0, cell, device=device), torch.arange(0, cols0, cell, device=device)
         bottom, right = (top + cell - 1).clamp(max=rows0 - 1), (left + cell - 1).clamp(max=cols0 - 1)
         corners = torch.stack([points0[r][:, c] for r in (top, bottom) for c in (left, right)], 2).flatten(0, 1)
@@ -178,9 +184,7 @@ class RDNMatcher(nn.Module):
         block = torch.arange(cell, device=device)
         block_y, block_x = (top[:, None] + block).clamp(max=rows0 - 1), (left[:, None] + block).clamp(max=cols0 - 1)
         members = (block_y[:, None, :, None] * cols0 + block_x[None, :, None, :]).flatten(2).flatten(0, 1)  # (Nb, k²)
-        flat0, flat1 = descriptors0.reshape(-1, dim), descriptors1.reshape(-1, dim)
         nearest1 = torch.empty(rows0 * cols0, dtype=torch.long, device=device)
-        similarity = descriptors0.new_empty(rows0 * cols0)
         # the blocks of one window size share chunks (sizes as one integer: unique over rows is slow)
         kinds, kind = (sides[:, 0] * (rows1 + 1) + sides[:, 1]).unique(return_inverse=True)
         kinds = torch.stack([kinds // (rows1 + 1), kinds % (rows1 + 1)], -1)
@@ -193,9 +197,8 @@ class RDNMatcher(nn.Module):
                 queries = flat0.index_select(0, indices.flatten()).view(*indices.shape, dim)
                 keys = flat1.index_select(0, candidates.flatten()).view(*candidates.shape, dim)
                 scores = torch.bmm(queries, keys.transpose(1, 2))  # (n, k², W)
-                best, where = scores.max(dim=-1)
-                nearest1[indices], similarity[indices] = candidates.gather(1, where), best
-        return nearest1, similarity
+                nearest1[indices] = candidates.gather(1, scores.argmax(dim=-1))
+        return nearest1
 
     def _land(self, corners: torch.Tensor, from0: torch.Tensor, to1: torch.Tensor, tolerance: float) -> torch.Tensor:
         """Where blocks' corners :math:`(N_b, 4, 2)` land in image 1, by a similarity fitted to each block's
