@@ -7,7 +7,6 @@ from contextlib import nullcontext
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 from kornia.core.check import KORNIA_CHECK_LAF
 from kornia.feature import LocalFeature, get_laf_center, laf_from_center_scale_ori
 from torch import nn
@@ -223,10 +222,7 @@ class RDNDescriptor(nn.Module):
     def describe(self, maps: RDNMaps, points: torch.Tensor) -> torch.Tensor:
         """Descriptors :math:`(B, N, 256)` at sub-pixel points :math:`(B, N, 2)` from :meth:`encode`'s maps."""
         with self._autocast(points.device):
-            descriptors = self.rdn.describe(maps, points.float())
-        if self.bf16:  # unit length to float32 precision, not bfloat16's
-            descriptors = F.normalize(descriptors.float(), dim=-1)
-        return descriptors.to(points.dtype)
+            return self.rdn.describe(maps, points.float()).to(points.dtype)
 
     @property
     def has_offset_head(self) -> bool:
@@ -254,8 +250,7 @@ class RDNDescriptor(nn.Module):
         """Dense descriptors :math:`(B, 256, H, W)` of an image :math:`(B, C, H, W)`, in the image's dtype."""
         check_image(image)
         with self._autocast(image.device):
-            dense = self.rdn(image.float())
-        return (F.normalize(dense.float(), dim=1) if self.bf16 else dense).to(image.dtype)
+            return self.rdn(image.float()).to(image.dtype)
 
 
 def _refuse_mismatch(weights: str | Path, name: str, asked: object, stored: object) -> None:

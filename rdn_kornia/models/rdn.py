@@ -155,7 +155,7 @@ class RDN(nn.Module):
         """
         self._check_image(image)
         d_low = self.fen(image)
-        return F.normalize(torch.cat([d_low, self.hffm(d_low)], dim=1), dim=1)
+        return F.normalize(torch.cat([d_low, self.hffm(d_low)], dim=1).float(), dim=1)  # float32: see describe
 
     def encode(self, image: torch.Tensor, dense: bool = False) -> RDNMaps:
         """FEN's map and HFFM's pooled branches of an image batch, for :meth:`describe`.
@@ -242,7 +242,8 @@ class RDN(nn.Module):
         # rows (B, K, C) viewed as a channels-last (B, C, K, 1) map: the head runs without a layout copy
         features = torch.cat([d_low, *branches], dim=-1).transpose(1, 2).unsqueeze(-1)
         d_high = self.hffm.fuse(features).squeeze(-1).transpose(1, 2)
-        descriptors = F.normalize(torch.cat([d_low, d_high], dim=-1), dim=-1)
+        # unit length in float32 even under bfloat16 autocast (its 8-bit mantissa leaves norms off by 1e-3)
+        descriptors = F.normalize(torch.cat([d_low, d_high], dim=-1).float(), dim=-1)
         if num_used == 1:  # every point on its pixel (weight 1): nothing to interpolate
             return descriptors
         descriptors = descriptors.reshape(batch, num_points, num_used, self.descriptor_dim)
