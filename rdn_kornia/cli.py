@@ -150,6 +150,11 @@ def _add_matcher_arguments(parser: argparse.ArgumentParser) -> None:
         choices=(0, 1, 2),
         help="RDNMatcher's pixel window after the grid parabola (0: none, the fast default; 1: more precise, slower)",
     )
+    group.add_argument(
+        "--max-distance",
+        type=float,
+        help="RDNMatcher drops matches of a larger descriptor distance (default: keep all; more precise, fewer)",
+    )
 
 
 def _add_output_arguments(
@@ -166,7 +171,8 @@ def _pair_matcher(feature: torch.nn.Module, args: argparse.Namespace) -> torch.n
     """The default pipeline on ``feature``: :class:`~rdn_kornia.matcher.RDNMatcher` with ``--matcher`` coarse."""
     from .matcher import RDNMatcher
 
-    return RDNMatcher(feature, descriptor_matcher(args.matcher, args.threshold), refine_radius=args.refine_radius)
+    coarse = descriptor_matcher(args.matcher, args.threshold)
+    return RDNMatcher(feature, coarse, refine_radius=args.refine_radius, max_distance=args.max_distance)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -237,7 +243,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     for method in dict.fromkeys(args.method):
         feature = options.build(method)
         matcher = descriptor_matcher(args.matcher, args.threshold)
-        pair_matcher = build_pair_matcher(method, feature, matcher, refine_radius=args.refine_radius)
+        pair_matcher = build_pair_matcher(method, feature, matcher, args.refine_radius, args.max_distance)
         methods[method] = (pair_matcher, build_refiner(method, feature))
     pairs = _benchmark(args, options.max_size)
     run = {
@@ -245,6 +251,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         "root": str(args.root),
         "matcher": {"mode": args.matcher, "threshold": methods[next(iter(methods))][0].matcher.th},
         "refine_radius": args.refine_radius,
+        "max_distance": args.max_distance,
         "max_size": options.max_size,
         "max_pairs": args.max_pairs,
         "stride": options.stride,

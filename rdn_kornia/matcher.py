@@ -53,6 +53,11 @@ class RDNMatcher(nn.Module):
         refine_radius: without an offset head, the half-side in pixels of the refinement's second window (0: the
             grid parabola only, which needs no more descriptors; 1 is slower and slightly more precise).
         offset_head: refine by the weights' learned offset head where they carry one (else by the parabola fits).
+        max_distance: drop matches whose descriptor distance (``sqrt(2 - 2 cos)``, kornia's ``1 - confidence``)
+            exceeds this (``None``, the default, keeps every mutual match). Precision against geometry: on the
+            built-in benchmark's viewpoint pairs 0.8 raises MMA@3 from 0.856 to 0.898 but keeps 73 % of the correct
+            matches, covers less of the image (0.75 against 0.91) and lowers homography accuracy at 1 px from 0.80
+            to 0.67.
         chunk_size: blocks matched, and matches refined, at once (bounds the memory).
 
     Shape:
@@ -77,6 +82,7 @@ class RDNMatcher(nn.Module):
         refine: bool = True,
         refine_radius: int = 0,
         offset_head: bool = True,
+        max_distance: float | None = None,
         chunk_size: int = 256,
     ) -> None:
         super().__init__()
@@ -92,7 +98,10 @@ class RDNMatcher(nn.Module):
         self.matcher = descriptor_matcher(matcher) if isinstance(matcher, str) else matcher
         self.refine, self.refine_radius = refine, refine_radius if refine else 0
         self.offset_head = refine and offset_head and self.feature.descriptor.has_offset_head
+        if max_distance is not None and not 0 < max_distance <= 2:
+            raise ValueError(f"RDNMatcher max_distance must be in (0, 2] (unit descriptors) or None, got {max_distance}")
         self.cell, self.radius, self.neighbours, self.chunk_size = cell, radius, neighbours, chunk_size
+        self.max_distance = max_distance
 
     @torch.inference_mode()
     def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -127,6 +136,9 @@ class RDNMatcher(nn.Module):
         descriptors0 = descriptor.describe(maps0, points0.reshape(1, -1, 2)).reshape(*points0.shape[:2], -1)
         descriptors1 = descriptor.describe(maps1, points1.reshape(1, -1, 2)).reshape(*points1.shape[:2], -1)
         index0, index1, similarity = self.match_grids(descriptors0, points0, descriptors1, points1)
+        if self.max_distance is not None:
+            kept = similarity >= 1 - self.max_distance**2 / 2  # distance <= max_distance
+            index0, index1, similarity = index0[kept], index1[kept], similarity[kept]
         keypoints0, keypoints1 = points0.reshape(-1, 2)[index0], points1.reshape(-1, 2)[index1]
         if self.refine and len(index0):
             queries = descriptors0.reshape(-1, descriptors0.shape[-1])[index0]

@@ -255,3 +255,15 @@ def test_refine_without_an_offset_head_says_so(random_feature):
     maps = random_feature.descriptor.encode(torch.rand(1, 3, 32, 32))
     with pytest.raises(ValueError, match="no offset head"):
         random_feature.descriptor.refine(maps, torch.rand(3, 256), torch.full((3, 2), 6.0))
+
+
+def test_max_distance_drops_the_matches_of_larger_descriptor_distance(photo, shipped_feature):
+    image0, image1, _ = rotated_and_zoomed(photo, 20.0, 1.2)
+    pair = {"image0": image0, "image1": image1}
+    every, bounded = RDNMatcher(shipped_feature)(pair), RDNMatcher(shipped_feature, max_distance=0.8)(pair)
+    kept = 1 - every["confidence"] <= 0.8
+    assert 0 < kept.sum() < len(kept)  # the bound cuts this pair's matches
+    for key in ("keypoints0", "keypoints1", "confidence"):
+        torch.testing.assert_close(bounded[key], every[key][kept])
+    with pytest.raises(ValueError, match="max_distance"):
+        RDNMatcher(shipped_feature, max_distance=0.0)

@@ -186,12 +186,17 @@ def build_feature(
 
 
 def build_pair_matcher(
-    method: str, feature: nn.Module, matcher: DescriptorMatcher, refine_radius: int = 0
+    method: str,
+    feature: nn.Module,
+    matcher: DescriptorMatcher,
+    refine_radius: int = 0,
+    max_distance: float | None = None,
 ) -> nn.Module:
     """What ``method`` matches a pair with: :class:`~rdn_kornia.matcher.RDNMatcher` for ``rdn`` (``matcher`` in its
-    coarse stage, ``refine_radius`` its pixel window), else ``LocalFeatureMatcher(feature, matcher)``."""
+    coarse stage, ``refine_radius`` its pixel window, ``max_distance`` its match filter), else
+    ``LocalFeatureMatcher(feature, matcher)``."""
     if method == "rdn":
-        return RDNMatcher(feature, matcher, refine_radius=refine_radius)
+        return RDNMatcher(feature, matcher, refine_radius=refine_radius, max_distance=max_distance)
     return LocalFeatureMatcher(feature, matcher)
 
 

@@ -172,6 +172,7 @@ def _matcher_settings(matcher: RDNMatcher) -> dict[str, Any]:
         "refine": matcher.refine,
         "refine_radius": matcher.refine_radius,
         "offset_head": matcher.offset_head,
+        "max_distance": matcher.max_distance,
     }
 
 

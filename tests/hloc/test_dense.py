@@ -220,6 +220,7 @@ def test_command_line_writes_both_and_names_bad_input(images, tmp_path, capsys):
     features, matches = tmp_path / "feats.h5", tmp_path / "matches.h5"
     command = ["match-dense", "--image-dir", str(images), "--pairs", str(pairs), "--features", str(features)]
     command += ["--matches", str(matches), "--random-init", "1", "--stride", "8", "--device", "cpu"]
+    command += ["--no-bf16"]  # random weights' descriptors are nearly equal: bfloat16 scores would tie them
     assert main(command + ["--merge-tolerance", "0.25"]) == 0
     found, _ = hloc_matches(matches, "a.png", "b.png")
     assert len(found) > 20 and len(read(features)["a.png"]["keypoints"]) <= 16 * 12
