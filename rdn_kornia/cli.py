@@ -146,9 +146,9 @@ def _add_matcher_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--refine-radius",
         type=int,
-        default=0,
         choices=(0, 1, 2),
-        help="RDNMatcher's pixel window after the grid parabola (0: none, the fast default; 1: more precise, slower)",
+        help="RDNMatcher's pixel window after the grid parabola (0: none; 1: more precise, slower; default: 0 on a "
+        "stride-4 grid, 1 on wider ones)",
     )
     group.add_argument(
         "--max-distance",

@@ -13,10 +13,11 @@ Grid keypoints let matching use the grid's structure instead of all-pairs distan
 3. refined: each match's image-1 point moves to a sub-pixel position: by the learned offset head where the weights
    carry one (:meth:`~rdn_kornia.models.RDN.refine`, from the descriptors of its stride-4 grid neighbourhood, which
    need no FEN run off the grid); else to the sub-pixel peak of descriptor similarity by a parabola in x and one in
-   y through the similarities of the grid point and its grid neighbours (already described, so nearly free), and
-   with ``refine_radius`` then by one through the pixels of a small window around that
-   (:class:`~rdn_kornia.refinement.GridMatchRefiner`'s peak fit, reusing image 1's encoded maps; it needs FEN at
-   every pixel of image 1, about 3x the pair's time, for about 0.02-0.03 more MMA@1, see ``benchmarks/RESULTS.md``).
+   y through the similarities of the grid point and its grid neighbours (already described, so nearly free); on
+   grids wider than stride 4 (or with ``refine_radius``) then by one through the pixels of a small window around
+   that (:class:`~rdn_kornia.refinement.GridMatchRefiner`'s peak fit, reusing image 1's encoded maps; it needs FEN
+   at every pixel of image 1: on a stride-4 grid about 1.5-3x the pair's time for 0.02-0.03 more viewpoint MMA@1,
+   see ``benchmarks/RESULTS.md``).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from kornia.feature import DescriptorMatcher, laf_from_center_scale_ori
 from torch import nn
 
 from .checks import check_image
-from .feature import RDNFeature
+from .feature import GRID_STRIDE, RDNFeature
 from .matching import descriptor_matcher
 from .refinement import parabola_offset, window_peaks
 
@@ -51,7 +52,9 @@ class RDNMatcher(nn.Module):
         neighbours: the nearest coarse matches a block's similarity is fitted to (1: the nearest one's translation).
         refine: refine the image-1 keypoints to sub-pixel positions (else they stay on the grid).
         refine_radius: without an offset head, the half-side in pixels of the refinement's second window (0: the
-            grid parabola only, which needs no more descriptors; 1 is slower and slightly more precise).
+            grid parabola only, which needs no more descriptors; 1: slower, FEN at every pixel of image 1). ``None``
+            (default): 0 on a stride-4 grid, where the parabola is within a pixel, 1 on the wider grids of large
+            images (stride 12 at 1200 x 1600: 6,148 correct matches against 4,364, ``benchmarks/RESULTS.md``).
         offset_head: refine by the weights' learned offset head where they carry one (else by the parabola fits).
         max_distance: drop matches whose descriptor distance (``sqrt(2 - 2 cos)``, kornia's ``1 - confidence``)
             exceeds this (``None``, the default, keeps every mutual match). Precision against geometry: on the
@@ -80,7 +83,7 @@ class RDNMatcher(nn.Module):
         radius: int = 3,
         neighbours: int = 16,
         refine: bool = True,
-        refine_radius: int = 0,
+        refine_radius: int | None = None,
         offset_head: bool = True,
         max_distance: float | None = None,
         chunk_size: int = 256,
@@ -90,7 +93,7 @@ class RDNMatcher(nn.Module):
             ("cell", cell, 1),
             ("radius", radius, 0),
             ("neighbours", neighbours, 1),
-            ("refine_radius", refine_radius, 0),
+            ("refine_radius", 0 if refine_radius is None else refine_radius, 0),
         ):
             if value < low:
                 raise ValueError(f"RDNMatcher {name} must be >= {low}, got {value}")
@@ -131,8 +134,8 @@ class RDNMatcher(nn.Module):
         descriptor = self.feature.descriptor
         points0, points1 = (self.grid(image) for image in (image0, image1))
         maps0 = descriptor.encode(image0)
-        windows = self.refine_radius > 0 and not self.offset_head
-        maps1 = descriptor.encode(image1, dense=windows)  # refinement windows lie off the grid
+        radius = self.window_radius(points1)
+        maps1 = descriptor.encode(image1, dense=radius > 0)  # refinement windows lie off the grid
         descriptors0 = descriptor.describe(maps0, points0.reshape(1, -1, 2)).reshape(*points0.shape[:2], -1)
         descriptors1 = descriptor.describe(maps1, points1.reshape(1, -1, 2)).reshape(*points1.shape[:2], -1)
         index0, index1, similarity = self.match_grids(descriptors0, points0, descriptors1, points1)
@@ -141,8 +144,8 @@ class RDNMatcher(nn.Module):
             index0, index1, similarity = index0[kept], index1[kept], similarity[kept]
         keypoints0, keypoints1 = points0.reshape(-1, 2)[index0], points1.reshape(-1, 2)[index1]
         if self.refine and len(index0):
-            queries = descriptors0.reshape(-1, descriptors0.shape[-1])[index0]
-            keypoints1 = self._refine(maps1, queries, similarity, descriptors1, points1, index1)
+            flat0 = descriptors0.flatten(0, 1)
+            keypoints1 = self._refine(maps1, flat0, index0, similarity, descriptors1, points1, index1, radius)
         confidence = 1 - (2 - 2 * similarity).clamp(min=0).sqrt()
         return keypoints0.to(image0.dtype), keypoints1.to(image0.dtype), confidence.to(image0.dtype)
 
@@ -167,7 +170,7 @@ class RDNMatcher(nn.Module):
         index0 = torch.arange(len(nearest0), device=nearest0.device)
         mutual = nearest1[nearest0] == index0
         index0, index1 = index0[mutual], nearest0[mutual]
-        return index0, index1, (flat0[index0] * flat1[index1]).sum(-1)
+        return index0, index1, _dots(flat0, index0, flat1, index1)
 
     def _guided(
         self,
@@ -243,25 +246,34 @@ class RDNMatcher(nn.Module):
         counts = _block_sums(torch.ones_like(points[..., :1]), self.cell)
         return F.normalize(_block_sums(descriptors, self.cell), dim=-1), _block_sums(points, self.cell) / counts
 
-    def _refine(self, maps1, queries, similarity, descriptors1, points1, index1) -> torch.Tensor:
+    def window_radius(self, points1: torch.Tensor) -> int:
+        """The refinement's pixel-window half-side for an image-1 grid :math:`(R, C, 2)` (0: none)."""
+        if not self.refine or self.offset_head:
+            return 0
+        if self.refine_radius is None:
+            return 0 if float(_stride(points1).max()) <= GRID_STRIDE else 1
+        return self.refine_radius
+
+    def _refine(self, maps1, flat0, index0, similarity, descriptors1, points1, index1, radius) -> torch.Tensor:
         """Image-1 keypoints of the matches :math:`(M, 2)` at the sub-pixel peak of similarity to their image-0
-        descriptors ``queries`` :math:`(M, D)`: a parabola in x and one in y through the similarities of the image-1
-        grid point ``index1`` :math:`(M,)` (``similarity`` :math:`(M,)`) and of its grid neighbours on either side,
-        then one through the pixels within ``refine_radius`` of that; or by the offset head."""
+        descriptors ``flat0[index0]`` (``flat0`` :math:`(N_0, D)`): a parabola in x and one in y through the
+        similarities of the image-1 grid point ``index1`` :math:`(M,)` (``similarity`` :math:`(M,)`) and of its grid
+        neighbours on either side, then one through the pixels within ``radius`` of that; or by the offset head."""
         keypoints1 = points1.reshape(-1, 2)[index1]
         if self.offset_head:
-            return self.feature.descriptor.refine(maps1, queries, keypoints1)
+            return self.feature.descriptor.refine(maps1, flat0[index0], keypoints1)
         (rows, cols, dim), stride = descriptors1.shape, _stride(points1)
         flat1 = descriptors1.reshape(-1, dim)
         shift = []
         for index, size, step in ((index1 % cols, cols, 1), (index1 // cols, rows, cols)):
             inner = (index > 0) & (index < size - 1)
-            before, after = ((flat1.index_select(0, index1 + sign * step * inner) * queries).sum(-1) for sign in (-1, 1))
+            before, after = (_dots(flat0, index0, flat1, index1 + sign * step * inner) for sign in (-1, 1))
             shift.append(torch.where(inner, parabola_offset(before, similarity, after), 0.0))
         keypoints1 = keypoints1 + torch.stack(shift, -1) * stride
-        if self.refine_radius == 0:
+        if radius == 0:
             return keypoints1
-        return window_peaks(self.feature.descriptor, maps1, queries, keypoints1, self.refine_radius, self.chunk_size)
+        descriptor = self.feature.descriptor
+        return window_peaks(descriptor, maps1, flat0[index0], keypoints1, radius, self.chunk_size)
 
     def num_keypoints(self, image: torch.Tensor) -> int:
         """The grid points of an image :math:`(B, C, H, W)`: the keypoints this matcher matches."""
@@ -305,6 +317,16 @@ def _bounded(similarity: torch.Tensor) -> torch.Tensor:
     """Whether similarities :math:`(..., 2, 3)` zoom by at most ``MAX_ZOOM``, up or down."""
     zoom2 = similarity[..., 0, 0].square() + similarity[..., 1, 0].square()  # cheaper than a norm over a strided dim
     return (zoom2 <= MAX_ZOOM**2) & (zoom2 >= MAX_ZOOM**-2)
+
+
+def _dots(rows0: torch.Tensor, index0: torch.Tensor, rows1: torch.Tensor, index1: torch.Tensor) -> torch.Tensor:
+    """``(rows0[index0] * rows1[index1]).sum(-1)`` :math:`(M,)` for rows :math:`(N_i, D)`, by chunks of 4096 rows:
+    no :math:`(M, D)` copies, which would be fresh memory to page in at every call."""
+    parts = [
+        torch.bmm(rows0.index_select(0, part0)[:, None], rows1.index_select(0, part1)[:, :, None]).flatten()
+        for part0, part1 in zip(index0.split(4096), index1.split(4096))
+    ]
+    return torch.cat(parts) if parts else rows0.new_zeros(0)
 
 
 def _block_sums(grid: torch.Tensor, cell: int) -> torch.Tensor:

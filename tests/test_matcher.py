@@ -267,3 +267,14 @@ def test_max_distance_drops_the_matches_of_larger_descriptor_distance(photo, shi
         torch.testing.assert_close(bounded[key], every[key][kept])
     with pytest.raises(ValueError, match="max_distance"):
         RDNMatcher(shipped_feature, max_distance=0.0)
+
+
+def test_the_pixel_window_is_the_default_on_grids_wider_than_stride_4(random_feature):
+    def grid(stride: int) -> torch.Tensor:
+        return grid_points(96, 144, stride).reshape(96 // stride, 144 // stride, 2)
+
+    default = RDNMatcher(random_feature)
+    assert default.window_radius(grid(4)) == 0 and default.window_radius(grid(12)) == 1
+    assert RDNMatcher(random_feature, refine_radius=0).window_radius(grid(12)) == 0
+    assert RDNMatcher(random_feature, refine_radius=2).window_radius(grid(4)) == 2
+    assert RDNMatcher(random_feature, refine=False).window_radius(grid(12)) == 0

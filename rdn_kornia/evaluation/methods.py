@@ -189,7 +189,7 @@ def build_pair_matcher(
     method: str,
     feature: nn.Module,
     matcher: DescriptorMatcher,
-    refine_radius: int = 0,
+    refine_radius: int | None = None,
     max_distance: float | None = None,
 ) -> nn.Module:
     """What ``method`` matches a pair with: :class:`~rdn_kornia.matcher.RDNMatcher` for ``rdn`` (``matcher`` in its
