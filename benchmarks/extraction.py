@@ -320,9 +320,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", type=parse_size, nargs="*", default=[(480, 640), (1200, 1600)], help="HxW, or none")
     parser.add_argument("--mchan", type=int, nargs="*", default=[1, 2, 4], help="RDN widths (random weights), or none")
-    parser.add_argument(
-        "--weights", nargs="+", default=[DEFAULT_WEIGHTS], help="shipped weights of the reference rows"
-    )
+    parser.add_argument("--weights", nargs="+", default=[DEFAULT_WEIGHTS], help="shipped weights of the reference rows")
     parser.add_argument("--xfeat-top-k", type=int, nargs="*", default=[XFEAT_TOP_K], help="XFeat budgets, or none")
     parser.add_argument("--repeats", type=int, default=5, help="timed calls after the warm-up (median reported)")
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads and cv2.setNumThreads")

@@ -102,7 +102,7 @@ class RDNMatcher(nn.Module):
         self.refine, self.refine_radius = refine, refine_radius if refine else 0
         self.offset_head = refine and offset_head and self.feature.descriptor.has_offset_head
         if max_distance is not None and not 0 < max_distance <= 2:
-            raise ValueError(f"RDNMatcher max_distance must be in (0, 2] (unit descriptors) or None, got {max_distance}")
+            raise ValueError(f"RDNMatcher max_distance must be in (0, 2] (unit descriptors) or None: {max_distance}")
         self.cell, self.radius, self.neighbours, self.chunk_size = cell, radius, neighbours, chunk_size
         self.max_distance = max_distance
 
@@ -165,8 +165,9 @@ class RDNMatcher(nn.Module):
         # similarities of the matches kept are then recomputed in the descriptors' dtype
         scoring = torch.bfloat16 if self.feature.descriptor.bf16 else descriptors0.dtype
         flat0, flat1 = descriptors0.flatten(0, 1), descriptors1.flatten(0, 1)
-        nearest0 = self._guided(flat0.to(scoring), points0, flat1.to(scoring), points1, from0, from1)
-        nearest1 = self._guided(flat1.to(scoring), points1, flat0.to(scoring), points0, from1, from0)
+        scored0, scored1 = flat0.to(scoring), flat1.to(scoring)
+        nearest0 = self._guided(scored0, points0, scored1, points1, from0, from1)
+        nearest1 = self._guided(scored1, points1, scored0, points0, from1, from0)
         index0 = torch.arange(len(nearest0), device=nearest0.device)
         mutual = nearest1[nearest0] == index0
         index0, index1 = index0[mutual], nearest0[mutual]
