@@ -230,11 +230,15 @@ class RDNMatcher(nn.Module):
         translated = corners + (to1 - from0)[nearest].median(dim=1).values[:, None]
         if count < 2:
             return translated
-        pairs = torch.triu_indices(count, count, 1, device=from0.device).T  # (P, 2)
-        candidates = _similarity(source[:, pairs], target[:, pairs])  # (Nb, P, 2, 3)
-        mapped = candidates.flatten(1, 2) @ F.pad(source, (0, 1), value=1.0).transpose(1, 2)  # (Nb, 2P, k)
-        error = (mapped.unflatten(1, (-1, 2)) - target.transpose(1, 2)[:, None]).square().sum(2)  # (Nb, P, k)
-        cost = error.clamp(max=tolerance**2).sum(-1).masked_fill(~_bounded(candidates), float("inf"))
+        # the similarity through two matches, as complex numbers: z = (t_j - t_i) / (s_j - s_i), then t_i - z s_i
+        first, second = torch.triu_indices(count, count, 1, device=from0.device)  # (P,) each
+        points, targets = torch.view_as_complex(source.contiguous()), torch.view_as_complex(target.contiguous())
+        zoom = (targets[:, second] - targets[:, first]) / (points[:, second] - points[:, first])  # (Nb, P)
+        shift = targets[:, first] - zoom * points[:, first]
+        residual = zoom[..., None] * points[:, None] + shift[..., None] - targets[:, None]  # (Nb, P, k)
+        error = (residual * residual.conj()).real  # squared distances
+        bounded = (zoom.abs() <= MAX_ZOOM) & (zoom.abs() >= 1 / MAX_ZOOM)  # false where two matches coincide
+        cost = error.clamp(max=tolerance**2).sum(-1).masked_fill(~bounded, float("inf"))
         least, best = cost.min(1)
         agree = error[torch.arange(len(best), device=best.device), best] < tolerance**2  # (Nb, k)
         fitted = _similarity(source, target, agree.to(source.dtype))  # (Nb, 2, 3)

@@ -58,6 +58,16 @@ def _gather_pixels(feature_map: torch.Tensor, index: torch.Tensor) -> torch.Tens
     return torch.gather(feature_map.flatten(2), 2, index.unsqueeze(1).expand(-1, channels, -1)).transpose(1, 2)
 
 
+def _unit_concat(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+    """``F.normalize(torch.cat([first, second], -1), dim=-1)`` in float32 even under bfloat16 autocast (whose 8-bit
+    mantissa leaves norms off by 1e-3); at inference written into one float32 buffer and normalised in place."""
+    if first.requires_grad or second.requires_grad:
+        return F.normalize(torch.cat([first, second], dim=-1).float(), dim=-1)
+    joined = first.new_empty(*first.shape[:-1], first.shape[-1] + second.shape[-1], dtype=torch.float32)
+    joined[..., : first.shape[-1]], joined[..., first.shape[-1] :] = first, second
+    return joined.div_(torch.linalg.vector_norm(joined, dim=-1, keepdim=True).clamp_min_(1e-12))
+
+
 class RDNMaps(NamedTuple):
     r"""What :meth:`RDN.encode` computes once per image batch and :meth:`RDN.describe` reads at any points.
 
@@ -242,8 +252,7 @@ class RDN(nn.Module):
         # rows (B, K, C) viewed as a channels-last (B, C, K, 1) map: the head runs without a layout copy
         features = torch.cat([d_low, *branches], dim=-1).transpose(1, 2).unsqueeze(-1)
         d_high = self.hffm.fuse(features).squeeze(-1).transpose(1, 2)
-        # unit length in float32 even under bfloat16 autocast (its 8-bit mantissa leaves norms off by 1e-3)
-        descriptors = F.normalize(torch.cat([d_low, d_high], dim=-1).float(), dim=-1)
+        descriptors = _unit_concat(d_low, d_high)
         if num_used == 1:  # every point on its pixel (weight 1): nothing to interpolate
             return descriptors
         descriptors = descriptors.reshape(batch, num_points, num_used, self.descriptor_dim)
