@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from .feature import GRID_STRIDE, MAX_KEYPOINTS, build_rdn_feature, native_bf16
+from .feature import GRID_STRIDE, MAX_KEYPOINTS, build_rdn_feature, resolve_bf16
 from .matching import MATCHER_MODES, descriptor_matcher
 from .memory import keep_freed_memory
 from .weights import DEFAULT_WEIGHTS
@@ -256,7 +256,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         "max_pairs": args.max_pairs,
         "stride": options.stride,
         "max_keypoints": options.max_keypoints,
-        "bf16": native_bf16() if options.bf16 is None else options.bf16,
+        "bf16": resolve_bf16(options.bf16),
         "weights": options.weights_label,
     }
     summaries = evaluate_methods(

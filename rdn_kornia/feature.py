@@ -25,6 +25,7 @@ __all__ = [
     "RDNFeature",
     "build_rdn_feature",
     "native_bf16",
+    "resolve_bf16",
 ]
 
 #: :class:`RDNFeature`'s grid spacing: the largest stride whose worst quantisation error, ``stride / sqrt(2)`` = 2.8 px,
@@ -42,6 +43,11 @@ def native_bf16() -> bool:
         return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
     except AttributeError:  # torch.cpu's probes (torch >= 2.1) are private: without them, assume no
         return False
+
+
+def resolve_bf16(bf16: bool | None) -> bool:
+    """``bf16`` as asked, or for ``None`` whether this machine's CPU has native bf16 (:func:`native_bf16`)."""
+    return native_bf16() if bf16 is None else bool(bf16)
 
 
 class DenseGridDetector(nn.Module):
@@ -203,7 +209,7 @@ class RDNDescriptor(nn.Module):
             _refuse_mismatch(weights, "lattice", lattice, rdn.config["lattice"])
         self.config = rdn.config
         self.weights_sha256 = _digest(rdn)
-        self.bf16 = native_bf16() if bf16 is None else bool(bf16)
+        self.bf16 = resolve_bf16(bf16)
         self.rdn = optimize_for_inference(rdn, compile=compile) if optimize else rdn
 
     def _autocast(self, device: torch.device):

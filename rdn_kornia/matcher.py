@@ -237,12 +237,12 @@ class RDNMatcher(nn.Module):
         shift = targets[:, first] - zoom * points[:, first]
         residual = zoom[..., None] * points[:, None] + shift[..., None] - targets[:, None]  # (Nb, P, k)
         error = (residual * residual.conj()).real  # squared distances
-        bounded = (zoom.abs() <= MAX_ZOOM) & (zoom.abs() >= 1 / MAX_ZOOM)  # false where two matches coincide
+        bounded = _bounded(zoom.abs())  # false where two matches coincide
         cost = error.clamp(max=tolerance**2).sum(-1).masked_fill(~bounded, float("inf"))
         least, best = cost.min(1)
         agree = error[torch.arange(len(best), device=best.device), best] < tolerance**2  # (Nb, k)
         fitted = _similarity(source, target, agree.to(source.dtype))  # (Nb, 2, 3)
-        valid = least.isfinite() & _bounded(fitted)
+        valid = least.isfinite() & _bounded(torch.hypot(fitted[..., 0, 0], fitted[..., 1, 0]))
         return torch.where(valid[:, None, None], offsets @ fitted.transpose(1, 2), translated)
 
     def _blocks(self, descriptors: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -318,10 +318,9 @@ def _similarity(source: torch.Tensor, target: torch.Tensor, weights: torch.Tenso
     return torch.cat([rotation, shift[..., None]], -1)
 
 
-def _bounded(similarity: torch.Tensor) -> torch.Tensor:
-    """Whether similarities :math:`(..., 2, 3)` zoom by at most ``MAX_ZOOM``, up or down."""
-    zoom2 = similarity[..., 0, 0].square() + similarity[..., 1, 0].square()  # cheaper than a norm over a strided dim
-    return (zoom2 <= MAX_ZOOM**2) & (zoom2 >= MAX_ZOOM**-2)
+def _bounded(zoom: torch.Tensor) -> torch.Tensor:
+    """Whether similarities' zoom factors (any shape; NaN where undefined) are at most ``MAX_ZOOM``, up or down."""
+    return (zoom <= MAX_ZOOM) & (zoom >= 1 / MAX_ZOOM)
 
 
 def _dots(rows0: torch.Tensor, index0: torch.Tensor, rows1: torch.Tensor, index1: torch.Tensor) -> torch.Tensor:
