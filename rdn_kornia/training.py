@@ -31,7 +31,7 @@ from .data.datamodule import HomographyDataModule, MegaDepthDataModule
 from .evaluation.metrics import MatchingPrecision
 from .files import atomic_output
 from .geometry import grid_points
-from .losses import TripletMarginRankingLoss
+from .losses import LocalisationLoss, TripletMarginRankingLoss, window_offsets
 from .models import RDN, load_r2d2_weights
 from .models.fen import LATTICE_STRIDE
 from .models.rdn import clamp_to_lattice
@@ -66,6 +66,7 @@ class StepOutput(NamedTuple):
     candidates1: torch.Tensor
     grid: torch.Tensor
     offset_errors: tuple[torch.Tensor, torch.Tensor] | None  # mean pixel error before and after the offset head
+    localised: torch.Tensor | None  # (K,) bool: the true match is the most similar pixel of its window
 
 
 class RDNTraining(L.LightningModule):
@@ -85,6 +86,12 @@ class RDNTraining(L.LightningModule):
             the stride-4 grid point of image 1 nearest its true match (in training, moved by a grid step with
             probability 1/4 per axis, as a match one point off would be) must be moved onto the true match.
         offset_weight: the weight of the head's smooth-L1 loss (in pixels) beside the triplet loss.
+        localisation_weight: the weight of :class:`~rdn_kornia.losses.LocalisationLoss` beside the triplet loss
+            (0: not computed): the true match must be the most similar pixel of the window around it.
+        localisation_radius: that window's radius in pixels (a :math:`(2r + 1)^2` window).
+        localisation_temperature: its softmax temperature on cosine similarities.
+        localisation_anchors: the anchors per pair it reads, drawn at random among those whose window lies inside
+            image 1.
         init_weights: RDN weights to start from (a shipped name such as ``"builtin"``, or a file of this library):
             fine-tuning; their ``mchan`` and ``pool_sizes`` must be this model's (``lattice`` may differ: the same
             parameters, another pooling; a missing offset head starts untrained).
@@ -112,6 +119,10 @@ class RDNTraining(L.LightningModule):
         lattice: bool = False,
         offset_head: bool = False,
         offset_weight: float = 0.5,
+        localisation_weight: float = 0.0,
+        localisation_radius: int = 3,
+        localisation_temperature: float = 0.05,
+        localisation_anchors: int = 64,
         init_weights: str | None = None,
         r2d2_weights: str | None = None,
         freeze_fen: bool = False,
@@ -126,8 +137,15 @@ class RDNTraining(L.LightningModule):
         super().__init__()
         if mchan < 1:
             raise ValueError(f"mchan must be >= 1, got {mchan}")
-        if not offset_weight >= 0:
-            raise ValueError(f"offset_weight must be >= 0, got {offset_weight}")
+        for name, weight in (("offset_weight", offset_weight), ("localisation_weight", localisation_weight)):
+            if not weight >= 0:
+                raise ValueError(f"{name} must be >= 0, got {weight}")
+        for name, count in (
+            ("localisation_radius", localisation_radius),
+            ("localisation_anchors", localisation_anchors),
+        ):
+            if count < 1:
+                raise ValueError(f"{name} must be >= 1, got {count}")
         if not precision_threshold > 0:
             raise ValueError(f"precision_threshold must be > 0 pixels, got {precision_threshold}")
         _check_optimizer(optimizer or ADAM, lr_scheduler or STEP_LR)
@@ -148,6 +166,8 @@ class RDNTraining(L.LightningModule):
                 warnings.warn("freeze_fen=True without r2d2_weights freezes a randomly initialised FEN", stacklevel=2)
             self.rdn.fen.requires_grad_(False).eval()  # Lightning keeps the modes it finds when fit starts
         self.loss = TripletMarginRankingLoss(margin, safe_radius, loss_stride, min_correspondences)
+        self.localisation_loss = LocalisationLoss(localisation_temperature)
+        self.register_buffer("window", window_offsets(localisation_radius), persistent=False)
         self.val_precision = MatchingPrecision(precision_threshold)
         self.test_precision = MatchingPrecision(precision_threshold)
 
@@ -162,31 +182,37 @@ class RDNTraining(L.LightningModule):
         return self.rdn(image)
 
     def _step(self, batch: dict[str, torch.Tensor]) -> StepOutput:
-        """The losses, the anchors :math:`(B, M, D)`, image 1's grid descriptors :math:`(B, G, D)`, the grid, and the
-        offset head's errors.
+        """The losses, the anchors :math:`(B, M, D)`, image 1's grid descriptors :math:`(B, G, D)`, the grid, the
+        offset head's errors and the localisation windows' outcome.
 
         Only the descriptors the losses read are computed (the ``at_points`` path): FEN runs densely, the HFFM head
-        at the anchors, the warped positions, the loss grid and the neighbourhoods the offset head reads.
+        at the anchors, the warped positions, the loss grid, the neighbourhoods the offset head reads and the windows
+        of the localisation loss.
         """
         image0, image1 = batch["image0"], batch["image1"]
         points0, points1, valid = batch["points0"], batch["points1"], batch["valid"]
         batch_size, num_points = points0.shape[:2]
         grid = grid_points(*image0.shape[-2:], self.hparams.loss_stride, device=image0.device)
-        grids = grid[None].expand(batch_size, -1, -1)
-        extra0, extra1 = points0[:, :0], points1[:, :0]
+        extra1 = [points1, grid[None].expand(batch_size, -1, -1)]
         if self.rdn.offset_head is not None:
             starts = self._offset_starts(points1, image1.shape[-2:])
-            extra1 = self.rdn.neighbourhood(starts.flatten(0, 1), image1.shape[-2:]).view(batch_size, -1, 2)
-            extra0 = extra1.new_zeros(extra1.shape)  # image 0 needs none; a pixel each keeps the batch rectangular
-        points = torch.cat([torch.cat([points0, grids, extra0], 1), torch.cat([points1, grids, extra1], 1)])
-        descriptors0, descriptors1 = self.rdn.at_points(torch.cat([image0, image1]), points).chunk(2)
-        sizes = [num_points, grid.shape[0], extra1.shape[1]]
-        anchors, candidates0, _ = descriptors0.split(sizes, dim=1)
-        positives, candidates1, neighbours = descriptors1.split(sizes, dim=1)
+            extra1.append(self.rdn.neighbourhood(starts.flatten(0, 1), image1.shape[-2:]).view(batch_size, -1, 2))
+        if self.hparams.localisation_weight > 0:
+            chosen, kept = self._localisation_anchors(points1, valid, image1.shape[-2:])
+            centres = points1.gather(1, chosen[..., None].expand(-1, -1, 2)).nan_to_num(0.0)
+            extra1.append((centres[:, :, None] + self.window).flatten(1, 2))
+        sizes = [part.shape[1] for part in extra1]
+        # image 0 needs its anchors and the grid; zeros for the rest keep the batch rectangular
+        points = torch.cat([points0, extra1[1], points0.new_zeros(batch_size, sum(sizes[2:]), 2)], 1)
+        descriptors0, descriptors1 = self.rdn.at_points(
+            torch.cat([image0, image1]), torch.cat([points, torch.cat(extra1, 1)])
+        ).chunk(2)
+        anchors, candidates0 = descriptors0[:, : sizes[0]], descriptors0[:, sizes[0] : sum(sizes[:2])]
+        positives, candidates1, *extras = descriptors1.split(sizes, dim=1)
         loss = self.loss(anchors, positives, candidates0, candidates1, points0, points1, grid, valid)
-        errors = None
+        errors = localised = None
         if self.rdn.offset_head is not None and bool(valid.any()):
-            neighbours = neighbours.reshape(batch_size, num_points, 9, -1)[valid]
+            neighbours = extras[0].reshape(batch_size, num_points, 9, -1)[valid]
             refined = starts[valid] + self.rdn.offset_head(anchors[valid], neighbours)
             offset_loss = F.smooth_l1_loss(refined, points1[valid], beta=1.0)
             loss = loss + self.hparams.offset_weight * offset_loss
@@ -194,7 +220,28 @@ class RDNTraining(L.LightningModule):
                 (starts[valid] - points1[valid]).norm(dim=-1).mean(),
                 (refined - points1[valid]).norm(dim=-1).mean(),
             )
-        return StepOutput(loss, anchors, candidates1, grid, errors)
+        if self.hparams.localisation_weight > 0:
+            queries = anchors.gather(1, chosen[..., None].expand(-1, -1, anchors.shape[-1]))[kept]
+            window = extras[-1].reshape(batch_size, chosen.shape[1], self.window.shape[0], -1)[kept]
+            loss = loss + self.hparams.localisation_weight * self.localisation_loss(queries, window)
+            centre = self.window.shape[0] // 2
+            localised = torch.einsum("kd,kwd->kw", queries, window).argmax(-1) == centre
+        return StepOutput(loss, anchors, candidates1, grid, errors, localised)
+
+    def _localisation_anchors(
+        self, points1: torch.Tensor, valid: torch.Tensor, size: tuple[int, int]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``localisation_anchors`` indices per pair :math:`(B, K)` drawn among the valid correspondences whose window
+        lies inside image 1 of ``size``, and whether each index is such a correspondence :math:`(B, K)` (a pair with
+        fewer has some that are not)."""
+        radius = self.hparams.localisation_radius
+        height, width = size
+        x, y = points1.nan_to_num(-1.0).unbind(-1)
+        inside = valid & (x >= radius) & (y >= radius) & (x <= width - 1 - radius) & (y <= height - 1 - radius)
+        count = min(self.hparams.localisation_anchors, points1.shape[1])
+        scores = torch.rand(inside.shape, device=points1.device).masked_fill(~inside, -1.0)
+        chosen = scores.topk(count, dim=1).indices
+        return chosen, inside.gather(1, chosen)
 
     def _offset_starts(self, points1: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         """Where the offset head starts for true matches :math:`(B, M, 2)`: the nearest stride-4 grid point (in
@@ -210,13 +257,17 @@ class RDNTraining(L.LightningModule):
         self.log("train/loss", step.loss, prog_bar=True, batch_size=batch["image0"].shape[0])
         if step.offset_errors is not None:
             self.log("train/refined_error", step.offset_errors[1], batch_size=batch["image0"].shape[0])
+        if step.localised is not None and step.localised.numel():
+            self.log("train/localised", step.localised.float().mean(), batch_size=batch["image0"].shape[0])
         return step.loss
 
     def _evaluate(self, batch: dict[str, torch.Tensor], stage: str, precision: MatchingPrecision) -> None:
         """Loss and mutual-NN matching precision of the anchors against image 1's grid, logged as ``stage/...``."""
-        loss, anchors, candidates1, grid, errors = self._step(batch)
+        loss, anchors, candidates1, grid, errors, localised = self._step(batch)
         batch_size = batch["image0"].shape[0]
         self.log(f"{stage}/loss", loss, prog_bar=True, batch_size=batch_size, sync_dist=True)
+        if localised is not None and localised.numel():  # the share of windows peaking at the true match
+            self.log(f"{stage}/localised", localised.float().mean(), batch_size=batch_size, sync_dist=True)
         if errors is not None:  # mean distances to the true matches, in pixels
             self.log(f"{stage}/grid_error", errors[0], batch_size=batch_size, sync_dist=True)
             self.log(f"{stage}/refined_error", errors[1], batch_size=batch_size, sync_dist=True)
@@ -237,7 +288,7 @@ class RDNTraining(L.LightningModule):
 
     def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> list[dict[str, torch.Tensor]]:
         """Mutual-NN matches of each pair: ``points0`` :math:`(K, 2)` and the matched grid points ``points1``."""
-        _, anchors, candidates1, grid, _ = self._step(batch)
+        _, anchors, candidates1, grid, *_ = self._step(batch)
         return [
             {"points0": batch["points0"][b, pairs[:, 0]], "points1": grid[pairs[:, 1]]}
             for b, pairs in enumerate(self._matches(anchors, candidates1))
