@@ -98,10 +98,10 @@ def test_offset_head_loss_starts_at_the_nearest_grid_point_and_adds_to_the_tripl
     valid = batch["valid"]
     truth = batch["points1"][valid]
     nearest = ((truth - 2) / 4).round().clamp(0, 23) * 4 + 2  # the stride-4 grid of a 96-px crop: 2, 6, ..., 94
-    torch.testing.assert_close(step.offset_errors[0], (nearest - truth).norm(dim=-1).mean())
-    assert plain.offset_errors is None
+    torch.testing.assert_close(step.refinement_errors[0], (nearest - truth).norm(dim=-1).mean())
+    assert plain.refinement_errors is None
     assert step.loss > plain.loss  # the head's smooth-L1 term, near its start (offsets about 0)
-    torch.testing.assert_close(step.offset_errors[1], step.offset_errors[0], atol=0.05, rtol=0)
+    torch.testing.assert_close(step.refinement_errors[1], step.refinement_errors[0], atol=0.05, rtol=0)
 
 
 def test_localisation_loss_reads_windows_inside_image_1_and_adds_to_the_triplet_loss(photo):
@@ -111,7 +111,7 @@ def test_localisation_loss_reads_windows_inside_image_1_and_adds_to_the_triplet_
     localising = RDNTraining(mchan=1, lattice=True, min_correspondences=16, localisation_weight=1.0)
     localising.rdn.load_state_dict(plain.rdn.state_dict())
     localising.eval()
-    chosen, kept = localising._localisation_anchors(batch["points1"], batch["valid"], (96, 96))
+    chosen, kept = localising._localisation_anchors(batch["points1"], batch["valid"], (96, 96), 2)
     assert chosen.shape == (1, 64) and bool(kept.all())
     centres = batch["points1"][0, chosen[0]]
     assert bool(((centres >= 2) & (centres <= 93)).all())  # the 5 x 5 windows lie inside the 96-px crop
