@@ -58,14 +58,21 @@ def _gather_pixels(feature_map: torch.Tensor, index: torch.Tensor) -> torch.Tens
     return torch.gather(feature_map.flatten(2), 2, index.unsqueeze(1).expand(-1, channels, -1)).transpose(1, 2)
 
 
-def _unit_concat(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+def _unit_concat(first: torch.Tensor, second: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
     """``F.normalize(torch.cat([first, second], -1), dim=-1)`` in float32 even under bfloat16 autocast (whose 8-bit
-    mantissa leaves norms off by 1e-3); at inference written into one float32 buffer and normalised in place."""
+    mantissa leaves norms off by 1e-3); at inference written into one float32 buffer (``out`` if given) and
+    normalised in place."""
     if first.requires_grad or second.requires_grad:
         return F.normalize(torch.cat([first, second], dim=-1).float(), dim=-1)
-    joined = first.new_empty(*first.shape[:-1], first.shape[-1] + second.shape[-1], dtype=torch.float32)
-    joined[..., : first.shape[-1]], joined[..., first.shape[-1] :] = first, second
-    return joined.div_(torch.linalg.vector_norm(joined, dim=-1, keepdim=True).clamp_min_(1e-12))
+    if out is None:
+        out = first.new_empty(*first.shape[:-1], first.shape[-1] + second.shape[-1], dtype=torch.float32)
+    out[..., : first.shape[-1]], out[..., first.shape[-1] :] = first, second
+    return out.div_(torch.linalg.vector_norm(out, dim=-1, keepdim=True).clamp_min_(1e-12))
+
+
+#: pixels per pass of the pointwise head at inference: 4,096 x 256 float32 temporaries are 4 MB, which glibc's malloc
+#: serves again from its heap on the next call, where one pass over 19,200 grid points pages in fresh memory each time
+_HEAD_CHUNK = 4096
 
 
 class RDNMaps(NamedTuple):
@@ -246,13 +253,13 @@ class RDN(nn.Module):
         neighbours = neighbours.reshape(batch, num_used * num_points, 2)
 
         d_low = self._d_low_at(maps, neighbours.long())  # (B, K, 128); exact beyond float32's 2^24
-        branches = [
-            sample_upsampled(cells, neighbours, height, width).squeeze(-1).transpose(1, 2) for cells in maps.pooled
-        ]
-        # rows (B, K, C) viewed as a channels-last (B, C, K, 1) map: the head runs without a layout copy
-        features = torch.cat([d_low, *branches], dim=-1).transpose(1, 2).unsqueeze(-1)
-        d_high = self.hffm.fuse(features).squeeze(-1).transpose(1, 2)
-        descriptors = _unit_concat(d_low, d_high)
+        if d_low.requires_grad:
+            descriptors = self._head(maps, d_low, neighbours)
+        else:  # in chunks of pixels written into one buffer: their temporaries stay small enough to be reused
+            descriptors = d_low.new_empty(*d_low.shape[:2], self.descriptor_dim, dtype=torch.float32)
+            for start in range(0, d_low.shape[1], _HEAD_CHUNK):
+                chunk = slice(start, start + _HEAD_CHUNK)
+                self._head(maps, d_low[:, chunk], neighbours[:, chunk], out=descriptors[:, chunk])
         if num_used == 1:  # every point on its pixel (weight 1): nothing to interpolate
             return descriptors
         descriptors = descriptors.reshape(batch, num_points, num_used, self.descriptor_dim)
@@ -280,6 +287,18 @@ class RDN(nn.Module):
         """:func:`~rdn_kornia.geometry.neighbourhood` of points :math:`(M, 2)` at stride 4, kept on the
         stride-4 grid of an image of ``size`` ``(H, W)`` (edge points repeat their row or column): :math:`(9 M, 2)`."""
         return clamp_to_lattice(neighbourhood(points, LATTICE_STRIDE), size).reshape(-1, 2)
+
+    def _head(
+        self, maps: RDNMaps, d_low: torch.Tensor, pixels: torch.Tensor, out: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Unit descriptors :math:`(B, K, 256)` at integer pixels :math:`(B, K, 2)` from FEN's there
+        :math:`(B, K, 128)` and the pooled maps (written into ``out`` at inference if given)."""
+        height, width = maps.size
+        branches = [sample_upsampled(cells, pixels, height, width).squeeze(-1).transpose(1, 2) for cells in maps.pooled]
+        # rows (B, K, C) viewed as a channels-last (B, C, K, 1) map: the head runs without a layout copy
+        features = torch.cat([d_low, *branches], dim=-1).transpose(1, 2).unsqueeze(-1)
+        d_high = self.hffm.fuse(features).squeeze(-1).transpose(1, 2)
+        return _unit_concat(d_low, d_high, out)
 
     def _d_low_at(self, maps: RDNMaps, pixels: torch.Tensor) -> torch.Tensor:
         """FEN's descriptors :math:`(B, K, 128)` at integer pixels :math:`(B, K, 2)` inside the image."""

@@ -42,6 +42,25 @@ def test_at_points_equals_sampled_dense_map(rdn, size):
         assert torch.allclose(rdn.at_points(image, half), sample_descriptors(dense, half), atol=1e-5)
 
 
+@pytest.mark.parametrize("points_per_pixel", [1, 4])  # grid points, sub-pixel points
+def test_the_head_in_chunks_equals_one_pass(rdn, monkeypatch, points_per_pixel):
+    """At inference the head runs over chunks of pixels (rdn._HEAD_CHUNK), with grad in one pass: same values."""
+    import rdn_kornia.models.rdn as rdn_module
+
+    image = torch.rand(2, 3, 40, 56)
+    points = torch.rand(2, 50, 2) * torch.tensor([55.0, 39.0])
+    points = points if points_per_pixel == 4 else points.round()
+    with torch.no_grad():
+        one_pass = rdn.at_points(image, points)
+    monkeypatch.setattr(rdn_module, "_HEAD_CHUNK", 7)  # 50 or 200 pixels in chunks of 7, the last one short
+    with torch.no_grad():
+        chunked = rdn.at_points(image, points)
+    torch.testing.assert_close(chunked, one_pass, atol=1e-6, rtol=0)
+    with_grad = rdn.at_points(image.requires_grad_(), points)
+    assert with_grad.requires_grad
+    torch.testing.assert_close(with_grad.detach(), one_pass, atol=1e-6, rtol=0)
+
+
 def test_subpixel_descriptor_differs_from_nearest_pixel(rdn):
     image = torch.rand(1, 3, 32, 32)
     with torch.no_grad():
