@@ -33,7 +33,7 @@ from .files import atomic_output
 from .geometry import grid_points
 from .losses import LocalisationLoss, TripletMarginRankingLoss, window_offsets
 from .models import RDN, load_r2d2_weights
-from .models.fen import LATTICE_STRIDE
+from .models.fen import LATTICE_STRIDE, widen_fen
 from .models.rdn import clamp_to_lattice
 from .refinement import parabola_offset
 from .weights import load_rdn, read_checkpoint
@@ -99,8 +99,9 @@ class RDNTraining(L.LightningModule):
         localisation_anchors: the anchors per pair these two losses read, drawn at random among those whose window
             (and grid neighbours) lie inside image 1.
         init_weights: RDN weights to start from (a shipped name such as ``"builtin"``, or a file of this library):
-            fine-tuning; their ``mchan`` and ``pool_sizes`` must be this model's (``lattice`` may differ: the same
-            parameters, another pooling; a missing offset head starts untrained).
+            fine-tuning; their ``pool_sizes`` must be this model's and ``mchan`` this model's or a divisor of it (a
+            narrower FEN is widened to compute the same function, :func:`~rdn_kornia.models.fen.widen_fen`);
+            ``lattice`` may differ (the same parameters, another pooling); a missing offset head starts untrained.
         r2d2_weights: an R2D2 checkpoint to initialise FEN from (the paper's recipe).
         freeze_fen: train HFFM only; FEN also keeps its BatchNorm statistics.
         margin: the triplet margin.
@@ -162,13 +163,7 @@ class RDNTraining(L.LightningModule):
         self.save_hyperparameters()
         self.rdn = RDN(mchan=mchan, pool_sizes=tuple(pool_sizes), lattice=lattice, offset_head=offset_head)
         if init_weights is not None:
-            start = load_rdn(init_weights)
-            shape = ("mchan", "pool_sizes")
-            if any(start.config[key] != self.rdn.config[key] for key in shape) or (
-                start.offset_head is not None and self.rdn.offset_head is None
-            ):
-                raise ValueError(f"init_weights {init_weights} hold {start.config}, this model is {self.rdn.config}")
-            self.rdn.load_state_dict(start.state_dict(), strict=start.offset_head is not None)
+            self._start_from(init_weights)
         if r2d2_weights is not None:
             load_r2d2_weights(self.rdn.fen, r2d2_weights)
         if freeze_fen:
@@ -183,6 +178,28 @@ class RDNTraining(L.LightningModule):
         self.register_buffer("parabola_steps", torch.tensor(steps) * float(LATTICE_STRIDE), persistent=False)
         self.val_precision = MatchingPrecision(precision_threshold)
         self.test_precision = MatchingPrecision(precision_threshold)
+
+    def _start_from(self, init_weights: str) -> None:
+        """Load ``init_weights`` into the network; a narrower FEN is widened to this ``mchan`` (:func:`widen_fen`)."""
+        start = load_rdn(init_weights)
+        wider = start.config["mchan"] != self.rdn.config["mchan"]
+        if (
+            start.config["pool_sizes"] != self.rdn.config["pool_sizes"]
+            or (start.offset_head is not None and self.rdn.offset_head is None)
+            or (wider and self.rdn.config["mchan"] % start.config["mchan"])
+        ):
+            raise ValueError(
+                f"init_weights {init_weights} hold {start.config}, this model is {self.rdn.config} (mchan may be a "
+                "multiple of theirs)"
+            )
+        state = start.state_dict()
+        if wider:
+            widen_fen(start.fen, self.rdn.fen)
+            state = {key: value for key, value in state.items() if not key.startswith("fen.")}
+        missing, _ = self.rdn.load_state_dict(state, strict=False)
+        expected = {key for key in missing if key.startswith("offset_head.") or (wider and key.startswith("fen."))}
+        if set(missing) - expected:
+            raise ValueError(f"init_weights {init_weights} lack {sorted(set(missing) - expected)}")
 
     def train(self, mode: bool = True) -> RDNTraining:
         super().train(mode)

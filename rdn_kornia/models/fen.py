@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["FEN", "LATTICE_STRIDE", "load_r2d2_weights"]
+__all__ = ["FEN", "LATTICE_STRIDE", "load_r2d2_weights", "widen_fen"]
 
 # ImageNet statistics, as R2D2 normalises its input.
 _RGB_MEAN = (0.485, 0.456, 0.406)
@@ -246,3 +246,41 @@ def load_r2d2_weights(fen: FEN, path: str | Path) -> FEN:
         raise ValueError(f"R2D2 checkpoint {path} does not fit FEN: " + "; ".join(problems))
     fen.load_state_dict(state)
     return fen
+
+
+@torch.no_grad()
+def widen_fen(narrow: FEN, wide: FEN, noise: float = 1e-3) -> FEN:
+    """Initialise the wider ``wide`` in place from ``narrow`` so that it computes the same function (Net2Net).
+
+    Each hidden channel of ``narrow`` is repeated ``wide.mchan / narrow.mchan`` times (filters, biases and BatchNorm
+    statistics), and the next convolution reads the copies with its weights divided by their number, so the output is
+    unchanged. ``noise`` (relative to each weight tensor's standard deviation) is added to the copies' filters so that
+    training can tell them apart (0: the exact function).
+
+    Raises:
+        ValueError: ``wide.mchan`` is not a multiple of ``narrow.mchan``, or the output sizes differ.
+    """
+    if wide.mchan % narrow.mchan or wide.dim != narrow.dim:
+        raise ValueError(
+            f"cannot widen FEN(mchan={narrow.mchan}, dim={narrow.dim}) into FEN(mchan={wide.mchan}, dim={wide.dim}): "
+            "mchan must be a multiple and dim equal"
+        )
+    copies = wide.mchan // narrow.mchan
+    convs = [(a, b) for a, b in zip(narrow.ops, wide.ops) if isinstance(a, nn.Conv2d)]
+    norms = [(a, b) for a, b in zip(narrow.ops, wide.ops) if isinstance(a, nn.BatchNorm2d)]
+    for index, (source, target) in enumerate(convs):
+        weight = source.weight
+        if index > 0:  # the inputs are the previous layer's copies: each reads 1 / copies of the weight
+            weight = weight.repeat(1, copies, 1, 1) / copies
+        last = index == len(convs) - 1
+        weight, bias = (weight, source.bias) if last else (weight.repeat(copies, 1, 1, 1), source.bias.repeat(copies))
+        if not last and noise > 0:
+            weight = weight + noise * weight.std() * torch.randn_like(weight)
+        target.weight.copy_(weight)
+        target.bias.copy_(bias)
+    for source, target in norms:
+        repeat = target.num_features // source.num_features
+        target.running_mean.copy_(source.running_mean.repeat(repeat))
+        target.running_var.copy_(source.running_var.repeat(repeat))
+        target.num_batches_tracked.copy_(source.num_batches_tracked)
+    return wide
