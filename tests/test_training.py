@@ -85,7 +85,22 @@ def test_fine_tuning_starts_from_the_given_weights_with_another_pooling():
     assert module.rdn.config["lattice"] and not shipped.config["lattice"]
     assert all(torch.equal(a, b) for a, b in zip(module.rdn.state_dict().values(), shipped.state_dict().values()))
     with pytest.raises(ValueError, match="init_weights builtin hold"):
-        RDNTraining(mchan=2, init_weights="builtin")
+        RDNTraining(mchan=1, pool_sizes=(32, 8), init_weights="builtin")
+
+
+def test_fine_tuning_a_wider_fen_starts_at_the_narrow_weights_function():
+    from rdn_kornia.weights import load_rdn
+
+    torch.manual_seed(0)
+    module = RDNTraining(mchan=2, lattice=True, init_weights="realphoto").eval()
+    shipped = load_rdn("realphoto").eval()
+    assert module.rdn.fen.ops[0].weight.shape[0] == 2 * shipped.fen.ops[0].weight.shape[0]
+    hffm, shipped_hffm = module.rdn.hffm.state_dict(), shipped.hffm.state_dict()
+    assert all(torch.equal(hffm[key], value) for key, value in shipped_hffm.items())  # HFFM as it was
+    image, points = torch.rand(1, 3, 96, 96), torch.rand(1, 40, 2) * 95
+    with torch.no_grad():
+        cosine = (module.rdn.at_points(image, points) * shipped.at_points(image, points)).sum(-1)
+    assert cosine.min() > 0.999
 
 
 def test_offset_head_loss_starts_at_the_nearest_grid_point_and_adds_to_the_triplet_loss(photo):

@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from rdn_kornia.models import FEN, load_r2d2_weights
+from rdn_kornia.models.fen import widen_fen
 
 
 @pytest.mark.parametrize("size", [(1, 1), (17, 17), (32, 48), (33, 51), (64, 63)])
@@ -122,3 +123,21 @@ def test_inference_normalises_in_place_to_the_same_descriptors():
     assert training.requires_grad and not inference.requires_grad
     assert torch.allclose(inference, training, atol=1e-6)
     assert torch.allclose(inference.norm(dim=1), torch.ones(1, 30, 41), atol=1e-5)
+
+
+def test_widened_fen_computes_the_narrow_function():
+    torch.manual_seed(0)
+    narrow = FEN(mchan=1)
+    narrow.train()(torch.rand(2, 3, 32, 32))  # BatchNorm statistics that are not the defaults
+    narrow.eval()
+    image = torch.rand(1, 3, 45, 38)
+    with torch.no_grad():
+        exact = widen_fen(narrow, FEN(mchan=3).eval(), noise=0.0)
+        torch.testing.assert_close(exact(image), narrow(image), atol=1e-5, rtol=0)
+        torch.testing.assert_close(exact.lattice(image), narrow.lattice(image), atol=1e-5, rtol=0)
+        noisy = widen_fen(narrow, FEN(mchan=2).eval())
+        difference = (noisy(image) - narrow(image)).abs().amax()
+    assert 0 < difference < 0.05  # the copies differ, the function nearly not
+    assert noisy.ops[0].weight.shape == (16, 3, 3, 3)
+    with pytest.raises(ValueError, match="multiple"):
+        widen_fen(FEN(mchan=2), FEN(mchan=3))
