@@ -35,7 +35,6 @@ from .losses import LocalisationLoss, TripletMarginRankingLoss, window_offsets
 from .models import RDN, load_r2d2_weights
 from .models.fen import LATTICE_STRIDE, widen_fen
 from .models.rdn import clamp_to_lattice
-from .refinement import parabola_offset
 from .weights import load_rdn, read_checkpoint
 
 __all__ = [
@@ -66,7 +65,7 @@ class StepOutput(NamedTuple):
     anchors: torch.Tensor
     candidates1: torch.Tensor
     grid: torch.Tensor
-    # mean pixel error from the true matches before and after refinement (the offset head, or the grid parabola)
+    # mean pixel error from the true matches before and after the offset head
     refinement_errors: tuple[torch.Tensor, torch.Tensor] | None
     localised: torch.Tensor | None  # (K,) bool: the true match is the most similar pixel of its window
 
@@ -92,12 +91,8 @@ class RDNTraining(L.LightningModule):
             (0: not computed): the true match must be the most similar pixel of the window around it.
         localisation_radius: that window's radius in pixels (a :math:`(2r + 1)^2` window).
         localisation_temperature: its softmax temperature on cosine similarities.
-        parabola_weight: the weight of the grid parabola's error beside the triplet loss (0: not computed): from the
-            stride-4 grid point nearest to the true match, the parabolas in x and y through the similarities of that
-            point and its four grid neighbours (:class:`~rdn_kornia.matcher.RDNMatcher`'s refinement) must land on
-            the true match (smooth L1 in pixels). Not with ``offset_head``, which replaces the parabola.
-        localisation_anchors: the anchors per pair these two losses read, drawn at random among those whose window
-            (and grid neighbours) lie inside image 1.
+        localisation_anchors: the anchors per pair it reads, drawn at random among those whose window lies inside
+            image 1.
         init_weights: RDN weights to start from (a shipped name such as ``"builtin"``, or a file of this library):
             fine-tuning; their ``pool_sizes`` must be this model's and ``mchan`` this model's or a divisor of it (a
             narrower FEN is widened to compute the same function, :func:`~rdn_kornia.models.fen.widen_fen`);
@@ -129,7 +124,6 @@ class RDNTraining(L.LightningModule):
         localisation_weight: float = 0.0,
         localisation_radius: int = 3,
         localisation_temperature: float = 0.05,
-        parabola_weight: float = 0.0,
         localisation_anchors: int = 64,
         init_weights: str | None = None,
         r2d2_weights: str | None = None,
@@ -145,12 +139,9 @@ class RDNTraining(L.LightningModule):
         super().__init__()
         if mchan < 1:
             raise ValueError(f"mchan must be >= 1, got {mchan}")
-        weights = {"offset_weight": offset_weight, "localisation_weight": localisation_weight}
-        for name, weight in {**weights, "parabola_weight": parabola_weight}.items():
+        for name, weight in (("offset_weight", offset_weight), ("localisation_weight", localisation_weight)):
             if not weight >= 0:
                 raise ValueError(f"{name} must be >= 0, got {weight}")
-        if offset_head and parabola_weight > 0:
-            raise ValueError("parabola_weight > 0 trains the grid parabola, which offset_head=True replaces")
         for name, count in (
             ("localisation_radius", localisation_radius),
             ("localisation_anchors", localisation_anchors),
@@ -173,9 +164,6 @@ class RDNTraining(L.LightningModule):
         self.loss = TripletMarginRankingLoss(margin, safe_radius, loss_stride, min_correspondences)
         self.localisation_loss = LocalisationLoss(localisation_temperature)
         self.register_buffer("window", window_offsets(localisation_radius), persistent=False)
-        # the matched grid point and its four grid neighbours: centre, -x, +x, -y, +y
-        steps = [[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]]
-        self.register_buffer("parabola_steps", torch.tensor(steps) * float(LATTICE_STRIDE), persistent=False)
         self.val_precision = MatchingPrecision(precision_threshold)
         self.test_precision = MatchingPrecision(precision_threshold)
 
@@ -213,7 +201,7 @@ class RDNTraining(L.LightningModule):
 
     def _step(self, batch: dict[str, torch.Tensor]) -> StepOutput:
         """The losses, the anchors :math:`(B, M, D)`, image 1's grid descriptors :math:`(B, G, D)`, the grid, the
-        refinement errors (offset head or grid parabola) and the localisation windows' outcome.
+        offset head's errors and the localisation windows' outcome.
 
         Only the descriptors the losses read are computed (the ``at_points`` path): FEN runs densely, the HFFM head
         at the anchors, the warped positions, the loss grid, the neighbourhoods the offset head reads and the windows
@@ -227,16 +215,10 @@ class RDNTraining(L.LightningModule):
         if self.rdn.offset_head is not None:
             starts = self._offset_starts(points1, image1.shape[-2:])
             extra1.append(self.rdn.neighbourhood(starts.flatten(0, 1), image1.shape[-2:]).view(batch_size, -1, 2))
-        localising, parabola = self.hparams.localisation_weight > 0, self.hparams.parabola_weight > 0
-        if localising or parabola:
-            margin = max(self.hparams.localisation_radius * localising, (LATTICE_STRIDE + 2) * parabola)
-            chosen, kept = self._localisation_anchors(points1, valid, image1.shape[-2:], margin)
-            truths = points1.gather(1, chosen[..., None].expand(-1, -1, 2)).nan_to_num(0.0)
-        if localising:
-            extra1.append((truths[:, :, None] + self.window).flatten(1, 2))
-        if parabola:
-            nearest = clamp_to_lattice(self._nearest_grid_point(truths), image1.shape[-2:])
-            extra1.append((nearest[:, :, None] + self.parabola_steps).flatten(1, 2))
+        if self.hparams.localisation_weight > 0:
+            chosen, kept = self._localisation_anchors(points1, valid, image1.shape[-2:])
+            centres = points1.gather(1, chosen[..., None].expand(-1, -1, 2)).nan_to_num(0.0)
+            extra1.append((centres[:, :, None] + self.window).flatten(1, 2))
         sizes = [part.shape[1] for part in extra1]
         # image 0 needs its anchors and the grid; zeros for the rest keep the batch rectangular
         points = torch.cat([points0, extra1[1], points0.new_zeros(batch_size, sum(sizes[2:]), 2)], 1)
@@ -248,58 +230,49 @@ class RDNTraining(L.LightningModule):
         loss = self.loss(anchors, positives, candidates0, candidates1, points0, points1, grid, valid)
         errors = localised = None
         if self.rdn.offset_head is not None and bool(valid.any()):
-            neighbours = extras[0].reshape(batch_size, num_points, 9, -1)[valid]
-            refined = starts[valid] + self.rdn.offset_head(anchors[valid], neighbours)
-            offset_loss = F.smooth_l1_loss(refined, points1[valid], beta=1.0)
+            offset_loss, errors = self._offset_loss(anchors[valid], extras[0], starts[valid], points1[valid], valid)
             loss = loss + self.hparams.offset_weight * offset_loss
-            errors = (
-                (starts[valid] - points1[valid]).norm(dim=-1).mean(),
-                (refined - points1[valid]).norm(dim=-1).mean(),
-            )
-        if localising or parabola:
+        if self.hparams.localisation_weight > 0:
             queries = anchors.gather(1, chosen[..., None].expand(-1, -1, anchors.shape[-1]))[kept]
-        if localising:
-            window = extras[-1 - parabola].reshape(batch_size, chosen.shape[1], self.window.shape[0], -1)[kept]
+            window = extras[-1].reshape(batch_size, chosen.shape[1], self.window.shape[0], -1)[kept]
             loss = loss + self.hparams.localisation_weight * self.localisation_loss(queries, window)
-            centre = self.window.shape[0] // 2
-            localised = torch.einsum("kd,kwd->kw", queries, window).argmax(-1) == centre
-        if parabola and queries.shape[0]:
-            five = extras[-1].reshape(batch_size, chosen.shape[1], 5, -1)[kept]
-            centre, left, right, up, down = torch.einsum("kd,kwd->wk", queries, five)
-            steps = torch.stack([parabola_offset(left, centre, right), parabola_offset(up, centre, down)], -1)
-            refined = nearest[kept] + LATTICE_STRIDE * steps
-            loss = loss + self.hparams.parabola_weight * F.smooth_l1_loss(refined, truths[kept], beta=1.0)
-            errors = ((nearest[kept] - truths[kept]).norm(dim=-1).mean(), (refined - truths[kept]).norm(dim=-1).mean())
+            localised = torch.einsum("kd,kwd->kw", queries, window).argmax(-1) == self.window.shape[0] // 2
         return StepOutput(loss, anchors, candidates1, grid, errors, localised)
 
+    def _offset_loss(
+        self, queries: torch.Tensor, neighbours: torch.Tensor, starts: torch.Tensor, truths: torch.Tensor, valid
+    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        """The offset head's smooth-L1 loss for the valid anchors :math:`(K, D)` from their ``starts``
+        :math:`(K, 2)` (``neighbours``: image 1's descriptors around every start, :math:`(B, 9 M, D)`), and the mean
+        distances to the ``truths`` :math:`(K, 2)` before and after the head."""
+        neighbours = neighbours.reshape(*valid.shape, 9, -1)[valid]
+        refined = starts + self.rdn.offset_head(queries, neighbours)
+        errors = (starts - truths).norm(dim=-1).mean(), (refined - truths).norm(dim=-1).mean()
+        return F.smooth_l1_loss(refined, truths, beta=1.0), errors
+
     def _localisation_anchors(
-        self, points1: torch.Tensor, valid: torch.Tensor, size: tuple[int, int], margin: int
+        self, points1: torch.Tensor, valid: torch.Tensor, size: tuple[int, int]
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``localisation_anchors`` indices per pair :math:`(B, K)` drawn among the valid correspondences whose true
-        match lies ``margin`` px or more inside image 1 of ``size``, and whether each index is such a correspondence
-        :math:`(B, K)` (a pair with fewer has some that are not)."""
+        """``localisation_anchors`` indices per pair :math:`(B, K)` drawn among the valid correspondences whose window
+        lies inside image 1 of ``size``, and whether each index is such a correspondence :math:`(B, K)` (a pair with
+        fewer has some that are not)."""
+        radius = self.hparams.localisation_radius
         height, width = size
         x, y = points1.nan_to_num(-1.0).unbind(-1)
-        inside = valid & (x >= margin) & (y >= margin) & (x <= width - 1 - margin) & (y <= height - 1 - margin)
+        inside = valid & (x >= radius) & (y >= radius) & (x <= width - 1 - radius) & (y <= height - 1 - radius)
         count = min(self.hparams.localisation_anchors, points1.shape[1])
         scores = torch.rand(inside.shape, device=points1.device).masked_fill(~inside, -1.0)
         chosen = scores.topk(count, dim=1).indices
         return chosen, inside.gather(1, chosen)
 
-    @staticmethod
-    def _nearest_grid_point(points: torch.Tensor) -> torch.Tensor:
-        """The stride-4 grid point (pixels ``4 i + 2``) nearest to each point :math:`(..., 2)`."""
-        stride, half = LATTICE_STRIDE, LATTICE_STRIDE // 2
-        return ((points - half) / stride).round() * stride + half
-
     def _offset_starts(self, points1: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         """Where the offset head starts for true matches :math:`(B, M, 2)`: the nearest stride-4 grid point (in
         training moved up to one grid step with probability 1/4 per axis), inside the grid of an image of ``size``."""
-        nearest = self._nearest_grid_point(points1.nan_to_num(0.0, 0.0, 0.0))  # no true match: any start
+        stride, half = LATTICE_STRIDE, LATTICE_STRIDE // 2
+        nearest = ((points1.nan_to_num(0.0, 0.0, 0.0) - half) / stride).round()  # no true match: any start
         if self.training:
-            moves = torch.randint_like(nearest, -1, 2) * (torch.rand_like(nearest) < 0.25)
-            nearest = nearest + moves * LATTICE_STRIDE
-        return clamp_to_lattice(nearest, size)
+            nearest = nearest + torch.randint_like(nearest, -1, 2) * (torch.rand_like(nearest) < 0.25)
+        return clamp_to_lattice(nearest * stride + half, size)
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         step = self._step(batch)

@@ -64,7 +64,6 @@ def test_r2d2_initialisation(tmp_path, r2d2_state_dict):
         ({"localisation_weight": -1.0}, "localisation_weight"),
         ({"localisation_radius": 0}, "localisation_radius"),
         ({"localisation_anchors": 0}, "localisation_anchors"),
-        ({"parabola_weight": -1.0}, "parabola_weight"),
         ({"localisation_temperature": 0.0}, "temperature"),
         ({"pool_sizes": (64, 0)}, "pool_sizes"),
         ({"optimizer": {"class_path": "torch.optim.Adam", "init_args": {"lr": 0.0}}}, "lr"),
@@ -127,7 +126,7 @@ def test_localisation_loss_reads_windows_inside_image_1_and_adds_to_the_triplet_
     localising = RDNTraining(mchan=1, lattice=True, min_correspondences=16, localisation_weight=1.0)
     localising.rdn.load_state_dict(plain.rdn.state_dict())
     localising.eval()
-    chosen, kept = localising._localisation_anchors(batch["points1"], batch["valid"], (96, 96), 2)
+    chosen, kept = localising._localisation_anchors(batch["points1"], batch["valid"], (96, 96))
     assert chosen.shape == (1, 64) and bool(kept.all())
     centres = batch["points1"][0, chosen[0]]
     assert bool(((centres >= 2) & (centres <= 93)).all())  # the 5 x 5 windows lie inside the 96-px crop
@@ -138,24 +137,3 @@ def test_localisation_loss_reads_windows_inside_image_1_and_adds_to_the_triplet_
     assert step.localised.shape == (64,)
     # same weights, same triplet term: the difference is the cross-entropy, at most log 25 for a random network
     assert 0 < (step.loss - reference.loss).item() < math.log(25.0) + 1.0
-
-
-def test_parabola_loss_refines_from_the_nearest_grid_point_as_the_matcher_does(photo):
-    batch = next(iter(one_pair(photo, 96)))
-    torch.manual_seed(0)
-    module = RDNTraining(mchan=1, lattice=True, init_weights="realphoto", min_correspondences=16, parabola_weight=1.0)
-    plain = RDNTraining(mchan=1, lattice=True, init_weights="realphoto", min_correspondences=16)
-    module.eval(), plain.eval()
-    with torch.no_grad():
-        step, reference = module._step(batch), plain._step(batch)
-    chosen, kept = module._localisation_anchors(batch["points1"], batch["valid"], (96, 96), 6)
-    assert int(kept.sum()) >= 32  # of the 64 drawn: those whose grid neighbours lie inside the 96-px crop
-    truth = batch["points1"][0, chosen[0][kept[0]]]
-    assert bool(((truth >= 6) & (truth <= 89)).all())
-    nearest = ((truth - 2) / 4).round() * 4 + 2
-    grid_error, refined_error = step.refinement_errors
-    torch.testing.assert_close(grid_error, (nearest - truth).norm(dim=-1).mean())
-    assert refined_error < grid_error  # trained weights: the parabola moves toward the truth (1.44 px from 1.55)
-    assert step.loss > reference.loss and reference.refinement_errors is None
-    with pytest.raises(ValueError, match="offset_head"):
-        RDNTraining(mchan=1, offset_head=True, parabola_weight=1.0)

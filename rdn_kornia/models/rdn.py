@@ -253,7 +253,8 @@ class RDN(nn.Module):
         neighbours = neighbours.reshape(batch, num_used * num_points, 2)
 
         d_low = self._d_low_at(maps, neighbours.long())  # (B, K, 128); exact beyond float32's 2^24
-        if d_low.requires_grad:
+        head_grad = any(parameter.requires_grad for parameter in self.hffm.parameters())
+        if torch.is_grad_enabled() and (d_low.requires_grad or head_grad):  # autograd needs one graph
             descriptors = self._head(maps, d_low, neighbours)
         else:  # in chunks of pixels written into one buffer: their temporaries stay small enough to be reused
             descriptors = d_low.new_empty(*d_low.shape[:2], self.descriptor_dim, dtype=torch.float32)
