@@ -6,13 +6,16 @@
 The shipped default (``RDNFeature.from_pretrained()``) extracts ``--calls`` random images, cycling through
 ``--sizes``, in two fresh processes: one that first calls ``keep_freed_memory()`` (as the ``rdn-kornia`` command
 does), and one that does not (the library's default: no library call changes ``malloc``). Reported: the total time
-of the stream, and the process's resident memory (RSS) after every full cycle of sizes, so that growth would show.
+of the stream, the minor page faults per call after the first cycle (each one a fresh 4-kB page the kernel zeroes:
+memory that ``malloc`` did not reuse), and the process's resident memory (RSS) after every full cycle of sizes, so
+that growth would show.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import resource
 import time
 
 import torch
@@ -30,14 +33,17 @@ def run_stream(keep: bool, sizes: list[tuple[int, int]], calls: int, threads: in
     torch.manual_seed(0)
     feature = RDNFeature.from_pretrained()
     images = [torch.rand(1, 3, height, width) for height, width in sizes]
-    rss = []
+    rss, faults = [], []
     start = time.perf_counter()
     with torch.inference_mode():
         for call in range(calls):
+            before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             feature(images[call % len(images)])
+            faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
             if call % len(images) == len(images) - 1:
                 rss.append(int(proc_status_mb("VmRSS")))
-    return {"seconds": time.perf_counter() - start, "rss_mb": rss}
+    later = faults[len(images) :] or faults
+    return {"seconds": time.perf_counter() - start, "rss_mb": rss, "faults_per_call": sum(later) / len(later)}
 
 
 def main() -> None:
@@ -56,15 +62,15 @@ def main() -> None:
 
     sizes = [f"{height}x{width}" for height, width in args.sizes]
     print(f"{args.calls} extractions cycling through {', '.join(sizes)}, {args.threads} threads, fresh processes\n")
-    print("| process | stream time (s) | RSS after each cycle (MB) |\n|---|---|---|")
+    print("| process | stream time (s) | page faults per call | RSS after each cycle (MB) |\n|---|---|---|---|")
     options = ["--sizes", *sizes, "--calls", str(args.calls), "--threads", str(args.threads)]
     for keep, label in ((True, "calls keep_freed_memory() (the rdn-kornia command)"), (False, "library default")):
         result = run_fresh(__file__, {"keep": keep}, options)
         if "error" in result:
-            print(f"| {label} | failed: {result['error']} | |")
+            print(f"| {label} | failed: {result['error']} | | |")
             continue
         rss = ", ".join(str(mb) for mb in result["rss_mb"])
-        print(f"| {label} | {result['seconds']:.1f} | {rss} |")
+        print(f"| {label} | {result['seconds']:.1f} | {result['faults_per_call']:.0f} | {rss} |")
 
 
 if __name__ == "__main__":
