@@ -225,7 +225,8 @@ class RDN(nn.Module):
             maps: ``self.encode(image)``.
             points: ``(x, y)`` in pixels, :math:`(B, N, 2)`.
             all_neighbours: evaluate all 4 bilinear neighbours of every point, never skipping those of weight 0 (as
-                on other devices than the CPU): no data-dependent shapes, for tracing and export.
+                on other devices than the CPU), and the head in one pass: no data-dependent shapes, for tracing and
+                export.
 
         Returns:
             :math:`(B, N, 256)`, unit length.
@@ -254,7 +255,7 @@ class RDN(nn.Module):
 
         d_low = self._d_low_at(maps, neighbours.long())  # (B, K, 128); exact beyond float32's 2^24
         head_grad = any(parameter.requires_grad for parameter in self.hffm.parameters())
-        if torch.is_grad_enabled() and (d_low.requires_grad or head_grad):  # autograd needs one graph
+        if all_neighbours or (torch.is_grad_enabled() and (d_low.requires_grad or head_grad)):  # export, autograd
             descriptors = self._head(maps, d_low, neighbours)
         else:  # in chunks of pixels written into one buffer: their temporaries stay small enough to be reused
             descriptors = d_low.new_empty(*d_low.shape[:2], self.descriptor_dim, dtype=torch.float32)
