@@ -357,7 +357,8 @@ class AtomicCheckpointIO(TorchCheckpointIO):
 
 
 class RunCheckpoint(ModelCheckpoint):
-    """``ModelCheckpoint`` that keeps a run's checkpoints in one place and never overwrites another run's.
+    """``ModelCheckpoint`` that keeps a run's checkpoints in one place, never overwrites another run's, and keeps
+    ``last.ckpt`` at the latest validated state (with ``save_last``), whether or not it was the best.
 
     Without ``dirpath`` the checkpoints go to ``<trainer.default_root_dir>/checkpoints`` (not the logger's versioned
     folder), so ``--ckpt_path last`` finds them when resuming. A new ``fit`` into a folder that already holds
@@ -397,6 +398,21 @@ class RunCheckpoint(ModelCheckpoint):
         # here, unlike in setup, trainer.ckpt_path tells whether this fit resumes
         self.refuse_earlier_run(trainer, trainer.ckpt_path)
         super().on_fit_start(trainer, pl_module)
+
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        super().on_train_epoch_end(trainer, pl_module)
+        self._save_latest(trainer, self._should_save_on_train_epoch_end(trainer))
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        super().on_validation_end(trainer, pl_module)
+        self._save_latest(trainer, not self._should_save_on_train_epoch_end(trainer))
+
+    def _save_latest(self, trainer: L.Trainer, due: bool) -> None:
+        """Write ``last.ckpt`` where Lightning saves (``due``) if it did not: from 2.5 on it writes it only when a best
+        checkpoint was written at the same step, so after the last improvement it kept an old state, which
+        ``--ckpt_path last`` resumed and the run's end lost."""
+        if due and self.save_last and not self._should_skip_saving_checkpoint(trainer):
+            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
 
 
 class BadRunInput(ValueError):

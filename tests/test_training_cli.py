@@ -121,6 +121,15 @@ def test_fit_with_another_threshold_and_schedule_from_the_command_line(tmp_path)
     ] == pytest.approx(5.0)
 
 
+def test_last_checkpoint_is_the_latest_state_even_when_not_the_best(tmp_path):
+    """At a threshold no match meets, val/precision stays 0: only the first epoch is a best, last.ckpt moves on."""
+    main(quickstart(tmp_path, "--trainer.max_epochs=3", "--model.precision_threshold=1e-6"))
+    assert {float(r["val/precision"]) for r in metrics(tmp_path) if r.get("val/precision")} == {0.0}
+    checkpoints = tmp_path / "run" / "checkpoints"
+    assert sorted(p.name for p in checkpoints.iterdir()) == ["epoch=0-step=2.ckpt", "last.ckpt"]
+    assert torch.load(checkpoints / "last.ckpt", weights_only=True)["global_step"] == 6
+
+
 @pytest.mark.slow
 def test_resume_from_last_continues_the_step_count(tmp_path):
     main(quickstart(tmp_path, "--trainer.max_epochs=1"))
