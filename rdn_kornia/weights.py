@@ -27,6 +27,8 @@ _PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 PRETRAINED: dict[str, Path] = {
     "builtin": _PRETRAINED_DIR / "rdn_builtin.pt",  # from scratch on the built-in photos: conf/rdn_builtin.yaml
     "realphoto": _PRETRAINED_DIR / "rdn_realphoto.pt",  # a lattice model fine-tuned with conf/rdn_realphoto.yaml
+    # an experiment, not the default: "realphoto" with FEN widened to mchan 2, 1,200 steps of conf/rdn_realphoto_m2.yaml
+    "realphoto_m2": _PRETRAINED_DIR / "rdn_realphoto_m2.pt",
 }
 #: the name of the shipped default: the lattice model fine-tuned on real photographs from the ``"builtin"`` weights
 #: with ``conf/rdn_realphoto.yaml``

@@ -57,6 +57,17 @@ def test_shipped_weights_are_small_and_documented():
     assert "rdn_kornia.data.HomographyDataModule" in record["config"]
 
 
+def test_the_wider_experiment_ships_beside_the_default_with_its_record():
+    record = weights_record("realphoto_m2")
+    assert {"config", "commit", "steps", "benchmark", "reference_pair"} <= set(record)
+    assert "mchan: 2" in record["config"] and PRETRAINED["realphoto_m2"].stat().st_size < 5e6
+    feature = RDNFeature.from_pretrained("realphoto_m2")
+    assert feature.descriptor.config["mchan"] == 2 and feature.descriptor.config["lattice"]
+    reference = record["reference_pair"]
+    accuracy = reference_pair_accuracy(feature, reference["photo"], reference["seeds"], reference["crop_size"])
+    assert accuracy == pytest.approx(reference["mma@3"], abs=0.02)
+
+
 def test_shipped_weights_reproduce_their_recorded_accuracy():
     feature = RDNFeature.from_pretrained()
     reference = weights_record()["reference_pair"]
