@@ -18,27 +18,32 @@ from kornia.geometry import transform_points
 
 from rdn_kornia.evaluation.datasets import HPatchesSequences
 from rdn_kornia.evaluation.methods import METHODS, build_feature, build_pair_matcher
-from rdn_kornia.evaluation.metrics import flat_region_mask
+from rdn_kornia.evaluation.metrics import count_flat_region_correct, flat_region_mask, match_errors
 from rdn_kornia.matching import match_pair
 
 
-def split_errors(method: str, pairs: list) -> dict[bool, torch.Tensor]:
-    """The pixel errors of ``method``'s matches over ``pairs``, keyed by whether the image-0 keypoint is flat."""
+def pooled_counts(method: str, pairs: list) -> dict[str, dict[str, int]]:
+    """``method``'s matches over ``pairs``, pooled: for ``"flat"`` and ``"textured"`` image-0 keypoints, the number of
+    matches (``"matches"``) and of those within 1 and 3 px (``"1"``, ``"3"``), counted as the evaluation counts
+    flat-region matches (:func:`~rdn_kornia.evaluation.metrics.count_flat_region_correct`)."""
     feature = build_feature(method)
     matcher = build_pair_matcher(method, feature, DescriptorMatcher("mnn"))
-    errors: dict[bool, list[torch.Tensor]] = {True: [], False: []}
+    counts = {part: dict.fromkeys(("matches", "1", "3"), 0) for part in ("flat", "textured")}
     with torch.inference_mode():
         for pair in pairs:
             matches = match_pair(matcher, pair.image0, pair.image1)
             truth = transform_points(pair.H_0to1[None], matches.points0.double()[None])[0]
-            error = (matches.points1.double() - truth).norm(dim=-1)
+            errors = match_errors(matches.points1, truth)
             flat = flat_region_mask(pair.image0)[0]
-            x = matches.points0[:, 0].round().long().clamp(0, flat.shape[1] - 1)
-            y = matches.points0[:, 1].round().long().clamp(0, flat.shape[0] - 1)
-            is_flat = flat[y, x]
-            for key in errors:
-                errors[key].append(error[is_flat == key])
-    return {key: torch.cat(parts) for key, parts in errors.items()}
+            for key, within in (
+                ("matches", torch.ones_like(errors, dtype=torch.bool)),
+                ("1", errors <= 1),
+                ("3", errors <= 3),
+            ):
+                in_flat = count_flat_region_correct(matches.points0, within, flat)
+                counts["flat"][key] += in_flat
+                counts["textured"][key] += int(within.sum()) - in_flat
+    return counts
 
 
 def main() -> None:
@@ -50,12 +55,12 @@ def main() -> None:
     print(f"{len(pairs)} viewpoint pairs of {args.root}, matches pooled\n")
     print("| method | textured matches | textured MMA@1 / @3 | flat matches | flat MMA@1 / @3 |\n|---|---|---|---|---|")
     for method in args.methods:
-        errors = split_errors(method, pairs)
+        counts = pooled_counts(method, pairs)
         cells = []
-        for key in (False, True):
-            error = errors[key]
-            mma = [(error <= threshold).double().mean().item() if error.numel() else 0.0 for threshold in (1, 3)]
-            cells += [f"{error.numel():,}", f"{mma[0]:.3f} / {mma[1]:.3f}"]
+        for part in ("textured", "flat"):
+            total = counts[part]["matches"]
+            mma = [counts[part][threshold] / total if total else 0.0 for threshold in ("1", "3")]
+            cells += [f"{total:,}", f"{mma[0]:.3f} / {mma[1]:.3f}"]
         print(f"| {method} | " + " | ".join(cells) + " |")
 
 

@@ -240,11 +240,16 @@ class RDNTraining(L.LightningModule):
         return StepOutput(loss, anchors, candidates1, grid, errors, localised)
 
     def _offset_loss(
-        self, queries: torch.Tensor, neighbours: torch.Tensor, starts: torch.Tensor, truths: torch.Tensor, valid
+        self,
+        queries: torch.Tensor,
+        neighbours: torch.Tensor,
+        starts: torch.Tensor,
+        truths: torch.Tensor,
+        valid: torch.Tensor,
     ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-        """The offset head's smooth-L1 loss for the valid anchors :math:`(K, D)` from their ``starts``
-        :math:`(K, 2)` (``neighbours``: image 1's descriptors around every start, :math:`(B, 9 M, D)`), and the mean
-        distances to the ``truths`` :math:`(K, 2)` before and after the head."""
+        """The offset head's smooth-L1 loss for the valid anchors :math:`(K, D)` (``valid`` :math:`(B, M)`) from their
+        ``starts`` :math:`(K, 2)` (``neighbours``: image 1's descriptors around every start, :math:`(B, 9 M, D)`), and
+        the mean distances to the ``truths`` :math:`(K, 2)` before and after the head."""
         neighbours = neighbours.reshape(*valid.shape, 9, -1)[valid]
         refined = starts + self.rdn.offset_head(queries, neighbours)
         errors = (starts - truths).norm(dim=-1).mean(), (refined - truths).norm(dim=-1).mean()
