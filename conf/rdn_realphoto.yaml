@@ -1,15 +1,17 @@
-# The shipped default weights (from_pretrained(), name "realphoto"): a lattice model (HFFM pools FEN's stride-4 grid,
-# so inference runs FEN on that grid only) fine-tuned from the "builtin" weights on the real-photo corpus's
-# train-split photographs (never its test photos, never the reserved evaluation sets). Build the corpus first
-# (rdn-kornia corpus data/corpus, about 7 minutes), then
+# The shipped default weights (from_pretrained(), name "realphoto"): the mchan-1 "realphoto_m1" weights
+# (conf/rdn_realphoto_m1.yaml) with FEN widened to mchan 2 (twice the channels of every hidden layer; widen_fen
+# starts it at the same function, so training begins where the narrow model is), fine-tuned with the same warps on
+# the real-photo corpus's train-split photographs. Build the corpus first (rdn-kornia corpus data/corpus, about
+# 7 minutes), then
 #   rdn-kornia fit --config conf/rdn_realphoto.yaml
-# One hour on 2 CPU cores (the shipped weights: 1,800 steps, 50 min). The warps are those of conf/rdn_builtin.yaml
-# (30 degrees, scale 0.7-1.4); conf/rdn_realphoto_wide.yaml is a wider experiment that did worse.
+# 2 h 52 min on one CPU thread. The shipped weights ran 1,200 steps with max_time 1:25 and were resumed with
+#   rdn-kornia fit --config conf/rdn_realphoto.yaml --ckpt_path <run>/checkpoints/last.ckpt
+# (the Timer resumes with the checkpoint, so max_time is the total).
 trainer:
   default_root_dir: runs/rdn_realphoto
   devices: 1
   max_epochs: 1000
-  max_time: "00:01:00:00"
+  max_time: "00:02:52:00"
   log_every_n_steps: 20
 optimizer:
   class_path: torch.optim.Adam
@@ -21,9 +23,9 @@ lr_scheduler:
     step_size: 15
     gamma: 0.5
 model:
-  mchan: 1
+  mchan: 2
   lattice: true
-  init_weights: builtin
+  init_weights: realphoto_m1
   safe_radius: 1
 data:
   class_path: rdn_kornia.data.HomographyDataModule

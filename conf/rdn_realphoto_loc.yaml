@@ -1,8 +1,9 @@
-# Toward issue 16: the shipped "realphoto" weights fine-tuned with the localisation loss beside the triplet loss. The
-# triplet loss's negatives lie 8 px or more from the true match, so it never tells the true match from a pixel 1-2 px
-# away, which MMA@1 and homography accuracy at 1 px need; the localisation loss (rdn_kornia.losses.LocalisationLoss)
-# makes the true match the most similar pixel of the 5 x 5 window around it. The warps are the shipped recipe's
-# (conf/rdn_realphoto.yaml). Build the corpus first (rdn-kornia corpus data/corpus, about 7 minutes), then
+# Toward issue 16: the mchan-1 "realphoto_m1" weights (the default until stop 14) fine-tuned with the localisation
+# loss beside the triplet loss. The triplet loss's negatives lie 8 px or more from the true match, so it never tells
+# the true match from a pixel 1-2 px away, which MMA@1 and homography accuracy at 1 px need; the localisation loss
+# (rdn_kornia.losses.LocalisationLoss) makes the true match the most similar pixel of the 5 x 5 window around it. The
+# warps are the shipped recipe's (conf/rdn_realphoto_m1.yaml). Build the corpus first (rdn-kornia corpus data/corpus,
+# about 7 minutes), then
 #   rdn-kornia fit --config conf/rdn_realphoto_loc.yaml
 trainer:
   default_root_dir: runs/rdn_realphoto_loc
@@ -22,7 +23,7 @@ lr_scheduler:
 model:
   mchan: 1
   lattice: true
-  init_weights: realphoto
+  init_weights: realphoto_m1
   safe_radius: 1
   localisation_weight: 0.5
   localisation_radius: 2

@@ -1,8 +1,8 @@
-# An experiment toward issue 16, not the shipped model: conf/rdn_realphoto.yaml with warps and illumination changes
+# An experiment toward issue 16, not the shipped model: conf/rdn_realphoto_m1.yaml with warps and illumination changes
 # that cover the real-photo benchmark's range (its seeds differ): rotation to 45 degrees, scale 0.5-2, perspective
 # 0.5, exposure, gamma, colour casts, noise, blur, JPEG and night-like darkening on half the views; and the learned
 # sub-pixel offset head trained beside the descriptors (a second loss). Stopped after 1,400 steps (56 min): at
-# 1,300 steps it was below the shipped "realphoto" weights on both benchmarks (benchmarks/RESULTS.md, stop 11).
+# 1,300 steps it was below the "realphoto_m1" weights on both benchmarks (benchmarks/RESULTS.md, stop 11).
 #   rdn-kornia corpus data/corpus && rdn-kornia fit --config conf/rdn_realphoto_wide.yaml
 trainer:
   default_root_dir: runs/rdn_realphoto_wide

@@ -1,8 +1,8 @@
-# An experiment toward issue 16, not (yet) the shipped model: the shipped "realphoto" weights fine-tuned further with
-# the benchmark's range of warps and illumination changes (its seeds differ): rotation to 45 degrees, scale 0.5-2,
-# perspective 0.5, exposure, gamma, colour casts, noise, blur, JPEG and night-like darkening on half the views. Unlike
-# conf/rdn_realphoto_wide.yaml it starts from the adapted "realphoto" weights at half the learning rate and trains no
-# offset head, so that a wide range is learnt without undoing what the narrow one taught.
+# An experiment toward issue 16, not the shipped model: the mchan-1 "realphoto_m1" weights (the default until stop 14)
+# fine-tuned further with the benchmark's range of warps and illumination changes (its seeds differ): rotation to 45
+# degrees, scale 0.5-2, perspective 0.5, exposure, gamma, colour casts, noise, blur, JPEG and night-like darkening on
+# half the views. Unlike conf/rdn_realphoto_wide.yaml it starts from the adapted "realphoto_m1" weights at half the
+# learning rate and trains no offset head, so that a wide range is learnt without undoing what the narrow one taught.
 #   rdn-kornia corpus data/corpus && rdn-kornia fit --config conf/rdn_realphoto_wide_ft.yaml
 trainer:
   default_root_dir: runs/rdn_realphoto_wide_ft
@@ -22,7 +22,7 @@ lr_scheduler:
 model:
   mchan: 1
   lattice: true
-  init_weights: realphoto
+  init_weights: realphoto_m1
   safe_radius: 1
 data:
   class_path: rdn_kornia.data.HomographyDataModule

@@ -26,12 +26,12 @@ _PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 #: the weights that ship inside the package, by name (nothing is ever downloaded)
 PRETRAINED: dict[str, Path] = {
     "builtin": _PRETRAINED_DIR / "rdn_builtin.pt",  # from scratch on the built-in photos: conf/rdn_builtin.yaml
-    "realphoto": _PRETRAINED_DIR / "rdn_realphoto.pt",  # a lattice model fine-tuned with conf/rdn_realphoto.yaml
-    # an experiment, not the default: "realphoto" with FEN widened to mchan 2, 1,200 steps of conf/rdn_realphoto_m2.yaml
-    "realphoto_m2": _PRETRAINED_DIR / "rdn_realphoto_m2.pt",
+    # a lattice model fine-tuned from "builtin" on real photographs: conf/rdn_realphoto_m1.yaml (the faster option)
+    "realphoto_m1": _PRETRAINED_DIR / "rdn_realphoto_m1.pt",
+    "realphoto": _PRETRAINED_DIR / "rdn_realphoto.pt",  # "realphoto_m1" widened to mchan 2: conf/rdn_realphoto.yaml
 }
-#: the name of the shipped default: the lattice model fine-tuned on real photographs from the ``"builtin"`` weights
-#: with ``conf/rdn_realphoto.yaml``
+#: the name of the shipped default: the lattice model of FEN width mchan 2, fine-tuned on real photographs from the
+#: ``"realphoto_m1"`` weights with ``conf/rdn_realphoto.yaml``
 DEFAULT_WEIGHTS = "realphoto"
 _ZIP_MAGIC, _PICKLE_MAGIC = b"PK\x03\x04", b"\x80"
 

@@ -1,8 +1,10 @@
 """Turn a finished training run into shipped named weights, with the record of how.
 
-    python scripts/ship_default_weights.py runs/rdn_builtin/checkpoints/last.ckpt --output-dir runs/rdn_builtin/ship
+    python scripts/ship_default_weights.py runs/rdn_builtin/checkpoints/last.ckpt --output-dir runs/rdn_builtin/ship \
+        --recipe "rdn-kornia fit --config conf/rdn_builtin.yaml"
     python scripts/ship_default_weights.py runs/rdn_realphoto/checkpoints/<best>.ckpt --name realphoto \
-        --realphoto-root data/realphoto --output-dir runs/rdn_realphoto/ship
+        --realphoto-root data/realphoto --output-dir runs/rdn_realphoto/ship \
+        --recipe "rdn-kornia corpus data/corpus && rdn-kornia fit --config conf/rdn_realphoto.yaml"
 
 1. Runs the built-in benchmark (``rdn-kornia evaluate --dataset builtin``, default settings) for the checkpoint
    through the default pipeline (RDNMatcher), through grid + mutual NN with and without refinement, a randomly
@@ -11,8 +13,9 @@
    do not depend on the weights and take long: run them apart). Writes ``benchmark.md`` (the tables the README
    quotes, viewpoint and illumination apart). Existing outputs are refused unless ``--overwrite``.
 2. Exports the network to ``rdn_kornia/pretrained/rdn_<name>.pt`` (refusing to replace it without
-   ``--overwrite``) with the run's config, the commit, steps, training time, the benchmark numbers and the MMA@3 of
-   five fixed reference pairs, and the same record as ``rdn_<name>.json`` beside it.
+   ``--overwrite``) with the run's config, the ``--recipe`` that reproduces it, the commit, steps, training time,
+   the benchmark numbers and the MMA@3 of five fixed reference pairs, and the same record as ``rdn_<name>.json``
+   beside it.
 """
 
 from __future__ import annotations
@@ -50,6 +53,7 @@ def main() -> None:
     parser.add_argument("--name", choices=sorted(PRETRAINED), default="builtin", help="the shipped weights to write")
     parser.add_argument("--realphoto-root", type=Path, help="also run the real-photo benchmark written there")
     parser.add_argument("--realphoto-methods", nargs="+", default=["rdn"], help="RDN methods on the real-photo one")
+    parser.add_argument("--recipe", required=True, help="the commands that reproduce the run, for the record")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
     args.weights = PRETRAINED[args.name]
@@ -107,6 +111,7 @@ def main() -> None:
     reference = reference_pair_accuracy(RDNFeature.from_pretrained(args.checkpoint))
     metadata = {
         "config": config.read_text() if config else None,
+        "recipe": args.recipe,
         "commit": subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip(),
         "checkpoint": str(args.checkpoint),
         "benchmark": tables,

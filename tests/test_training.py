@@ -91,8 +91,8 @@ def test_fine_tuning_a_wider_fen_starts_at_the_narrow_weights_function():
     from rdn_kornia.weights import load_rdn
 
     torch.manual_seed(0)
-    module = RDNTraining(mchan=2, lattice=True, init_weights="realphoto").eval()
-    shipped = load_rdn("realphoto").eval()
+    module = RDNTraining(mchan=2, lattice=True, init_weights="realphoto_m1").eval()
+    shipped = load_rdn("realphoto_m1").eval()
     assert module.rdn.fen.ops[0].weight.shape[0] == 2 * shipped.fen.ops[0].weight.shape[0]
     hffm, shipped_hffm = module.rdn.hffm.state_dict(), shipped.hffm.state_dict()
     assert all(torch.equal(hffm[key], value) for key, value in shipped_hffm.items())  # HFFM as it was

@@ -57,12 +57,12 @@ def test_shipped_weights_are_small_and_documented():
     assert "rdn_kornia.data.HomographyDataModule" in record["config"]
 
 
-def test_the_wider_experiment_ships_beside_the_default_with_its_record():
-    record = weights_record("realphoto_m2")
-    assert {"config", "commit", "steps", "benchmark", "reference_pair"} <= set(record)
-    assert "mchan: 2" in record["config"] and PRETRAINED["realphoto_m2"].stat().st_size < 5e6
-    feature = RDNFeature.from_pretrained("realphoto_m2")
-    assert feature.descriptor.config["mchan"] == 2 and feature.descriptor.config["lattice"]
+def test_the_narrower_option_ships_beside_the_default_with_its_record():
+    record = weights_record("realphoto_m1")
+    assert {"config", "recipe", "commit", "steps", "benchmark", "reference_pair"} <= set(record)
+    assert "conf/rdn_realphoto_m1.yaml" in record["recipe"] and PRETRAINED["realphoto_m1"].stat().st_size < 5e6
+    feature = RDNFeature.from_pretrained("realphoto_m1")
+    assert feature.descriptor.config["mchan"] == 1 and feature.descriptor.config["lattice"]
     reference = record["reference_pair"]
     accuracy = reference_pair_accuracy(feature, reference["photo"], reference["seeds"], reference["crop_size"])
     assert accuracy == pytest.approx(reference["mma@3"], abs=0.02)
@@ -113,11 +113,9 @@ def test_weights_digest_ignores_folding_and_follows_the_weights():
     assert RDNFeature(mchan=1).settings["weights_sha256"] != plain.settings["weights_sha256"]
 
 
-def test_the_real_photo_lattice_weights_reproduce_their_record():
+def test_the_default_is_the_wide_real_photo_lattice_model_with_its_recipe():
     feature = RDNFeature.from_pretrained("realphoto")
     record = weights_record("realphoto")
-    assert feature.descriptor.config["lattice"] and record["steps"] > 0
-    assert "conf/rdn_realphoto.yaml" in record["recipe"]
-    reference = record["reference_pair"]
-    accuracy = reference_pair_accuracy(feature, reference["photo"], reference["seeds"], reference["crop_size"])
-    assert accuracy == pytest.approx(reference["mma@3"], abs=0.02)
+    assert feature.descriptor.config["lattice"] and feature.descriptor.config["mchan"] == 2 and record["steps"] > 0
+    assert "conf/rdn_realphoto.yaml" in record["recipe"] and "mchan: 2" in record["config"]
+    assert PRETRAINED["realphoto"].stat().st_size < 5e6

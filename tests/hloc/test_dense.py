@@ -164,7 +164,8 @@ def test_matches_reproduce_rdnmatchers_sub_pixel_pairs(images, tmp_path, matcher
     tolerance = 0.5
     features, matches = dense(images, tmp_path / "out", "view.png shifted.png\n", matcher, max_size=max_size)
     keypoints0, keypoints1, confidence = rdn_matches(matcher, images, "view.png", "shifted.png", max_size)
-    assert np.abs(np.median(keypoints1 - keypoints0, axis=0) - SHIFT).max() < 1.0  # follows the shift (its
+    pixel = 1.0 if max_size is None else 128 / max_size  # one pixel of the image RDNMatcher saw, in original pixels
+    assert np.abs(np.median(keypoints1 - keypoints0, axis=0) - SHIFT).max() < pixel  # follows the shift (its
     # accuracy is tests/test_matcher.py's subject; here the files must reproduce whatever RDNMatcher gives)
     feats = read(features)
     np.testing.assert_allclose(feats["view.png"]["keypoints"], keypoints0, rtol=0, atol=1e-4)  # grid: all distinct
