@@ -8,7 +8,8 @@
 
 1. Runs the built-in benchmark (``rdn-kornia evaluate --dataset builtin``, default settings) for the checkpoint
    through the default pipeline (RDNMatcher), through grid + mutual NN with and without refinement, a randomly
-   initialised RDN of the same width, XFeat, kornia SIFTFeature and the grid + DenseSIFT baseline; with
+   initialised RDN of the same width, XFeat, kornia SIFTFeature and the grid + DenseSIFT baseline (or only the
+   ``--builtin-methods``; the baselines do not depend on the weights); with
    ``--realphoto-root``, also the real-photo benchmark for ``--realphoto-methods`` of the checkpoint (its baselines
    do not depend on the weights and take long: run them apart). Writes ``benchmark.md`` (the tables the README
    quotes, viewpoint and illumination apart). Existing outputs are refused unless ``--overwrite``.
@@ -32,6 +33,11 @@ from rdn_kornia.feature import GRID_STRIDE, MAX_KEYPOINTS
 from rdn_kornia.weights import PRETRAINED, export_checkpoint, load_rdn, weights_record
 
 SPLITS = ("v", "i", "all")
+LABELS = {
+    "rdn": "RDN (trained), RDNMatcher", "rdn_mnn": "RDN (trained), grid + mutual NN",
+    "rdn_refined": "RDN (trained), grid + mutual NN + refinement", "xfeat": "XFeat",
+    "kornia_sift": "kornia SIFTFeature", "grid_densesift": "grid + DenseSIFT",
+}  # fmt: skip
 
 
 def row(summary: dict, split: str) -> dict[str, float]:
@@ -51,6 +57,9 @@ def main() -> None:
     parser.add_argument("--output-dir", type=Path, required=True, help="benchmark outputs")
     parser.add_argument("--benchmark-root", type=Path, default=Path("data/builtin_benchmark"))
     parser.add_argument("--name", choices=sorted(PRETRAINED), default="builtin", help="the shipped weights to write")
+    parser.add_argument(
+        "--builtin-methods", nargs="+", default=list(LABELS), choices=list(LABELS), help="methods on the built-in one"
+    )
     parser.add_argument("--realphoto-root", type=Path, help="also run the real-photo benchmark written there")
     parser.add_argument("--realphoto-methods", nargs="+", default=["rdn"], help="RDN methods on the real-photo one")
     parser.add_argument("--recipe", required=True, help="the commands that reproduce the run, for the record")
@@ -61,11 +70,7 @@ def main() -> None:
     if args.weights.exists() and not args.overwrite:  # before the benchmark, not after it
         raise SystemExit(f"{args.weights} exists; pass --overwrite to replace it")
     mchan = load_rdn(args.checkpoint).config["mchan"]
-    labels = {
-        "rdn": "RDN (trained), RDNMatcher", "rdn_mnn": "RDN (trained), grid + mutual NN",
-        "rdn_refined": "RDN (trained), grid + mutual NN + refinement", "xfeat": "XFeat",
-        "kornia_sift": "kornia SIFTFeature", "grid_densesift": "grid + DenseSIFT",
-    }  # fmt: skip
+    labels = {method: LABELS[method] for method in args.builtin_methods}
     builtin = ["--dataset", "builtin", "--root", str(args.benchmark_root)]
     runs = {  # (benchmark, output folder): (label of each method, evaluate arguments)
         ("builtin", "trained"): (labels, [*builtin, "--method", *labels, "--weights", str(args.checkpoint)]),
@@ -76,7 +81,7 @@ def main() -> None:
     }  # fmt: skip
     if args.realphoto_root is not None:
         runs["realphoto", "realphoto"] = (
-            {method: labels[method] for method in args.realphoto_methods},
+            {method: LABELS[method] for method in args.realphoto_methods},
             ["--dataset", "realphoto", "--root", str(args.realphoto_root), "--method", *args.realphoto_methods,
              "--weights", str(args.checkpoint)],
         )  # fmt: skip
