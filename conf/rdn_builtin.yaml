@@ -1,4 +1,4 @@
-# The shipped default model: the whole network from scratch on the built-in scikit-image photos, sized to finish on
+# The "builtin" weights: the whole network from scratch on the built-in scikit-image photos, sized to finish on
 # 2 CPU cores in under an hour (viewpoint, rotation up to 30 degrees, scale 0.7-1.4 and illumination change).
 #   rdn-kornia fit --config conf/rdn_builtin.yaml
 # Why these sizes (benchmarks/training_step.py on 2 cores, numbers in benchmarks/RESULTS.md): mchan=1 steps faster

@@ -2,16 +2,20 @@
 # (conf/rdn_realphoto_m1.yaml) with FEN widened to mchan 2 (twice the channels of every hidden layer; widen_fen
 # starts it at the same function, so training begins where the narrow model is), fine-tuned with the same warps on
 # the real-photo corpus's train-split photographs. Build the corpus first (rdn-kornia corpus data/corpus, about
-# 7 minutes), then
+# 7 minutes), then two stages (their commands are in the weights' record, rdn_kornia/pretrained/rdn_realphoto.json):
 #   rdn-kornia fit --config conf/rdn_realphoto.yaml
-# 2 h 52 min on one CPU thread. The shipped weights ran 1,200 steps with max_time 1:25 and were resumed with
+#   rdn-kornia fit --config conf/rdn_realphoto.yaml --model.init_weights <best .ckpt of the first> \
+#       --optimizer.init_args.lr 2.5e-4 --trainer.max_time 00:01:36:00 --trainer.default_root_dir runs/rdn_realphoto_long
+# The first stage's best checkpoint (1,200 steps, 1 h 7 min on one thread beside another run) was the default of
+# stop 13; the second starts from its weights (a fresh optimizer) at half the learning rate, where StepLR would have
+# taken the first at epoch 15. A stage stopped early resumes with
 #   rdn-kornia fit --config conf/rdn_realphoto.yaml --ckpt_path <run>/checkpoints/last.ckpt
 # (the Timer resumes with the checkpoint, so max_time is the total).
 trainer:
   default_root_dir: runs/rdn_realphoto
   devices: 1
   max_epochs: 1000
-  max_time: "00:02:52:00"
+  max_time: "00:01:25:00"
   log_every_n_steps: 20
 optimizer:
   class_path: torch.optim.Adam
