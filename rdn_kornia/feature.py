@@ -328,9 +328,9 @@ class RDNFeature(LocalFeature):
         Args:
             weights: a shipped name (``"realphoto"``) or the path of a checkpoint written by this library.
             optimize: fold BatchNorm and use channels-last memory (inference only; same descriptors, faster).
-            bf16: bfloat16 autocast; by default where the CPU has native bf16 (:func:`native_bf16`): faster there
-                (``benchmarks/RESULTS.md``), with the same benchmark results to about 0.005; ``False`` gives float32 descriptors on every machine
-                (see :class:`RDNDescriptor`).
+            bf16: bfloat16 autocast; by default where the CPU has native bf16 (:func:`native_bf16`): faster there,
+                with the same benchmark MMA to 0.001 (``benchmarks/RESULTS.md``); ``False`` gives float32 descriptors
+                on every machine (see :class:`RDNDescriptor`).
             compile: with ``optimize``, also compile FEN.
             detector_kwargs: ``stride``, ``border``, ``max_keypoints`` of the grid.
         """

@@ -63,14 +63,12 @@ def test_the_narrower_option_ships_beside_the_default_with_its_record():
     assert "conf/rdn_realphoto_m1.yaml" in record["recipe"] and PRETRAINED["realphoto_m1"].stat().st_size < 5e6
     feature = RDNFeature.from_pretrained("realphoto_m1")
     assert feature.descriptor.config["mchan"] == 1 and feature.descriptor.config["lattice"]
-    reference = record["reference_pair"]
-    accuracy = reference_pair_accuracy(feature, reference["photo"], reference["seeds"], reference["crop_size"])
-    assert accuracy == pytest.approx(reference["mma@3"], abs=0.02)
 
 
-def test_shipped_weights_reproduce_their_recorded_accuracy():
-    feature = RDNFeature.from_pretrained()
-    reference = weights_record()["reference_pair"]
+@pytest.mark.parametrize("name", [DEFAULT_WEIGHTS, "realphoto_m1"])
+def test_shipped_weights_reproduce_their_recorded_accuracy(name):
+    feature = RDNFeature.from_pretrained(name)
+    reference = weights_record(name)["reference_pair"]
     accuracy = reference_pair_accuracy(feature, reference["photo"], reference["seeds"], reference["crop_size"])
     assert accuracy == pytest.approx(reference["mma@3"], abs=0.02)
     # and they are far from an untrained network of the same width
