@@ -155,6 +155,18 @@ def _add_matcher_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         help="RDNMatcher drops matches of a larger descriptor distance (default: keep all; more precise, fewer)",
     )
+    group.add_argument(
+        "--max-residual",
+        type=_float_or_none,
+        default=1.0,
+        help="RDNMatcher keeps a refined match within this many pixels of the affine fit to its neighbours' matches "
+        "('none': keep all; default 1.0)",
+    )
+
+
+def _float_or_none(text: str) -> float | None:
+    """A float, or ``None`` for ``none``: an option whose default is on and can be turned off."""
+    return None if text.lower() == "none" else float(text)
 
 
 def _add_output_arguments(
@@ -172,7 +184,13 @@ def _pair_matcher(feature: torch.nn.Module, args: argparse.Namespace) -> torch.n
     from .matcher import RDNMatcher
 
     coarse = descriptor_matcher(args.matcher, args.threshold)
-    return RDNMatcher(feature, coarse, refine_radius=args.refine_radius, max_distance=args.max_distance)
+    return RDNMatcher(
+        feature,
+        coarse,
+        refine_radius=args.refine_radius,
+        max_distance=args.max_distance,
+        max_residual=args.max_residual,
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -243,7 +261,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     for method in dict.fromkeys(args.method):
         feature = options.build(method)
         matcher = descriptor_matcher(args.matcher, args.threshold)
-        pair_matcher = build_pair_matcher(method, feature, matcher, args.refine_radius, args.max_distance)
+        pair_matcher = build_pair_matcher(
+            method, feature, matcher, args.refine_radius, args.max_distance, args.max_residual
+        )
         methods[method] = (pair_matcher, build_refiner(method, feature))
     pairs = _benchmark(args, options.max_size)
     run = {
@@ -252,6 +272,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         "matcher": {"mode": args.matcher, "threshold": methods[next(iter(methods))][0].matcher.th},
         "refine_radius": args.refine_radius,
         "max_distance": args.max_distance,
+        "max_residual": args.max_residual,
         "max_size": options.max_size,
         "max_pairs": args.max_pairs,
         "stride": options.stride,

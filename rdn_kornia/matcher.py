@@ -17,7 +17,12 @@ Grid keypoints let matching use the grid's structure instead of all-pairs distan
    grids wider than stride 4 (or with ``refine_radius``) then by one through the pixels of a small window around
    that (:class:`~rdn_kornia.refinement.GridMatchRefiner`'s peak fit, reusing image 1's encoded maps; it needs FEN
    at every pixel of image 1: on a stride-4 grid about 1.5-3x the pair's time for 0.02-0.03 more viewpoint MMA@1,
-   see ``benchmarks/RESULTS.md``).
+   see ``benchmarks/RESULTS.md``);
+4. checked: a refined match is kept when its image-1 point lies within ``max_residual`` pixels of where an affine
+   map, fitted by least squares to the matches of the image-0 grid points around it, puts it (refitted once without
+   the neighbours that miss by more than :data:`SUPPORT_GATE` pixels), the neighbourhood consensus of GMS or
+   LoFTR's fine stage: on the real-photo benchmark 1 px raises viewpoint MMA@1 / 3 from 0.495 / 0.780 to about
+   0.67 / 0.89 and keeps about 80 % of the correct matches (``benchmarks/RESULTS.md``).
 """
 
 from __future__ import annotations
@@ -32,10 +37,12 @@ from .feature import GRID_STRIDE, RDNFeature
 from .matching import descriptor_matcher
 from .refinement import parabola_offset, window_peaks
 
-__all__ = ["RDNMatcher"]
+__all__ = ["RDNMatcher", "affine_residuals"]
 
 MAX_ZOOM = 4.0  # the most a block's similarity may zoom, up or down (bounds the guided windows)
 GUIDANCE = "similarity"  # the guided stage's model of a block's motion, recorded in stored settings
+SUPPORT_GATE = 3.0  # pixels: neighbours whose first fit misses them by more are left out of the second
+MIN_SUPPORT = 6  # a match with fewer matched neighbours is not kept by the check
 
 
 class RDNMatcher(nn.Module):
@@ -61,6 +68,10 @@ class RDNMatcher(nn.Module):
             built-in benchmark's viewpoint pairs 0.8 raises MMA@3 from 0.856 to 0.898 but keeps 73 % of the correct
             matches, covers less of the image (0.75 against 0.91) and lowers homography accuracy at 1 px from 0.80
             to 0.67.
+        max_residual: keep a refined match only where its image-1 point lies within this many pixels of where the
+            affine fit to the matches of the ``(2 r + 1) x (2 r + 1)`` image-0 grid points around it puts it (``r =
+            consistency_radius``); ``None`` keeps them all. Refined matches only: grid matches stay unchecked.
+        consistency_radius: the half-side ``r``, in grid points, of the neighbourhood of that fit.
         chunk_size: blocks matched, and matches refined, at once (bounds the memory).
 
     Shape:
@@ -86,6 +97,8 @@ class RDNMatcher(nn.Module):
         refine_radius: int | None = None,
         offset_head: bool = True,
         max_distance: float | None = None,
+        max_residual: float | None = 1.0,
+        consistency_radius: int = 3,
         chunk_size: int = 256,
     ) -> None:
         super().__init__()
@@ -94,6 +107,7 @@ class RDNMatcher(nn.Module):
             ("radius", radius, 0),
             ("neighbours", neighbours, 1),
             ("refine_radius", 0 if refine_radius is None else refine_radius, 0),
+            ("consistency_radius", consistency_radius, 1),
         ):
             if value < low:
                 raise ValueError(f"RDNMatcher {name} must be >= {low}, got {value}")
@@ -104,7 +118,9 @@ class RDNMatcher(nn.Module):
         if max_distance is not None and not 0 < max_distance <= 2:
             raise ValueError(f"RDNMatcher max_distance must be in (0, 2] (unit descriptors) or None: {max_distance}")
         self.cell, self.radius, self.neighbours, self.chunk_size = cell, radius, neighbours, chunk_size
-        self.max_distance = max_distance
+        if max_residual is not None and not max_residual > 0:
+            raise ValueError(f"RDNMatcher max_residual must be > 0 pixels or None: {max_residual}")
+        self.max_distance, self.max_residual, self.consistency_radius = max_distance, max_residual, consistency_radius
 
     @torch.inference_mode()
     def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -146,6 +162,9 @@ class RDNMatcher(nn.Module):
         if self.refine and len(index0):
             flat0 = descriptors0.flatten(0, 1)
             keypoints1 = self._refine(maps1, flat0, index0, similarity, descriptors1, points1, index1, radius)
+            if self.max_residual is not None:
+                kept = affine_residuals(points0, index0, keypoints1, self.consistency_radius) <= self.max_residual
+                keypoints0, keypoints1, similarity = keypoints0[kept], keypoints1[kept], similarity[kept]
         confidence = 1 - (2 - 2 * similarity).clamp(min=0).sqrt()
         return keypoints0.to(image0.dtype), keypoints1.to(image0.dtype), confidence.to(image0.dtype)
 
@@ -300,6 +319,45 @@ class RDNMatcher(nn.Module):
         return laf_from_center_scale_ori(
             centres, centres.new_full((*centres.shape[:2], 1, 1), scale), centres.new_zeros(*centres.shape[:2], 1)
         )
+
+
+def affine_residuals(
+    points0: torch.Tensor, index0: torch.Tensor, keypoints1: torch.Tensor, radius: int
+) -> torch.Tensor:
+    """How far, in pixels :math:`(M,)`, each match's image-1 point :math:`(M, 2)` lies from where an affine map fitted
+    to the other matches of the ``(2 radius + 1)^2`` image-0 grid points around it puts it (refitted once without the
+    neighbours whose own residual exceeds :data:`SUPPORT_GATE`); ``inf`` with fewer than :data:`MIN_SUPPORT` of them.
+
+    ``index0`` :math:`(M,)` holds the matches' flat indices into the image-0 grid ``points0`` :math:`(R, C, 2)`, each
+    at most once."""
+    (rows, cols), size = points0.shape[:2], 2 * radius + 1
+    dtype, device = keypoints1.dtype, keypoints1.device
+
+    def around(values: torch.Tensor) -> torch.Tensor:
+        """The values :math:`(R C, K)` of each match's neighbourhood :math:`(M, size^2, K)` (zero off the grid)."""
+        grid = values.T.reshape(1, -1, rows, cols)
+        windows = F.unfold(grid, size, padding=radius)[0].view(values.shape[1], size * size, -1)
+        return windows[..., index0].permute(2, 1, 0)
+
+    def scattered(values: torch.Tensor) -> torch.Tensor:
+        """Per-match values :math:`(M, K)` on the whole grid :math:`(R C, K)`, zero where nothing matched."""
+        return values.new_zeros(rows * cols, values.shape[1]).index_copy_(0, index0, values)
+
+    flat0 = points0.reshape(-1, 2).to(dtype)
+    offsets = around(flat0) - flat0[index0, None]  # (M, n, 2) image-0 neighbours about the match
+    design = F.pad(offsets, (0, 1), value=1.0)  # (M, n, 3): the fit's value at offset 0 is its shift
+    targets = around(scattered(F.pad(keypoints1, (0, 1), value=1.0)))  # (M, n, 3): image-1 point, 1 where matched
+    support = targets[..., 2].clone()
+    support[:, size * size // 2] = 0  # not the match itself
+    ridge = 1e-3 * torch.eye(3, dtype=dtype, device=device)  # defined where the neighbours are collinear
+    residuals = None
+    for _ in range(2):
+        if residuals is not None:
+            support = support * (around(scattered(residuals[:, None]))[..., 0] <= SUPPORT_GATE)
+        weighted = design * support[..., None]
+        fit = torch.linalg.solve(weighted.mT @ design + ridge, weighted.mT @ targets[..., :2])  # (M, 3, 2)
+        residuals = (keypoints1 - fit[:, 2]).norm(dim=-1).masked_fill(support.sum(-1) < MIN_SUPPORT, float("inf"))
+    return residuals
 
 
 def _similarity(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:

@@ -6,7 +6,7 @@ import torch.nn.functional as F
 
 from rdn_kornia import RDNFeature
 from rdn_kornia.geometry import grid_points
-from rdn_kornia.matcher import RDNMatcher
+from rdn_kornia.matcher import MIN_SUPPORT, RDNMatcher, affine_residuals
 
 SUBPIXEL_SHIFT = torch.tensor([2.6, 1.3])  # off the stride-4 grid in x and y
 
@@ -159,7 +159,7 @@ def test_refined_positions_on_a_known_subpixel_shift(photo, shipped_feature):
     # the stated errors: the default grid parabola halves the grid's median error (0.67 px measured); the pixel
     # window (refine_radius=1) has a median under half a pixel and 80 % within one pixel (0.38 px, 89 % measured)
     for refine_radius, median, within_1px in ((0, 0.8, 0.6), (1, 0.5, 0.8)):
-        refined = RDNMatcher(shipped_feature, refine_radius=refine_radius)(pair)
+        refined = RDNMatcher(shipped_feature, refine_radius=refine_radius, max_residual=None)(pair)
         assert torch.equal(grid["keypoints0"], refined["keypoints0"])
         errors = (refined["keypoints1"] - refined["keypoints0"] - SUBPIXEL_SHIFT).norm(dim=-1)[near]
         assert errors.median() < min(median, 0.5 * grid_errors[near].median())
@@ -172,7 +172,8 @@ def test_refined_positions_under_rotation_and_zoom(photo, shipped_feature, angle
     below 0.8x the grid's (measured 0.68 / 1.32 / 0.90 px against the grid's 1.51 / 1.69 / 1.26)."""
     image0, image1, homography = rotated_and_zoomed(photo, angle, zoom)
     pair = {"image0": image0, "image1": image1}
-    grid, refined = RDNMatcher(shipped_feature, refine=False)(pair), RDNMatcher(shipped_feature)(pair)
+    grid = RDNMatcher(shipped_feature, refine=False)(pair)
+    refined = RDNMatcher(shipped_feature, max_residual=None)(pair)
     truth = kornia.geometry.transform_points(homography[None], grid["keypoints0"][None])[0]
     grid_errors = (grid["keypoints1"] - truth).norm(dim=-1)
     near = grid_errors < 3.0
@@ -238,7 +239,7 @@ def test_offset_head_moves_matches_and_needs_no_dense_encoding(tmp_path, photo, 
     monkeypatch.setattr(
         feature.descriptor, "encode", lambda im, dense=False: dense_calls.append(dense) or encode(im, dense)
     )
-    grid, moved = RDNMatcher(feature, refine=False), RDNMatcher(feature)
+    grid, moved = RDNMatcher(feature, refine=False), RDNMatcher(feature, max_residual=None)
     plain, refined = grid({"image0": image, "image1": image}), moved({"image0": image, "image1": image})
     assert not any(dense_calls)  # FEN on the stride-4 grid only, even for refinement
     parabola = RDNMatcher(feature, offset_head=False)({"image0": image, "image1": image})
@@ -260,13 +261,56 @@ def test_refine_without_an_offset_head_says_so(random_feature):
 def test_max_distance_drops_the_matches_of_larger_descriptor_distance(photo, shipped_feature):
     image0, image1, _ = rotated_and_zoomed(photo, 20.0, 1.2)
     pair = {"image0": image0, "image1": image1}
-    every, bounded = RDNMatcher(shipped_feature)(pair), RDNMatcher(shipped_feature, max_distance=0.8)(pair)
+    every = RDNMatcher(shipped_feature, max_residual=None)(pair)
+    bounded = RDNMatcher(shipped_feature, max_distance=0.8, max_residual=None)(pair)
     kept = 1 - every["confidence"] <= 0.8
     assert 0 < kept.sum() < len(kept)  # the bound cuts this pair's matches
     for key in ("keypoints0", "keypoints1", "confidence"):
         torch.testing.assert_close(bounded[key], every[key][kept])
     with pytest.raises(ValueError, match="max_distance"):
         RDNMatcher(shipped_feature, max_distance=0.0)
+
+
+def test_affine_residuals_on_a_known_affine_field():
+    points0 = grid_points(40, 48, 4).reshape(10, 12, 2)
+    matrix, shift = torch.tensor([[1.2, 0.3], [-0.2, 0.9]]), torch.tensor([5.0, -3.0])
+    index0 = torch.cat([torch.arange(0, 60), torch.arange(61, 120)])  # grid point 60 unmatched
+    keypoints1 = points0.reshape(-1, 2)[index0] @ matrix.T + shift
+    outlier = int((index0 == 50).nonzero())
+    keypoints1[outlier] += torch.tensor([4.0, 0.0])
+    residuals = affine_residuals(points0, index0, keypoints1, radius=3)
+    torch.testing.assert_close(residuals[outlier], torch.tensor(4.0), atol=0.01, rtol=0)
+    assert residuals[torch.arange(len(index0)) != outlier].max() < 0.05  # the refit leaves the outlier out
+    # a match with fewer than MIN_SUPPORT matched neighbours (here at most 2 of a 3 x 3 window) is not supported
+    assert MIN_SUPPORT > 2
+    sparse = torch.tensor([0, 1, 2, 3, 4, 5, 119])
+    lonely = affine_residuals(points0, sparse, points0.reshape(-1, 2)[sparse] @ matrix.T + shift, radius=1)
+    assert lonely.isinf().all()
+
+
+def test_max_residual_keeps_the_matches_consistent_with_their_neighbours(photo, shipped_feature):
+    image0, image1, homography = rotated_and_zoomed(photo, 20.0, 1.2)
+    pair = {"image0": image0, "image1": image1}
+    every, checked = RDNMatcher(shipped_feature, max_residual=None)(pair), RDNMatcher(shipped_feature)(pair)
+    matcher = RDNMatcher(shipped_feature)
+    points0 = matcher.grid(image0)
+    index0 = ((every["keypoints0"] - points0[0, 0]) / (points0[1, 1] - points0[0, 0])).round().long()
+    index0 = index0[:, 1] * points0.shape[1] + index0[:, 0]
+    kept = affine_residuals(points0, index0, every["keypoints1"], matcher.consistency_radius) <= 1.0
+    assert 0.5 < kept.float().mean() < 1  # the check drops some of this pair's matches, keeps most
+    for key in ("keypoints0", "keypoints1", "confidence"):
+        torch.testing.assert_close(checked[key], every[key][kept])
+
+    def within_1px(out: dict) -> float:
+        truth = kornia.geometry.transform_points(homography[None], out["keypoints0"][None])[0]
+        return float(((out["keypoints1"] - truth).norm(dim=-1) <= 1).float().mean())
+
+    assert within_1px(checked) > within_1px(every) + 0.05
+    for bad in (0.0, -1.0):
+        with pytest.raises(ValueError, match="max_residual"):
+            RDNMatcher(shipped_feature, max_residual=bad)
+    with pytest.raises(ValueError, match="consistency_radius"):
+        RDNMatcher(shipped_feature, consistency_radius=0)
 
 
 def test_the_pixel_window_is_the_default_on_grids_wider_than_stride_4(random_feature):

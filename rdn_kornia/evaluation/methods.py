@@ -191,12 +191,15 @@ def build_pair_matcher(
     matcher: DescriptorMatcher,
     refine_radius: int | None = None,
     max_distance: float | None = None,
+    max_residual: float | None = 1.0,
 ) -> nn.Module:
     """What ``method`` matches a pair with: :class:`~rdn_kornia.matcher.RDNMatcher` for ``rdn`` (``matcher`` in its
-    coarse stage, ``refine_radius`` its pixel window, ``max_distance`` its match filter), else
+    coarse stage, ``refine_radius`` its pixel window, ``max_distance`` and ``max_residual`` its match filters), else
     ``LocalFeatureMatcher(feature, matcher)``."""
     if method == "rdn":
-        return RDNMatcher(feature, matcher, refine_radius=refine_radius, max_distance=max_distance)
+        return RDNMatcher(
+            feature, matcher, refine_radius=refine_radius, max_distance=max_distance, max_residual=max_residual
+        )
     return LocalFeatureMatcher(feature, matcher)
 
 

@@ -173,6 +173,8 @@ def _matcher_settings(matcher: RDNMatcher) -> dict[str, Any]:
         "refine_radius": matcher.refine_radius,
         "offset_head": matcher.offset_head,
         "max_distance": matcher.max_distance,
+        "max_residual": matcher.max_residual,
+        "consistency_radius": matcher.consistency_radius,
     }
 
 

@@ -222,11 +222,13 @@ def test_command_line_writes_both_and_names_bad_input(images, tmp_path, capsys):
     command = ["match-dense", "--image-dir", str(images), "--pairs", str(pairs), "--features", str(features)]
     command += ["--matches", str(matches), "--random-init", "1", "--stride", "8", "--device", "cpu"]
     command += ["--no-bf16"]  # random weights' descriptors are nearly equal: bfloat16 scores would tie them
+    command += ["--max-residual", "none"]  # and their matches too noisy for the neighbours' check
     assert main(command + ["--merge-tolerance", "0.25"]) == 0
     found, _ = hloc_matches(matches, "a.png", "b.png")
     assert len(found) > 20 and len(read(features)["a.png"]["keypoints"]) <= 16 * 12
     with h5py.File(matches, "r") as file:
-        assert '"merge_tolerance": 0.25' in file.attrs[SETTINGS_ATTR]
+        settings = file.attrs[SETTINGS_ATTR]
+        assert '"merge_tolerance": 0.25' in settings and '"max_residual": null' in settings
     pairs.write_text("a.png nowhere.png\n")
     capsys.readouterr()
     assert main(command) == 2
