@@ -328,36 +328,39 @@ def affine_residuals(
     to the other matches of the ``(2 radius + 1)^2`` image-0 grid points around it puts it (refitted once without the
     neighbours whose own residual exceeds :data:`SUPPORT_GATE`); ``inf`` with fewer than :data:`MIN_SUPPORT` of them.
 
-    ``index0`` :math:`(M,)` holds the matches' flat indices into the image-0 grid ``points0`` :math:`(R, C, 2)`, each
-    at most once."""
-    (rows, cols), size = points0.shape[:2], 2 * radius + 1
-    dtype, device = keypoints1.dtype, keypoints1.device
-
-    def around(values: torch.Tensor) -> torch.Tensor:
-        """The values :math:`(R C, K)` of each match's neighbourhood :math:`(M, size^2, K)` (zero off the grid)."""
-        grid = values.T.reshape(1, -1, rows, cols)
-        windows = F.unfold(grid, size, padding=radius)[0].view(values.shape[1], size * size, -1)
-        return windows[..., index0].permute(2, 1, 0)
-
-    def scattered(values: torch.Tensor) -> torch.Tensor:
-        """Per-match values :math:`(M, K)` on the whole grid :math:`(R C, K)`, zero where nothing matched."""
-        return values.new_zeros(rows * cols, values.shape[1]).index_copy_(0, index0, values)
-
-    flat0 = points0.reshape(-1, 2).to(dtype)
-    offsets = around(flat0) - flat0[index0, None]  # (M, n, 2) image-0 neighbours about the match
-    design = F.pad(offsets, (0, 1), value=1.0)  # (M, n, 3): the fit's value at offset 0 is its shift
-    targets = around(scattered(F.pad(keypoints1, (0, 1), value=1.0)))  # (M, n, 3): image-1 point, 1 where matched
-    support = targets[..., 2].clone()
-    support[:, size * size // 2] = 0  # not the match itself
-    ridge = 1e-3 * torch.eye(3, dtype=dtype, device=device)  # defined where the neighbours are collinear
+    ``index0`` :math:`(M,)` holds the matches' flat indices into the regular image-0 grid ``points0`` :math:`(R, C, 2)`,
+    each at most once. The least-squares sums of every grid point are convolutions of the matched grid with fixed
+    kernels, so the check costs a few small convolutions, not a solve per match."""
+    rows, cols = points0.shape[:2]
+    steps = torch.arange(-radius, radius + 1, dtype=torch.float32, device=keypoints1.device)
+    dy, dx = torch.meshgrid(steps, steps, indexing="ij")  # neighbour offsets in grid steps: the fit's value at the
+    one = torch.ones_like(dx)  # match is the same in any units
+    one[radius, radius] = 0  # the match itself is not fitted
+    moments = torch.stack([one, dx, dy, dx * dx, dx * dy, dy * dy])[:, None]  # (6, 1, size, size)
+    # displacements, not positions, keep the sums small
+    moved = (keypoints1.float() - points0.reshape(-1, 2)[index0].float()).T  # (2, M)
+    matched = torch.zeros(rows * cols, device=keypoints1.device)
+    matched[index0] = 1.0
     residuals = None
     for _ in range(2):
+        weights = matched.clone()
         if residuals is not None:
-            support = support * (around(scattered(residuals[:, None]))[..., 0] <= SUPPORT_GATE)
-        weighted = design * support[..., None]
-        fit = torch.linalg.solve(weighted.mT @ design + ridge, weighted.mT @ targets[..., :2])  # (M, 3, 2)
-        residuals = (keypoints1 - fit[:, 2]).norm(dim=-1).masked_fill(support.sum(-1) < MIN_SUPPORT, float("inf"))
-    return residuals
+            weights[index0] = (residuals <= SUPPORT_GATE).float()
+        grids = torch.cat([weights[None], weights[None] * _scattered(moved, index0, rows * cols)])
+        sums = F.conv2d(grids.view(3, 1, rows, cols), moments, padding=radius).view(3, 6, -1)[..., index0]
+        total, sx, sy, sxx, sxy, syy = sums[0]  # (M,) each, the normal matrix [[sxx, sxy, sx], [sxy, syy, sy], ...]
+        # the fit's shift, the last row of the inverse normal matrix times the right-hand side (cofactors)
+        c_x, c_y, c_1 = sxy * sy - syy * sx, sxy * sx - sxx * sy, sxx * syy - sxy * sxy
+        det = sxx * (syy * total - sy * sy) + sxy * (sy * sx - sxy * total) + sx * c_x
+        shift = (c_x * sums[1:, 1] + c_y * sums[1:, 2] + c_1 * sums[1:, 0]) / det  # (2, M)
+        residuals = (moved - shift).norm(dim=0)
+        residuals = residuals.masked_fill((total < MIN_SUPPORT) | ~(det.abs() > 1e-9), float("inf"))
+    return residuals.to(keypoints1.dtype)
+
+
+def _scattered(values: torch.Tensor, index: torch.Tensor, length: int) -> torch.Tensor:
+    """Values :math:`(K, M)` at flat positions ``index`` :math:`(M,)` of a zero row :math:`(K, length)`."""
+    return values.new_zeros(values.shape[0], length).index_copy_(1, index, values)
 
 
 def _similarity(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
