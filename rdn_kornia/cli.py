@@ -160,7 +160,7 @@ def _add_matcher_arguments(parser: argparse.ArgumentParser) -> None:
         type=_float_or_none,
         default=1.0,
         help="RDNMatcher keeps a refined match within this many pixels of the affine fit to its neighbours' matches "
-        "('none': keep all; default 1.0)",
+        "(on a stride-4 grid, more on wider ones; 'none': keep all; default 1.0)",
     )
 
 

@@ -70,7 +70,9 @@ class RDNMatcher(nn.Module):
             to 0.67.
         max_residual: keep a refined match only where its image-1 point lies within this many pixels of where the
             affine fit to the matches of the ``(2 r + 1) x (2 r + 1)`` image-0 grid points around it puts it (``r =
-            consistency_radius``); ``None`` keeps them all. Refined matches only: grid matches stay unchecked.
+            consistency_radius``); ``None`` keeps them all. Refined matches only: grid matches stay unchecked. On
+            grids wider than stride 4 the bound grows with the stride (3 px at stride 12, 1200 x 1600: 98 % of the
+            correct matches kept, precision@3 0.77 -> 0.94, ``benchmarks/RESULTS.md``).
         consistency_radius: the half-side ``r``, in grid points, of the neighbourhood of that fit.
         chunk_size: blocks matched, and matches refined, at once (bounds the memory).
 
@@ -163,7 +165,8 @@ class RDNMatcher(nn.Module):
             flat0 = descriptors0.flatten(0, 1)
             keypoints1 = self._refine(maps1, flat0, index0, similarity, descriptors1, points1, index1, radius)
             if self.max_residual is not None:
-                kept = affine_residuals(points0, index0, keypoints1, self.consistency_radius) <= self.max_residual
+                residuals = affine_residuals(points0, index0, keypoints1, self.consistency_radius)
+                kept = residuals <= self.residual_limit(points0)
                 keypoints0, keypoints1, similarity = keypoints0[kept], keypoints1[kept], similarity[kept]
         confidence = 1 - (2 - 2 * similarity).clamp(min=0).sqrt()
         return keypoints0.to(image0.dtype), keypoints1.to(image0.dtype), confidence.to(image0.dtype)
@@ -298,6 +301,11 @@ class RDNMatcher(nn.Module):
             return keypoints1
         descriptor = self.feature.descriptor
         return window_peaks(descriptor, maps1, flat0[index0], keypoints1, radius, self.chunk_size)
+
+    def residual_limit(self, points0: torch.Tensor) -> float:
+        """The check's bound in pixels on an image-0 grid :math:`(R, C, 2)`: ``max_residual`` on a stride-4 grid,
+        growing with the stride on wider ones, whose refinement is coarser."""
+        return self.max_residual * max(float(_stride(points0).max()) / GRID_STRIDE, 1.0)
 
     def num_keypoints(self, image: torch.Tensor) -> int:
         """The grid points of an image :math:`(B, C, H, W)`: the keypoints this matcher matches."""

@@ -313,7 +313,7 @@ def test_max_residual_keeps_the_matches_consistent_with_their_neighbours(photo, 
         RDNMatcher(shipped_feature, consistency_radius=0)
 
 
-def test_the_pixel_window_is_the_default_on_grids_wider_than_stride_4(random_feature):
+def test_the_pixel_window_and_wider_check_are_the_defaults_on_grids_wider_than_stride_4(random_feature):
     def grid(stride: int) -> torch.Tensor:
         return grid_points(96, 144, stride).reshape(96 // stride, 144 // stride, 2)
 
@@ -322,3 +322,6 @@ def test_the_pixel_window_is_the_default_on_grids_wider_than_stride_4(random_fea
     assert RDNMatcher(random_feature, refine_radius=0).window_radius(grid(12)) == 0
     assert RDNMatcher(random_feature, refine_radius=2).window_radius(grid(4)) == 2
     assert RDNMatcher(random_feature, refine=False).window_radius(grid(12)) == 0
+    # and the neighbours' check's bound grows with the stride beyond 4
+    assert default.residual_limit(grid(4)) == 1.0 and default.residual_limit(grid(12)) == 3.0
+    assert RDNMatcher(random_feature, max_residual=0.5).residual_limit(grid(8)) == 1.0
