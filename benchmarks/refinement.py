@@ -40,7 +40,10 @@ def main() -> None:
     feature = RDNFeature.from_pretrained(args.weights)
     if "head" in args.refinements and not feature.descriptor.has_offset_head:
         raise SystemExit(f"{args.weights} carry no offset head: use --refinements parabola")
-    matchers = {"head": RDNMatcher(feature), "parabola": RDNMatcher(feature, offset_head=False)}
+    matchers = {  # without the neighbours' check, which would hide the refinements' errors
+        "head": RDNMatcher(feature, max_residual=None),
+        "parabola": RDNMatcher(feature, offset_head=False, max_residual=None),
+    }
     methods = {name: (matchers[name], None) for name in args.refinements}
     with tempfile.TemporaryDirectory() as folder:  # the chosen sequences, linked
         for sequence in sorted(args.root.glob(args.sequences)):

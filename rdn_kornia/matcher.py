@@ -20,9 +20,9 @@ Grid keypoints let matching use the grid's structure instead of all-pairs distan
    see ``benchmarks/RESULTS.md``);
 4. checked: a refined match is kept when its image-1 point lies within ``max_residual`` pixels of where an affine
    map, fitted by least squares to the matches of the image-0 grid points around it, puts it (refitted once without
-   the neighbours that miss by more than :data:`SUPPORT_GATE` pixels), the neighbourhood consensus of GMS or
-   LoFTR's fine stage: on the real-photo benchmark 1 px raises viewpoint MMA@1 / 3 from 0.495 / 0.780 to about
-   0.67 / 0.89 and keeps about 80 % of the correct matches (``benchmarks/RESULTS.md``).
+   the neighbours it misses by more than :data:`SUPPORT_GATE` pixels), a motion-smoothness test in the spirit of
+   GMS: on the real-photo benchmark 1 px raises viewpoint MMA@1 / 3 from 0.495 / 0.780 to 0.669 / 0.892 and keeps
+   78 % of the correct matches (``benchmarks/RESULTS.md``, stop 15); the bound grows with the stride on wider grids.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ __all__ = ["RDNMatcher", "affine_residuals"]
 
 MAX_ZOOM = 4.0  # the most a block's similarity may zoom, up or down (bounds the guided windows)
 GUIDANCE = "similarity"  # the guided stage's model of a block's motion, recorded in stored settings
-SUPPORT_GATE = 3.0  # pixels: neighbours whose first fit misses them by more are left out of the second
+SUPPORT_GATE = 3.0  # pixels (at least the check's bound): neighbours the first fit misses by more leave the second
 MIN_SUPPORT = 6  # a match with fewer matched neighbours is not kept by the check
 
 
@@ -165,8 +165,7 @@ class RDNMatcher(nn.Module):
             flat0 = descriptors0.flatten(0, 1)
             keypoints1 = self._refine(maps1, flat0, index0, similarity, descriptors1, points1, index1, radius)
             if self.max_residual is not None:
-                residuals = affine_residuals(points0, index0, keypoints1, self.consistency_radius)
-                kept = residuals <= self.residual_limit(points0)
+                kept = self.consistent(points0, index0, points1, keypoints1)
                 keypoints0, keypoints1, similarity = keypoints0[kept], keypoints1[kept], similarity[kept]
         confidence = 1 - (2 - 2 * similarity).clamp(min=0).sqrt()
         return keypoints0.to(image0.dtype), keypoints1.to(image0.dtype), confidence.to(image0.dtype)
@@ -302,10 +301,19 @@ class RDNMatcher(nn.Module):
         descriptor = self.feature.descriptor
         return window_peaks(descriptor, maps1, flat0[index0], keypoints1, radius, self.chunk_size)
 
-    def residual_limit(self, points0: torch.Tensor) -> float:
-        """The check's bound in pixels on an image-0 grid :math:`(R, C, 2)`: ``max_residual`` on a stride-4 grid,
-        growing with the stride on wider ones, whose refinement is coarser."""
-        return self.max_residual * max(float(_stride(points0).max()) / GRID_STRIDE, 1.0)
+    def consistent(
+        self, points0: torch.Tensor, index0: torch.Tensor, points1: torch.Tensor, keypoints1: torch.Tensor
+    ) -> torch.Tensor:
+        """Which refined matches :math:`(M,)` pass the neighbours' check: grids :math:`(R_i, C_i, 2)`, the matches'
+        flat indices ``index0`` :math:`(M,)` into the image-0 grid and their refined image-1 points :math:`(M, 2)`."""
+        limit = self.residual_limit(points1)
+        gate = max(limit, SUPPORT_GATE)
+        return affine_residuals(points0, index0, keypoints1, self.consistency_radius, gate) <= limit
+
+    def residual_limit(self, points1: torch.Tensor) -> float:
+        """The check's bound in pixels for the refined points of an image-1 grid :math:`(R, C, 2)`: ``max_residual``
+        on a stride-4 grid, growing with the stride on wider ones, whose refinement is coarser."""
+        return self.max_residual * max(float(_stride(points1).max()) / GRID_STRIDE, 1.0)
 
     def num_keypoints(self, image: torch.Tensor) -> int:
         """The grid points of an image :math:`(B, C, H, W)`: the keypoints this matcher matches."""
@@ -330,30 +338,32 @@ class RDNMatcher(nn.Module):
 
 
 def affine_residuals(
-    points0: torch.Tensor, index0: torch.Tensor, keypoints1: torch.Tensor, radius: int
+    points0: torch.Tensor, index0: torch.Tensor, keypoints1: torch.Tensor, radius: int, gate: float = SUPPORT_GATE
 ) -> torch.Tensor:
-    """How far, in pixels :math:`(M,)`, each match's image-1 point :math:`(M, 2)` lies from where an affine map fitted
-    to the other matches of the ``(2 radius + 1)^2`` image-0 grid points around it puts it (refitted once without the
-    neighbours whose own residual exceeds :data:`SUPPORT_GATE`); ``inf`` with fewer than :data:`MIN_SUPPORT` of them.
+    """How far, in pixels :math:`(M,)` float32, each match's image-1 point :math:`(M, 2)` lies from where an affine map
+    fitted to the other matches of the ``(2 radius + 1)^2`` image-0 grid points around it puts it (refitted once
+    without the neighbours whose own residual exceeds ``gate`` pixels); ``inf`` with fewer than :data:`MIN_SUPPORT`.
 
     ``index0`` :math:`(M,)` holds the matches' flat indices into the regular image-0 grid ``points0`` :math:`(R, C, 2)`,
     each at most once. The least-squares sums of every grid point are convolutions of the matched grid with fixed
     kernels, so the check costs a few small convolutions, not a solve per match."""
     rows, cols = points0.shape[:2]
-    steps = torch.arange(-radius, radius + 1, dtype=torch.float32, device=keypoints1.device)
+    device = keypoints1.device
+    dtype = torch.float32 if device.type == "cpu" else torch.float64  # no TF32 convolutions of pixel sums elsewhere
+    steps = torch.arange(-radius, radius + 1, dtype=dtype, device=device)
     dy, dx = torch.meshgrid(steps, steps, indexing="ij")  # neighbour offsets in grid steps: the fit's value at the
     one = torch.ones_like(dx)  # match is the same in any units
     one[radius, radius] = 0  # the match itself is not fitted
     moments = torch.stack([one, dx, dy, dx * dx, dx * dy, dy * dy])[:, None]  # (6, 1, size, size)
     # displacements, not positions, keep the sums small
-    moved = (keypoints1.float() - points0.reshape(-1, 2)[index0].float()).T  # (2, M)
-    matched = torch.zeros(rows * cols, device=keypoints1.device)
+    moved = (keypoints1.to(dtype) - points0.reshape(-1, 2)[index0].to(dtype)).T  # (2, M)
+    matched = torch.zeros(rows * cols, dtype=dtype, device=device)
     matched[index0] = 1.0
     residuals = None
     for _ in range(2):
         weights = matched.clone()
         if residuals is not None:
-            weights[index0] = (residuals <= SUPPORT_GATE).float()
+            weights[index0] = (residuals <= gate).to(dtype)
         grids = torch.cat([weights[None], weights[None] * _scattered(moved, index0, rows * cols)])
         sums = F.conv2d(grids.view(3, 1, rows, cols), moments, padding=radius).view(3, 6, -1)[..., index0]
         total, sx, sy, sxx, sxy, syy = sums[0]  # (M,) each, the normal matrix [[sxx, sxy, sx], [sxy, syy, sy], ...]
@@ -363,7 +373,7 @@ def affine_residuals(
         shift = (c_x * sums[1:, 1] + c_y * sums[1:, 2] + c_1 * sums[1:, 0]) / det  # (2, M)
         residuals = (moved - shift).norm(dim=0)
         residuals = residuals.masked_fill((total < MIN_SUPPORT) | ~(det.abs() > 1e-9), float("inf"))
-    return residuals.to(keypoints1.dtype)
+    return residuals.float()
 
 
 def _scattered(values: torch.Tensor, index: torch.Tensor, length: int) -> torch.Tensor:

@@ -20,6 +20,13 @@ def test_match_two_files(tmp_path, photo, capsys):
     output = tmp_path / "m.png"
     assert main(["match", str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--output", str(output)]) == 0
     assert output.is_file()
+    for value in ("none", "0.5"):  # the neighbours' check's bound, or no check
+        checked = tmp_path / f"m_{value}.png"
+        command = ["match", str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--output", str(checked)]
+        assert main([*command, "--max-residual", value]) == 0 and checked.is_file()
+    capsys.readouterr()
+    command = ["match", str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--output", str(tmp_path / "zero.png")]
+    assert main([*command, "--max-residual", "0"]) == 2 and "max_residual" in capsys.readouterr().err
     missing = tmp_path / "missing.png"
     assert main(["match", str(missing), str(tmp_path / "b.png"), "--output", str(tmp_path / "x.png")]) == 2
     assert str(missing) in capsys.readouterr().err

@@ -183,7 +183,7 @@ def test_refined_positions_under_rotation_and_zoom(photo, shipped_feature, angle
 
 def test_output_like_local_feature_matcher(random_feature):
     images = {"image0": torch.rand(2, 3, 48, 64), "image1": torch.rand(2, 3, 40, 56)}
-    out = RDNMatcher(random_feature, matcher=KF.DescriptorMatcher("smnn", 0.95))(images)
+    out = RDNMatcher(random_feature, matcher=KF.DescriptorMatcher("smnn", 0.95), max_residual=None)(images)
     reference = KF.LocalFeatureMatcher(random_feature, KF.DescriptorMatcher("mnn"))(images)
     assert out.keys() == reference.keys()
     count = len(out["keypoints0"])
@@ -242,7 +242,7 @@ def test_offset_head_moves_matches_and_needs_no_dense_encoding(tmp_path, photo, 
     grid, moved = RDNMatcher(feature, refine=False), RDNMatcher(feature, max_residual=None)
     plain, refined = grid({"image0": image, "image1": image}), moved({"image0": image, "image1": image})
     assert not any(dense_calls)  # FEN on the stride-4 grid only, even for refinement
-    parabola = RDNMatcher(feature, offset_head=False)({"image0": image, "image1": image})
+    parabola = RDNMatcher(feature, offset_head=False, max_residual=None)({"image0": image, "image1": image})
     assert not dense_calls[-1] and not torch.equal(parabola["keypoints1"], refined["keypoints1"])  # grid parabola
     RDNMatcher(feature, offset_head=False, refine_radius=1)({"image0": image, "image1": image})
     assert dense_calls[-1]  # the pixel windows need FEN off the grid
@@ -296,7 +296,9 @@ def test_max_residual_keeps_the_matches_consistent_with_their_neighbours(photo, 
     points0 = matcher.grid(image0)
     index0 = ((every["keypoints0"] - points0[0, 0]) / (points0[1, 1] - points0[0, 0])).round().long()
     index0 = index0[:, 1] * points0.shape[1] + index0[:, 0]
-    kept = affine_residuals(points0, index0, every["keypoints1"], matcher.consistency_radius) <= 1.0
+    kept = affine_residuals(points0, index0, every["keypoints1"], matcher.consistency_radius)
+    kept = kept <= matcher.residual_limit(matcher.grid(image1))
+    assert torch.equal(kept, matcher.consistent(points0, index0, matcher.grid(image1), every["keypoints1"]))
     assert 0.5 < kept.float().mean() < 1  # the check drops some of this pair's matches, keeps most
     for key in ("keypoints0", "keypoints1", "confidence"):
         torch.testing.assert_close(checked[key], every[key][kept])
@@ -306,6 +308,12 @@ def test_max_residual_keeps_the_matches_consistent_with_their_neighbours(photo, 
         return float(((out["keypoints1"] - truth).norm(dim=-1) <= 1).float().mean())
 
     assert within_1px(checked) > within_1px(every) + 0.05
+    # grid matches are not checked: their points are quantised to the grid
+    grid, unchecked = (
+        RDNMatcher(shipped_feature, refine=False),
+        RDNMatcher(shipped_feature, refine=False, max_residual=None),
+    )
+    assert torch.equal(grid(pair)["keypoints1"], unchecked(pair)["keypoints1"])
     for bad in (0.0, -1.0):
         with pytest.raises(ValueError, match="max_residual"):
             RDNMatcher(shipped_feature, max_residual=bad)
