@@ -354,7 +354,7 @@ def affine_residuals(
     dy, dx = torch.meshgrid(steps, steps, indexing="ij")  # neighbour offsets in grid steps: the fit's value at the
     one = torch.ones_like(dx)  # match is the same in any units
     one[radius, radius] = 0  # the match itself is not fitted
-    moments = torch.stack([one, dx, dy, dx * dx, dx * dy, dy * dy])[:, None]  # (6, 1, size, size)
+    moments = torch.stack([one, dx, dy, dx * dx, dx * dy, dy * dy])[:, None]  # (6, 1, 2 radius + 1, 2 radius + 1)
     # displacements, not positions, keep the sums small
     moved = (keypoints1.to(dtype) - points0.reshape(-1, 2)[index0].to(dtype)).T  # (2, M)
     matched = torch.zeros(rows * cols, dtype=dtype, device=device)
