@@ -63,7 +63,8 @@ class FeatureOptions:
     ``match-dense``, ``export-onnx``), parsed the same way everywhere.
 
     Attributes:
-        weights: a shipped name (``"realphoto"``, ``"realphoto_m1"``, ``"builtin"``) or a checkpoint path.
+        weights: a shipped name (``"realphoto"``, ``"realphoto_m1"``, ``"realphoto_wide_m2"``, ``"builtin"``) or a
+            checkpoint path.
         random_init: the width (``mchan``) of an untrained, seeded RDN to use instead of ``weights``.
         stride: grid spacing in pixels (of the resized image).
         max_keypoints: at most this many keypoints per image (the grid widens evenly above it); ``None`` is each
@@ -87,7 +88,8 @@ class FeatureOptions:
         group.add_argument(
             "--weights",
             default=DEFAULT_WEIGHTS,
-            help="shipped weights by name ('realphoto', the default; 'realphoto_m1'; 'builtin') or a checkpoint",
+            help="shipped weights by name ('realphoto', the default; 'realphoto_m1'; 'realphoto_wide_m2'; 'builtin') "
+            "or a checkpoint",
         )
         group.add_argument("--random-init", type=_positive, metavar="MCHAN", help="an untrained RDN of this width")
         group.add_argument("--stride", type=_positive, default=GRID_STRIDE, help="grid spacing in pixels")

@@ -157,8 +157,8 @@ class RDNDescriptor(nn.Module):
     Args:
         weights: ``None`` for an untrained network of ``mchan`` / ``pool_sizes``; a name of
             :data:`~rdn_kornia.weights.PRETRAINED` (``"realphoto"``, the shipped default; ``"realphoto_m1"``;
-            ``"builtin"``) or the path of a checkpoint of this library (exported or a Lightning ``.ckpt``), whose own
-            ``mchan`` and ``pool_sizes`` are used.
+            ``"realphoto_wide_m2"``; ``"builtin"``) or the path of a checkpoint of this library (exported or a
+            Lightning ``.ckpt``), whose own ``mchan`` and ``pool_sizes`` are used.
         mchan: FEN width multiplier (4 = R2D2 and the paper); with ``weights`` it must match the file or be ``None``.
         pool_sizes: HFFM's pooling cell sizes in pixels; with ``weights`` likewise.
         lattice: HFFM pools FEN's stride-4 grid samples only, so that FEN runs on that grid alone (see

@@ -29,6 +29,8 @@ PRETRAINED: dict[str, Path] = {
     # a lattice model fine-tuned from "builtin" on real photographs: conf/rdn_realphoto_m1.yaml (the faster option)
     "realphoto_m1": _PRETRAINED_DIR / "rdn_realphoto_m1.pt",
     "realphoto": _PRETRAINED_DIR / "rdn_realphoto.pt",  # "realphoto_m1" widened to mchan 2: conf/rdn_realphoto.yaml
+    # "realphoto" fine-tuned on the real-photo benchmark's range of warps: conf/rdn_realphoto_wide_m2.yaml
+    "realphoto_wide_m2": _PRETRAINED_DIR / "rdn_realphoto_wide_m2.pt",
 }
 #: the name of the shipped default: the lattice model of FEN width mchan 2, fine-tuned on real photographs from the
 #: ``"realphoto_m1"`` weights with ``conf/rdn_realphoto.yaml``

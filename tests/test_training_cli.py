@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 
 from rdn_kornia.cli import main
 from rdn_kornia.training import ADAM, STEP_LR, AtomicCheckpointIO, RDNLightningCLI
@@ -52,6 +53,9 @@ def corpus_fixture(root: Path) -> list[str]:
 
 def config_args(config: Path, tmp_path: Path) -> list[str]:
     args = ["--config", str(config), f"--trainer.default_root_dir={tmp_path / 'run'}", *TINY]
+    model = yaml.safe_load(config.read_text()).get("model", {})
+    if model.get("init_weights"):  # the width of the weights it starts from (or a multiple), not the tiny one
+        args.append(f"--model.mchan={model['mchan']}")
     if "megadepth" in config.name:
         args += megadepth_fixture(tmp_path / "megadepth")
     if "realphoto" in config.name:

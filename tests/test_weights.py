@@ -65,7 +65,7 @@ def test_the_narrower_option_ships_beside_the_default_with_its_record():
     assert feature.descriptor.config["mchan"] == 1 and feature.descriptor.config["lattice"]
 
 
-@pytest.mark.parametrize("name", [DEFAULT_WEIGHTS, "realphoto_m1"])
+@pytest.mark.parametrize("name", [DEFAULT_WEIGHTS, "realphoto_m1", "realphoto_wide_m2"])
 def test_shipped_weights_reproduce_their_recorded_accuracy(name):
     feature = RDNFeature.from_pretrained(name)
     reference = weights_record(name)["reference_pair"]
