@@ -357,6 +357,7 @@ def affine_residuals(
     moments = torch.stack([one, dx, dy, dx * dx, dx * dy, dy * dy])[:, None]  # (6, 1, 2 radius + 1, 2 radius + 1)
     # displacements, not positions, keep the sums small
     moved = (keypoints1.to(dtype) - points0.reshape(-1, 2)[index0].to(dtype)).T  # (2, M)
+    moved_grid = _scattered(moved, index0, rows * cols)  # (2, R C), zero where nothing matched
     matched = torch.zeros(rows * cols, dtype=dtype, device=device)
     matched[index0] = 1.0
     residuals = None
@@ -364,7 +365,7 @@ def affine_residuals(
         weights = matched.clone()
         if residuals is not None:
             weights[index0] = (residuals <= gate).to(dtype)
-        grids = torch.cat([weights[None], weights[None] * _scattered(moved, index0, rows * cols)])
+        grids = torch.cat([weights[None], weights[None] * moved_grid])
         sums = F.conv2d(grids.view(3, 1, rows, cols), moments, padding=radius).view(3, 6, -1)[..., index0]
         total, sx, sy, sxx, sxy, syy = sums[0]  # (M,) each, the normal matrix [[sxx, sxy, sx], [sxy, syy, sy], ...]
         # the fit's shift, the last row of the inverse normal matrix times the right-hand side (cofactors)
