@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -17,22 +19,25 @@ def size_tensor(like: torch.Tensor, x: int, y: int) -> torch.Tensor:
     return torch.stack([like.new_full((), x), like.new_full((), y)])
 
 
-def sample_upsampled(pooled: torch.Tensor, points: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """Values of ``pooled`` bilinearly upsampled to ``height`` x ``width`` (``align_corners=False``), at ``points``.
+def sample_upsampled(
+    pooled: Sequence[torch.Tensor], points: torch.Tensor, height: int, width: int
+) -> list[torch.Tensor]:
+    """Values of each of ``pooled`` bilinearly upsampled to ``height`` x ``width`` (``align_corners=False``), at
+    ``points``.
 
-    Equals ``F.interpolate(pooled, (height, width), mode="bilinear")`` read at integer points, without building the
-    upsampled map.
+    Equals ``F.interpolate(cells, (height, width), mode="bilinear")`` read at integer points, without building the
+    upsampled maps; the sampling grid is computed once for all maps.
 
     Args:
-        pooled: small maps :math:`(B, C, h, w)`.
+        pooled: small maps :math:`(B, C, h, w)`, of any sizes.
         points: pixel positions ``(x, y)`` of the upsampled image :math:`(B, N, 2)`.
 
     Returns:
-        :math:`(B, C, N, 1)`.
+        one :math:`(B, C, N, 1)` per map.
     """
     scale = size_tensor(points, width, height)
     grid = (2.0 * to_pixel_corner(points) / scale - 1.0).unsqueeze(2)  # align_corners=False: corner coordinates
-    return F.grid_sample(pooled, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return [F.grid_sample(cells, grid, mode="bilinear", padding_mode="border", align_corners=False) for cells in pooled]
 
 
 def cell_means(image: torch.Tensor, sizes: tuple[int, ...]) -> dict[int, torch.Tensor]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -58,16 +59,27 @@ def _gather_pixels(feature_map: torch.Tensor, index: torch.Tensor) -> torch.Tens
     return torch.gather(feature_map.flatten(2), 2, index.unsqueeze(1).expand(-1, channels, -1)).transpose(1, 2)
 
 
-def _unit_concat(first: torch.Tensor, second: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-    """``F.normalize(torch.cat([first, second], -1), dim=-1)`` in float32 even under bfloat16 autocast (whose 8-bit
-    mantissa leaves norms off by 1e-3); at inference written into one float32 buffer (``out`` if given) and
-    normalised in place."""
-    if first.requires_grad or second.requires_grad:
-        return F.normalize(torch.cat([first, second], dim=-1).float(), dim=-1)
+def _unit_halves(d_low: torch.Tensor, fused: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """RDN's descriptor ``L2(concat(L2(d_low), L2(fused)))`` :math:`(..., 256)` from FEN's and the fusion's outputs
+    :math:`(..., 128)`, in float32 even under bfloat16 autocast (whose 8-bit mantissa leaves norms off by 1e-3).
+
+    Two unit halves make a vector of norm sqrt(2), so at inference each half is divided by sqrt(2) times its float32
+    norm straight into one float32 buffer (``out`` if given): no concatenation, no second pass over 256 channels.
+    """
+    if d_low.requires_grad or fused.requires_grad:
+        return F.normalize(torch.cat([d_low, F.normalize(fused, dim=-1)], dim=-1).float(), dim=-1)
     if out is None:
-        out = first.new_empty(*first.shape[:-1], first.shape[-1] + second.shape[-1], dtype=torch.float32)
-    out[..., : first.shape[-1]], out[..., first.shape[-1] :] = first, second
-    return out.div_(torch.linalg.vector_norm(out, dim=-1, keepdim=True).clamp_min_(1e-12))
+        out = d_low.new_empty(*d_low.shape[:-1], d_low.shape[-1] + fused.shape[-1], dtype=torch.float32)
+    for half, target in ((d_low, out[..., : d_low.shape[-1]]), (fused, out[..., d_low.shape[-1] :])):
+        norm = torch.linalg.vector_norm(half, dim=-1, keepdim=True, dtype=torch.float32)
+        torch.div(half, norm.mul_(math.sqrt(2.0)).clamp_min_(1e-12), out=target)
+    return out
+
+
+def _float32(pooled: list[torch.Tensor]) -> tuple[torch.Tensor, ...]:
+    """HFFM's branch maps in float32, the dtype in which ``grid_sample`` reads them even under bfloat16 autocast:
+    cast once per image rather than in every chunk of every :meth:`RDN.describe` call."""
+    return tuple(cells.float() for cells in pooled)
 
 
 #: pixels per pass of the pointwise head at inference: 4,096 x 256 float32 temporaries are 4 MB, which glibc's malloc
@@ -80,7 +92,8 @@ class RDNMaps(NamedTuple):
 
     Attributes:
         d_low: FEN's unit descriptors :math:`(B, 128, H, W)`, or ``None`` where only ``lattice`` was computed.
-        pooled: HFFM's branch maps, one per pool size :math:`(B, 32, \lceil H / k \rceil, \lceil W / k \rceil)`.
+        pooled: HFFM's branch maps, one per pool size :math:`(B, 32, \lceil H / k \rceil, \lceil W / k \rceil)`,
+            float32.
         lattice: FEN at the stride-4 grid only, :math:`(B, 128, H_g, W_g)` (:meth:`FEN.lattice`), when ``d_low`` is
             ``None``.
         image: the image :math:`(B, 3, H, W)` when ``d_low`` is ``None``, to run FEN around points off the grid.
@@ -188,9 +201,9 @@ class RDN(nn.Module):
     def _encode(self, image: torch.Tensor, dense: bool) -> RDNMaps:
         if not self.lattice or dense or self.training:
             d_low = self.fen(image)
-            return RDNMaps(d_low, tuple(self.hffm.pool(d_low)))
+            return RDNMaps(d_low, _float32(self.hffm.pool(d_low)))
         lattice = self.fen.lattice(image)
-        return RDNMaps(None, tuple(self.hffm.pool_lattice(lattice, *image.shape[-2:])), lattice, image)
+        return RDNMaps(None, _float32(self.hffm.pool_lattice(lattice, *image.shape[-2:])), lattice, image)
 
     def _check_image(self, image: torch.Tensor) -> None:
         check_image(image)
@@ -296,11 +309,13 @@ class RDN(nn.Module):
         """Unit descriptors :math:`(B, K, 256)` at integer pixels :math:`(B, K, 2)` from FEN's there
         :math:`(B, K, 128)` and the pooled maps (written into ``out`` at inference if given)."""
         height, width = maps.size
-        branches = [sample_upsampled(cells, pixels, height, width).squeeze(-1).transpose(1, 2) for cells in maps.pooled]
+        branches = [
+            samples.squeeze(-1).transpose(1, 2) for samples in sample_upsampled(maps.pooled, pixels, height, width)
+        ]
         # rows (B, K, C) viewed as a channels-last (B, C, K, 1) map: the head runs without a layout copy
         features = torch.cat([d_low, *branches], dim=-1).transpose(1, 2).unsqueeze(-1)
-        d_high = self.hffm.fuse(features).squeeze(-1).transpose(1, 2)
-        return _unit_concat(d_low, d_high, out)
+        fused = self.hffm.fusion(features).squeeze(-1).transpose(1, 2)  # d_high before its normalisation
+        return _unit_halves(d_low, fused, out)
 
     def _d_low_at(self, maps: RDNMaps, pixels: torch.Tensor) -> torch.Tensor:
         """FEN's descriptors :math:`(B, K, 128)` at integer pixels :math:`(B, K, 2)` inside the image."""

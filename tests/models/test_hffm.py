@@ -37,12 +37,15 @@ def test_cell_means_from_finer_cells_equal_direct_pooling(size):
 
 
 def test_upsampled_samples_equal_interpolation():
-    pooled = torch.rand(2, 3, 4, 5)
+    """Each map of several sizes, sampled at every pixel through one grid, equals its bilinear upsampling."""
+    pooled = [torch.rand(2, 3, 4, 5), torch.rand(2, 3, 8, 10), torch.rand(2, 3, 1, 1)]
     height, width = 29, 37
-    dense = F.interpolate(pooled, (height, width), mode="bilinear", align_corners=False)
     points = torch.stack(torch.meshgrid(torch.arange(width), torch.arange(height), indexing="xy"), -1).reshape(1, -1, 2)
     samples = sample_upsampled(pooled, points.float().expand(2, -1, -1), height, width)
-    assert torch.allclose(samples[..., 0], dense.flatten(2), atol=1e-6)
+    assert len(samples) == len(pooled)
+    for cells, sampled in zip(pooled, samples):
+        dense = F.interpolate(cells, (height, width), mode="bilinear", align_corners=False)
+        assert torch.allclose(sampled[..., 0], dense.flatten(2), atol=1e-6)
 
 
 def test_context_reaches_beyond_the_local_window():

@@ -170,10 +170,10 @@ def test_sampling_traces_with_dynamic_image_sizes():
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         traced = torch.jit.trace(sample_descriptors, (torch.rand(1, 4, 10, 12), torch.rand(1, 5, 2) * 9))
         upsample = torch.jit.trace(
-            lambda p, x: sample_upsampled(p, x, x.shape[1], x.shape[1] + 3),
+            lambda p, x: sample_upsampled([p], x, x.shape[1], x.shape[1] + 3)[0],
             (torch.rand(1, 2, 3, 4), torch.rand(1, 5, 2) * 4),
         )
     dense, points = torch.rand(1, 4, 20, 30), torch.rand(1, 5, 2) * 19
     assert torch.allclose(traced(dense, points), sample_descriptors(dense, points))
     pooled, points = torch.rand(1, 2, 3, 4), torch.rand(1, 9, 2) * 8
-    assert torch.allclose(upsample(pooled, points), sample_upsampled(pooled, points, 9, 12))
+    assert torch.allclose(upsample(pooled, points), sample_upsampled([pooled], points, 9, 12)[0])
