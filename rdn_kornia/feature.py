@@ -167,8 +167,8 @@ class RDNDescriptor(nn.Module):
             AMX / AVX512-BF16, slower elsewhere; descriptors differ slightly (``benchmarks/RESULTS.md`` has the cost).
             ``None``: on where this machine's CPU has native bf16 (:func:`native_bf16`, the default of
             :meth:`RDNFeature.from_pretrained`); :attr:`bf16` holds the choice made.
-        optimize: inference only: fold BatchNorm into the convolutions and use channels-last memory
-            (:func:`~rdn_kornia.models.optimize_for_inference`): the same descriptors, faster.
+        optimize: inference only: fold BatchNorm into the convolutions, fuse each ReLU with its convolution and use
+            channels-last memory (:func:`~rdn_kornia.models.optimize_for_inference`): the same descriptors, faster.
         compile: with ``optimize``, also compile FEN with inductor (seconds per new image size).
 
     Shape:
@@ -327,7 +327,7 @@ class RDNFeature(LocalFeature):
 
         Args:
             weights: a shipped name (``"realphoto"``) or the path of a checkpoint written by this library.
-            optimize: fold BatchNorm and use channels-last memory (inference only; same descriptors, faster).
+            optimize: fold BatchNorm, fuse the ReLUs, use channels-last memory (inference only; same descriptors).
             bf16: bfloat16 autocast; by default where the CPU has native bf16 (:func:`native_bf16`): faster there,
                 with the same benchmark MMA to 0.001 (``benchmarks/RESULTS.md``); ``False`` gives float32 descriptors
                 on every machine (see :class:`RDNDescriptor`).

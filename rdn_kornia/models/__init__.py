@@ -1,16 +1,18 @@
 """The networks: FEN (low level), HFFM (context) and RDN (both, 256-D)."""
 
-from .fen import FEN, load_r2d2_weights
-from .fusion import fold_batch_norm, optimize_for_inference
+from .fen import FEN, ConvReLU, load_r2d2_weights
+from .fusion import fold_batch_norm, fuse_conv_relu, optimize_for_inference
 from .hffm import HFFM
 from .rdn import RDN, RDNMaps, sample_descriptors
 
 __all__ = [
     "FEN",
+    "ConvReLU",
     "HFFM",
     "RDN",
     "RDNMaps",
     "fold_batch_norm",
+    "fuse_conv_relu",
     "load_r2d2_weights",
     "optimize_for_inference",
     "sample_descriptors",

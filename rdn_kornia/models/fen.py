@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["FEN", "LATTICE_STRIDE", "load_r2d2_weights", "widen_fen"]
+__all__ = ["FEN", "LATTICE_STRIDE", "ConvReLU", "load_r2d2_weights", "widen_fen"]
 
 # ImageNet statistics, as R2D2 normalises its input.
 _RGB_MEAN = (0.485, 0.456, 0.406)
@@ -149,7 +149,10 @@ class FEN(nn.Module):
                 features = module(features)
                 continue
             stride, padding, dilation, crop = next(convs)
-            features = F.conv2d(features, module.weight, module.bias, stride, padding, dilation)
+            if isinstance(module, ConvReLU):
+                features = module.convolve(features, stride, padding, dilation)
+            else:
+                features = F.conv2d(features, module.weight, module.bias, stride, padding, dilation)
             if crop:  # a contiguous map: the next convs run faster on it than on the strided view
                 layout = torch.channels_last if is_channels_last(features) else torch.contiguous_format
                 features = features[..., 1 : rows + 1, 1 : columns + 1].contiguous(memory_format=layout)
@@ -198,6 +201,43 @@ def _normalize(features: torch.Tensor) -> torch.Tensor:
         return F.normalize(features, dim=1)
     # F.normalize's formula in place: no second full-resolution map to allocate (and page in) at inference
     return features.div_(torch.linalg.vector_norm(features, dim=1, keepdim=True).clamp_min_(1e-12))
+
+
+class ConvReLU(nn.Conv2d):
+    """A convolution and the ReLU after it (:func:`~rdn_kornia.models.fuse_conv_relu` makes them one module).
+
+    Without gradients on the CPU both run as one oneDNN primitive (``mkldnn::_convolution_pointwise``, the kernel
+    inductor fuses them into): no second pass over the output and one parallel region instead of two. Under autocast
+    it computes in the autocast dtype, as ``conv2d`` would, from weights cast once. Elsewhere ``conv2d`` then ReLU.
+    """
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.convolve(features, self.stride, self.padding, self.dilation)
+
+    def convolve(
+        self, features: torch.Tensor, stride: int | tuple, padding: int | tuple, dilation: int | tuple
+    ) -> torch.Tensor:
+        """This layer with another ``stride``, ``padding`` and ``dilation`` (FEN's lattice)."""
+        tracing = torch.jit.is_tracing() or torch.compiler.is_compiling()  # export and compile see plain ops
+        fused = features.device.type == "cpu" and torch.backends.mkldnn.is_available() and not torch.is_grad_enabled()
+        fused = fused and not tracing
+        dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else features.dtype
+        if not fused or dtype not in (torch.float32, torch.bfloat16):
+            # in place, as nn.ReLU(inplace=True) was (the ONNX exporter's shape solver fails on an out-of-place one)
+            return F.conv2d(features, self.weight, self.bias, stride, padding, dilation, self.groups).relu_()
+        weight, bias = self._cast(dtype)
+        pairs = [list(value) if isinstance(value, tuple) else [value, value] for value in (padding, stride, dilation)]
+        return torch.ops.mkldnn._convolution_pointwise(
+            features.to(dtype), weight, bias, *pairs, self.groups, "relu", [], ""
+        )
+
+    def _cast(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The weight and bias in ``dtype``, cast again only after the parameters change."""
+        key = (dtype, self.weight.data_ptr(), self.weight._version)
+        if getattr(self, "_casts", (None,))[0] != key:
+            bias = None if self.bias is None else self.bias.detach().to(dtype)
+            self._casts = (key, self.weight.detach().to(dtype), bias)
+        return self._casts[1], self._casts[2]
 
 
 def is_channels_last(tensor: torch.Tensor) -> bool:

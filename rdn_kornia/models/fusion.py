@@ -1,5 +1,5 @@
-"""Inference speed-ups that keep the descriptors: BatchNorm folded into convolutions, channels-last memory, and
-optionally FEN compiled by inductor with frozen weights."""
+"""Inference speed-ups that keep the descriptors: BatchNorm folded into convolutions, each ReLU fused with its
+convolution, channels-last memory, and optionally FEN compiled by inductor with frozen weights."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import copy
 import torch
 from torch import nn
 
-from .fen import FEN
+from .fen import FEN, ConvReLU
 
-__all__ = ["fold_batch_norm", "optimize_for_inference"]
+__all__ = ["fold_batch_norm", "fuse_conv_relu", "optimize_for_inference"]
 
 
 @torch.no_grad()
@@ -40,8 +40,35 @@ def fold_batch_norm(module: nn.Module) -> nn.Module:
     return module
 
 
+def fuse_conv_relu(module: nn.Module) -> nn.Module:
+    """Make every convolution of an ``nn.Sequential`` that a ReLU follows (directly or after the ``nn.Identity`` of
+    a folded BatchNorm) a :class:`~rdn_kornia.models.fen.ConvReLU`, in place; that ReLU becomes ``nn.Identity``.
+
+    The parameters stay where they were (the same state dict); outputs equal the module's to float rounding.
+    """
+    for sequence in [m for m in module.modules() if isinstance(m, nn.Sequential)]:
+        children = list(sequence.named_children())
+        for index, (name, conv) in enumerate(children):
+            if type(conv) is not nn.Conv2d:
+                continue
+            following = [child for _, child in children[index + 1 :]]
+            after = next((child for child in following if not isinstance(child, nn.Identity)), None)
+            if not isinstance(after, nn.ReLU):
+                continue
+            fused = ConvReLU(
+                conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding, conv.dilation,
+                conv.groups, conv.bias is not None, device="meta",
+            )  # fmt: skip
+            fused.weight, fused.bias = conv.weight, conv.bias
+            setattr(sequence, name, fused)
+            relu_name = children[index + 1 + following.index(after)][0]
+            setattr(sequence, relu_name, nn.Identity())
+    return module
+
+
 def optimize_for_inference(module: nn.Module, compile: bool = False) -> nn.Module:
-    """An eval-mode copy of ``module`` with BatchNorm folded and channels-last weights (faster oneDNN convolutions).
+    """An eval-mode copy of ``module`` with BatchNorm folded, each ReLU fused with its convolution (eager only) and
+    channels-last weights (faster oneDNN convolutions).
 
     Measured with ``benchmarks/fen_efficiency.py``; the descriptors stay equal to float tolerance (a test).
 
@@ -53,6 +80,8 @@ def optimize_for_inference(module: nn.Module, compile: bool = False) -> nn.Modul
             ``torch.inference_mode()``.
     """
     optimized = fold_batch_norm(copy.deepcopy(module).eval()).to(memory_format=torch.channels_last)
+    if not compile:  # inductor fuses them itself, from plain convolutions
+        fuse_conv_relu(optimized)
     if compile:
         for fen in [m for m in optimized.modules() if isinstance(m, FEN)]:
             fen.compile(options={"freezing": True})

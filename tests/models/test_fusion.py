@@ -1,6 +1,10 @@
-import torch
+import copy
 
-from rdn_kornia.models import RDN, fold_batch_norm, optimize_for_inference
+import pytest
+import torch
+import torch.nn.functional as F
+
+from rdn_kornia.models import RDN, ConvReLU, fold_batch_norm, fuse_conv_relu, optimize_for_inference
 
 
 def trained_like(rdn: RDN) -> RDN:
@@ -53,3 +57,46 @@ def test_compiled_network_gives_the_same_descriptors():
             compiled.at_points(image.flip(-1), points), rdn.at_points(image.flip(-1), points), atol=1e-5
         )
     assert compiled.state_dict().keys() == optimize_for_inference(rdn).state_dict().keys()  # saves as the eager one
+
+
+def test_each_relu_is_fused_with_its_convolution_and_the_parameters_stay():
+    rdn = trained_like(RDN(mchan=1))
+    optimized = optimize_for_inference(rdn)
+    fused = [m for m in optimized.modules() if isinstance(m, ConvReLU)]
+    assert len(fused) == 6 + 4 + 1  # FEN's ReLU layers, HFFM's four branches and its fusion's first layer
+    assert not any(isinstance(m, torch.nn.ReLU) for m in optimized.modules())
+    assert optimized.state_dict().keys() == fold_batch_norm(copy.deepcopy(rdn)).state_dict().keys()
+    assert not any(isinstance(m, ConvReLU) for m in optimize_for_inference(rdn, compile=True).modules())
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_fused_convolution_equals_convolution_then_relu(bf16):
+    conv = torch.nn.Conv2d(8, 16, 3, padding=2, dilation=2)
+    fused = fuse_conv_relu(torch.nn.Sequential(copy.deepcopy(conv), torch.nn.ReLU()))[0]
+    assert isinstance(fused, ConvReLU)
+    image = torch.randn(2, 8, 23, 30).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        expected = torch.relu(conv(image))
+        strided = torch.relu(F.conv2d(image, conv.weight, conv.bias, 2, 1, 1))
+        output, lattice = fused(image), fused.convolve(image, 2, 1, 1)
+    assert output.dtype == expected.dtype == (torch.bfloat16 if bf16 else torch.float32)
+    tolerance = 2e-2 if bf16 else 1e-5
+    assert (output.float() - expected.float()).abs().max() < tolerance
+    assert (lattice.float() - strided.float()).abs().max() < tolerance
+    assert expected.eq(0).any() and output.eq(0).any()  # the ReLU acted
+    image.requires_grad_(True)
+    fused(image).sum().backward()  # with gradients: conv2d then ReLU, differentiable
+    assert image.grad is not None and image.grad.abs().sum() > 0
+
+
+def test_fused_convolution_casts_its_weights_again_after_they_change():
+    fused = fuse_conv_relu(torch.nn.Sequential(torch.nn.Conv2d(3, 4, 1), torch.nn.ReLU()))[0]
+    image = torch.rand(1, 3, 5, 5)
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+        before = fused(image)
+    with torch.no_grad():
+        fused.weight.neg_()
+        fused.bias.fill_(-10.0)
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+        after = fused(image)
+    assert before.gt(0).any() and not after.gt(0).any()  # negated filters, negative bias: all clipped to 0
