@@ -65,9 +65,9 @@ class RDNMatcher(nn.Module):
         offset_head: refine by the weights' learned offset head where they carry one (else by the parabola fits).
         max_distance: drop matches whose descriptor distance (``sqrt(2 - 2 cos)``, kornia's ``1 - confidence``)
             exceeds this (``None``, the default, keeps every mutual match). Precision against geometry: on the
-            built-in benchmark's viewpoint pairs 0.8 raises MMA@3 from 0.856 to 0.898 but keeps 73 % of the correct
-            matches, covers less of the image (0.75 against 0.91) and lowers homography accuracy at 1 px from 0.80
-            to 0.67.
+            built-in benchmark's viewpoint pairs (stop 12, before the neighbours' check) 0.8 raises MMA@3 from 0.856
+            to 0.898 but keeps 73 % of the correct matches, covers less of the image (0.75 against 0.91) and lowers
+            homography accuracy at 1 px from 0.80 to 0.67.
         max_residual: keep a refined match only where its image-1 point lies within this many pixels of where the
             affine fit to the matches of the ``(2 r + 1) x (2 r + 1)`` image-0 grid points around it puts it (``r =
             consistency_radius``); ``None`` keeps them all. Refined matches only: grid matches stay unchecked. On
