@@ -208,7 +208,7 @@ class ConvReLU(nn.Conv2d):
 
     Without gradients on the CPU both run as one oneDNN primitive (``mkldnn::_convolution_pointwise``, the kernel
     inductor fuses them into): no second pass over the output and one parallel region instead of two. Under autocast
-    it computes in the autocast dtype, as ``conv2d`` would, from weights cast once. Elsewhere ``conv2d`` then ReLU.
+    it computes in the autocast dtype, as ``conv2d`` would. Elsewhere ``conv2d`` then ReLU.
     """
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
@@ -225,19 +225,11 @@ class ConvReLU(nn.Conv2d):
         if not fused or dtype not in (torch.float32, torch.bfloat16):
             # in place, as nn.ReLU(inplace=True) was (the ONNX exporter's shape solver fails on an out-of-place one)
             return F.conv2d(features, self.weight, self.bias, stride, padding, dilation, self.groups).relu_()
-        weight, bias = self._cast(dtype)
+        bias = None if self.bias is None else self.bias.to(dtype)
         pairs = [list(value) if isinstance(value, tuple) else [value, value] for value in (padding, stride, dilation)]
         return torch.ops.mkldnn._convolution_pointwise(
-            features.to(dtype), weight, bias, *pairs, self.groups, "relu", [], ""
+            features.to(dtype), self.weight.to(dtype), bias, *pairs, self.groups, "relu", [], ""
         )
-
-    def _cast(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The weight and bias in ``dtype``, cast again only after the parameters change."""
-        key = (dtype, self.weight.data_ptr(), self.weight._version)
-        if getattr(self, "_casts", (None,))[0] != key:
-            bias = None if self.bias is None else self.bias.detach().to(dtype)
-            self._casts = (key, self.weight.detach().to(dtype), bias)
-        return self._casts[1], self._casts[2]
 
 
 def is_channels_last(tensor: torch.Tensor) -> bool:

@@ -89,7 +89,7 @@ def test_fused_convolution_equals_convolution_then_relu(bf16):
     assert image.grad is not None and image.grad.abs().sum() > 0
 
 
-def test_fused_convolution_casts_its_weights_again_after_they_change():
+def test_fused_convolution_follows_changes_of_its_weights():
     fused = fuse_conv_relu(torch.nn.Sequential(torch.nn.Conv2d(3, 4, 1), torch.nn.ReLU()))[0]
     image = torch.rand(1, 3, 5, 5)
     with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
@@ -100,3 +100,14 @@ def test_fused_convolution_casts_its_weights_again_after_they_change():
     with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
         after = fused(image)
     assert before.gt(0).any() and not after.gt(0).any()  # negated filters, negative bias: all clipped to 0
+
+
+def test_a_network_optimised_under_inference_mode_runs():
+    """Parameters created under inference_mode are inference tensors (no version counter): still usable."""
+    rdn = trained_like(RDN(mchan=1, lattice=True))
+    image = torch.rand(1, 3, 40, 52)
+    with torch.inference_mode():
+        optimized = optimize_for_inference(rdn)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            descriptors = optimized.at_points(image, torch.tensor([[[2.0, 6.0], [10.0, 14.0]]]))
+    assert descriptors.shape == (1, 2, 256) and descriptors.isfinite().all()
