@@ -417,7 +417,8 @@ def _block_sums(grid: torch.Tensor, cell: int) -> torch.Tensor:
     """The sums :math:`(N_b, K)` over the ``cell x cell`` blocks of a grid :math:`(R, C, K)` (zero-padded to whole
     blocks), blocks row-major: rows first, then columns, each a reduction over contiguous memory."""
     rows, cols, size = grid.shape
-    grid = F.pad(grid, (0, 0, 0, -cols % cell, 0, -rows % cell))
+    if rows % cell or cols % cell:  # F.pad copies the grid even when it pads nothing
+        grid = F.pad(grid, (0, 0, 0, -cols % cell, 0, -rows % cell))
     grid = grid.view(-1, cell, grid.shape[1], size).sum(1)
     return grid.view(grid.shape[0], -1, cell, size).sum(2).flatten(0, 1)
 

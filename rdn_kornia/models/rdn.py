@@ -63,16 +63,17 @@ def _unit_halves(d_low: torch.Tensor, fused: torch.Tensor, out: torch.Tensor | N
     """RDN's descriptor ``L2(concat(L2(d_low), L2(fused)))`` :math:`(..., 256)` from FEN's and the fusion's outputs
     :math:`(..., 128)`, in float32 even under bfloat16 autocast (whose 8-bit mantissa leaves norms off by 1e-3).
 
-    Two unit halves make a vector of norm sqrt(2), so at inference each half is divided by sqrt(2) times its float32
-    norm straight into one float32 buffer (``out`` if given): no concatenation, no second pass over 256 channels.
+    Two unit halves make a vector of norm sqrt(2), so at inference both are copied into one float32 buffer (``out``
+    if given) and each divided there by sqrt(2) times its norm, in one pass.
     """
     if d_low.requires_grad or fused.requires_grad:
         return F.normalize(torch.cat([d_low, F.normalize(fused, dim=-1)], dim=-1).float(), dim=-1)
     if out is None:
         out = d_low.new_empty(*d_low.shape[:-1], d_low.shape[-1] + fused.shape[-1], dtype=torch.float32)
-    for half, target in ((d_low, out[..., : d_low.shape[-1]]), (fused, out[..., d_low.shape[-1] :])):
-        norm = torch.linalg.vector_norm(half, dim=-1, keepdim=True, dtype=torch.float32)
-        torch.div(half, norm.mul_(math.sqrt(2.0)).clamp_min_(1e-12), out=target)
+    out[..., : d_low.shape[-1]], out[..., d_low.shape[-1] :] = d_low, fused
+    halves = out.unflatten(-1, (2, -1))  # d_low and fused have the same size
+    norms = torch.linalg.vector_norm(halves, dim=-1, keepdim=True)
+    halves.div_(norms.mul_(math.sqrt(2.0)).clamp_min_(1e-12))
     return out
 
 
