@@ -1,4 +1,4 @@
-# The shipped default weights (from_pretrained(), name "realphoto"): the mchan-1 "realphoto_m1" weights
+# The "realphoto" weights (from_pretrained("realphoto"), the default of stops 14-15): the mchan-1 "realphoto_m1" weights
 # (conf/rdn_realphoto_m1.yaml) with FEN widened to mchan 2 (twice the channels of every hidden layer; widen_fen
 # starts it at the same function, so training begins where the narrow model is), fine-tuned with the same warps on
 # the real-photo corpus's train-split photographs. Build the corpus first (rdn-kornia corpus data/corpus, about

@@ -1,15 +1,16 @@
-# "realphoto_wide_m2" (from_pretrained("realphoto_wide_m2"), not the default): the shipped "realphoto" weights
+# The shipped default, "realphoto_wide_m2" (from_pretrained()): the "realphoto" weights (the default of stops 14-15)
 # fine-tuned on the real-photo benchmark's range of warps (its seeds differ): rotation to 45 degrees, scale 0.5-2,
-# perspective 0.5, translation to 0.15, with the default's photometric changes. At mchan 2 and 3,200 steps it gains
-# real-photo viewpoint MMA and homography accuracy over the default and loses a little on illumination and built-in
-# MMA (benchmarks/RESULTS.md, stop 15); its validation precision was still rising when the Timer stopped it.
+# perspective 0.5, translation to 0.15, with the default's photometric changes. The best of 5,800 steps by val/precision
+# (5,796) is ahead of "realphoto" on the real-photo benchmark's viewpoint pairs and on both splits together at every
+# MMA and homography-accuracy threshold, a little behind on its illumination pairs (benchmarks/RESULTS.md, stop 16).
 #   rdn-kornia corpus data/corpus && rdn-kornia fit --config conf/rdn_realphoto_wide_m2.yaml
-# A run stopped early resumes with --ckpt_path <run>/checkpoints/last.ckpt (the Timer counts the total).
+# A run stopped early resumes with --ckpt_path <run>/checkpoints/last.ckpt (the Timer counts the total); the shipped
+# run was stopped at 1,600 and 3,300 steps and resumed.
 trainer:
   default_root_dir: runs/rdn_realphoto_wide_m2
   devices: 1
   max_epochs: 1000
-  max_time: "00:01:40:00"
+  max_time: "00:03:10:00"
   log_every_n_steps: 20
 optimizer:
   class_path: torch.optim.Adam

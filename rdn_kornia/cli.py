@@ -63,7 +63,7 @@ class FeatureOptions:
     ``match-dense``, ``export-onnx``), parsed the same way everywhere.
 
     Attributes:
-        weights: a shipped name (``"realphoto"``, ``"realphoto_m1"``, ``"realphoto_wide_m2"``, ``"builtin"``) or a
+        weights: a shipped name (``"realphoto_wide_m2"``, ``"realphoto"``, ``"realphoto_m1"``, ``"builtin"``) or a
             checkpoint path.
         random_init: the width (``mchan``) of an untrained, seeded RDN to use instead of ``weights``.
         stride: grid spacing in pixels (of the resized image).

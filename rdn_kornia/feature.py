@@ -156,8 +156,8 @@ class RDNDescriptor(nn.Module):
 
     Args:
         weights: ``None`` for an untrained network of ``mchan`` / ``pool_sizes``; a name of
-            :data:`~rdn_kornia.weights.PRETRAINED` (``"realphoto"``, the shipped default; ``"realphoto_m1"``;
-            ``"realphoto_wide_m2"``; ``"builtin"``) or the path of a checkpoint of this library (exported or a
+            :data:`~rdn_kornia.weights.PRETRAINED` (``"realphoto_wide_m2"``, the shipped default; ``"realphoto"``;
+            ``"realphoto_m1"``; ``"builtin"``) or the path of a checkpoint of this library (exported or a
             Lightning ``.ckpt``), whose own ``mchan`` and ``pool_sizes`` are used.
         mchan: FEN width multiplier (4 = R2D2 and the paper); with ``weights`` it must match the file or be ``None``.
         pool_sizes: HFFM's pooling cell sizes in pixels; with ``weights`` likewise.
@@ -277,7 +277,7 @@ class RDNFeature(LocalFeature):
     r"""RDN on a uniform grid as one kornia ``LocalFeature``: ``lafs, responses, descriptors = feature(image)``.
 
     Args:
-        weights: ``None`` (untrained), a shipped name (``"realphoto"``) or a checkpoint path (see
+        weights: ``None`` (untrained), a shipped name (``"realphoto_wide_m2"``) or a checkpoint path (see
             :class:`RDNDescriptor`); :meth:`from_pretrained` is the usual way to load weights.
         stride: grid spacing in pixels (default :data:`GRID_STRIDE`).
         border: grid points closer than this to the edge are dropped.
@@ -326,7 +326,7 @@ class RDNFeature(LocalFeature):
         ``rdn-kornia`` command also keeps freed memory for reuse: :func:`rdn_kornia.memory.keep_freed_memory`).
 
         Args:
-            weights: a shipped name (``"realphoto"``) or the path of a checkpoint written by this library.
+            weights: a shipped name (``"realphoto_wide_m2"``) or the path of a checkpoint written by this library.
             optimize: fold BatchNorm, fuse the ReLUs, use channels-last memory (inference only; same descriptors).
             bf16: bfloat16 autocast; by default where the CPU has native bf16 (:func:`native_bf16`): faster there,
                 with the same benchmark MMA to 0.001 (``benchmarks/RESULTS.md``); ``False`` gives float32 descriptors

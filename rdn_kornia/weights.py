@@ -28,13 +28,15 @@ PRETRAINED: dict[str, Path] = {
     "builtin": _PRETRAINED_DIR / "rdn_builtin.pt",  # from scratch on the built-in photos: conf/rdn_builtin.yaml
     # a lattice model fine-tuned from "builtin" on real photographs: conf/rdn_realphoto_m1.yaml (the faster option)
     "realphoto_m1": _PRETRAINED_DIR / "rdn_realphoto_m1.pt",
-    "realphoto": _PRETRAINED_DIR / "rdn_realphoto.pt",  # "realphoto_m1" widened to mchan 2: conf/rdn_realphoto.yaml
-    # "realphoto" fine-tuned on the real-photo benchmark's range of warps: conf/rdn_realphoto_wide_m2.yaml
+    # "realphoto_m1" widened to mchan 2 (the default of stops 14-15): conf/rdn_realphoto.yaml
+    "realphoto": _PRETRAINED_DIR / "rdn_realphoto.pt",
+    # "realphoto" fine-tuned on the real-photo benchmark's range of warps (the default): conf/rdn_realphoto_wide_m2.yaml
     "realphoto_wide_m2": _PRETRAINED_DIR / "rdn_realphoto_wide_m2.pt",
 }
-#: the name of the shipped default: the lattice model of FEN width mchan 2, fine-tuned on real photographs from the
-#: ``"realphoto_m1"`` weights with ``conf/rdn_realphoto.yaml``
-DEFAULT_WEIGHTS = "realphoto"
+#: the name of the shipped default: the lattice model of FEN width mchan 2, trained on real photographs with rotations
+#: to 45 degrees, scales 0.5-2 and strong perspective (``conf/rdn_realphoto_wide_m2.yaml``, from the ``"realphoto"``
+#: weights)
+DEFAULT_WEIGHTS = "realphoto_wide_m2"
 _ZIP_MAGIC, _PICKLE_MAGIC = b"PK\x03\x04", b"\x80"
 
 

@@ -157,7 +157,8 @@ def build_feature(
 
     Args:
         method: one of :data:`METHODS`.
-        weights: RDN weights (RDN methods only): a shipped name (default ``"realphoto"``) or a checkpoint path.
+        weights: RDN weights (RDN methods only): a shipped name (default
+            :data:`~rdn_kornia.weights.DEFAULT_WEIGHTS`) or a checkpoint path.
         random_init: an untrained RDN of width ``mchan`` (RDN methods only, seeded), the untrained baseline.
         mchan: FEN width multiplier of an untrained RDN.
         stride: grid spacing of the grid methods.
