@@ -80,9 +80,9 @@ def optimize_for_inference(module: nn.Module, compile: bool = False) -> nn.Modul
             ``torch.inference_mode()``.
     """
     optimized = fold_batch_norm(copy.deepcopy(module).eval()).to(memory_format=torch.channels_last)
-    if not compile:  # inductor fuses them itself, from plain convolutions
-        fuse_conv_relu(optimized)
-    if compile:
+    if compile:  # inductor fuses each convolution and its ReLU itself, from plain convolutions
         for fen in [m for m in optimized.modules() if isinstance(m, FEN)]:
             fen.compile(options={"freezing": True})
+    else:
+        fuse_conv_relu(optimized)
     return optimized
