@@ -26,7 +26,7 @@ import torch
 from .feature import GRID_STRIDE, MAX_KEYPOINTS, build_rdn_feature, resolve_bf16
 from .matching import MATCHER_MODES, descriptor_matcher
 from .memory import keep_freed_memory
-from .weights import DEFAULT_WEIGHTS
+from .weights import DEFAULT_WEIGHTS, PRETRAINED
 
 __all__ = ["FeatureOptions", "console_main", "main"]
 
@@ -88,7 +88,7 @@ class FeatureOptions:
         group.add_argument(
             "--weights",
             default=DEFAULT_WEIGHTS,
-            help="shipped weights by name ('realphoto', the default; 'realphoto_m1'; 'realphoto_wide_m2'; 'builtin') "
+            help=f"shipped weights by name ({', '.join(map(repr, PRETRAINED))}; default {DEFAULT_WEIGHTS!r}) "
             "or a checkpoint",
         )
         group.add_argument("--random-init", type=_positive, metavar="MCHAN", help="an untrained RDN of this width")
