@@ -109,7 +109,7 @@ def load_rdn(weights: str | Path = DEFAULT_WEIGHTS) -> RDN:
     """Build an :class:`RDN` from a file written by :func:`save_rdn` or a Lightning checkpoint of ``RDNTraining``.
 
     Args:
-        weights: a name of :data:`PRETRAINED` (default: the shipped ``"realphoto"``) or a file path; nothing is
+        weights: a name of :data:`PRETRAINED` (default: :data:`DEFAULT_WEIGHTS`) or a file path; nothing is
             ever downloaded.
 
     Raises:
