@@ -124,6 +124,13 @@ class FEN(nn.Module):
         """``self(image)[..., top:bottom, left:right]`` from that window and its margin only (eval mode: equal)."""
         return self._evaluate(image, 1, (top, bottom, left, right))
 
+    def compile(self, *args, **kwargs) -> None:
+        """``torch.compile`` (same arguments) the networks that every entry point runs, tile by tile: the full-resolution
+        one (``forward``, :meth:`region`) and the lattice one (:meth:`lattice`). ``nn.Module.compile`` would wrap
+        ``forward`` only, which a lattice model's inference never calls."""
+        self._describe = torch.compile(self._describe, *args, **kwargs)
+        self._describe_lattice = torch.compile(self._describe_lattice, *args, **kwargs)
+
     def _evaluate(self, image: torch.Tensor, step: int, box: tuple[int, int, int, int] | None = None) -> torch.Tensor:
         if image.shape[1] == 1:
             image = image.expand(-1, 3, -1, -1)

@@ -3,7 +3,9 @@ import copy
 import pytest
 import torch
 import torch.nn.functional as F
+from torch._dynamo.utils import counters
 
+from rdn_kornia.geometry import grid_points
 from rdn_kornia.models import RDN, ConvReLU, fold_batch_norm, fuse_conv_relu, optimize_for_inference
 
 
@@ -45,14 +47,20 @@ def test_fold_batch_norm_changes_the_output_if_statistics_are_ignored():
     assert not torch.allclose(folded, reference, atol=1e-3)
 
 
-def test_compiled_network_gives_the_same_descriptors():
-    rdn = trained_like(RDN(mchan=1))
+@pytest.mark.parametrize("lattice", [False, True])
+def test_compiled_network_gives_the_same_descriptors(lattice):
+    rdn = trained_like(RDN(mchan=1, lattice=lattice))
     image = torch.rand(1, 3, 40, 52)
     points = torch.rand(1, 25, 2) * torch.tensor([51.0, 39.0])
     compiled = optimize_for_inference(rdn, compile=True)
+    torch._dynamo.reset()  # a cached graph of the other case would not count as a compiled frame
+    counters.clear()
     with torch.inference_mode():
         reference = rdn.at_points(image, points)
         assert torch.allclose(compiled.at_points(image, points), reference, atol=1e-5)
+        grid = grid_points(40, 52, stride=4)[None]  # a lattice model's inference path: FEN.lattice, not FEN.forward
+        assert torch.allclose(compiled.describe(compiled.encode(image), grid), rdn.at_points(image, grid), atol=1e-5)
+        assert counters["frames"]["ok"] >= 1 + lattice  # FEN ran compiled on each path (a lattice model has two)
         assert torch.allclose(
             compiled.at_points(image.flip(-1), points), rdn.at_points(image.flip(-1), points), atol=1e-5
         )
