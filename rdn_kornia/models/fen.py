@@ -125,9 +125,9 @@ class FEN(nn.Module):
         return self._evaluate(image, 1, (top, bottom, left, right))
 
     def compile(self, *args, **kwargs) -> None:
-        """``torch.compile`` (same arguments) the networks that every entry point runs, tile by tile: the full-resolution
-        one (``forward``, :meth:`region`) and the lattice one (:meth:`lattice`). ``nn.Module.compile`` would wrap
-        ``forward`` only, which a lattice model's inference never calls."""
+        """``torch.compile`` (same arguments) the networks that every entry point runs, tile by tile: the
+        full-resolution one (``forward``, :meth:`region`) and the lattice one (:meth:`lattice`).
+        ``nn.Module.compile`` would wrap ``forward`` only, which a lattice model's inference never calls."""
         self._describe = torch.compile(self._describe, *args, **kwargs)
         self._describe_lattice = torch.compile(self._describe_lattice, *args, **kwargs)
 
