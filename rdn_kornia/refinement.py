@@ -94,7 +94,7 @@ def window_peaks(
 ) -> torch.Tensor:
     """The sub-pixel peaks :math:`(M, 2)` of similarity to ``queries`` :math:`(M, D)` over the pixels within
     ``radius`` of ``centres`` :math:`(M, 2)` (rounded, kept inside image 1), described from image 1's ``maps1``
-    (:func:`subpixel_peak`), ``chunk_size`` windows at a time."""
+    (:func:`subpixel_peak`), ``chunk_size`` windows at a time; a peak on image 1's edge is not shifted past it."""
     height, width = maps1.size
     limit = centres.new_tensor([width - 1, height - 1])
     refined = []
@@ -104,7 +104,8 @@ def window_peaks(
         candidates = descriptor.describe(maps1, window.reshape(1, -1, 2)).reshape(*window.shape[:2], -1)
         similarity = (candidates * queries[start : start + chunk_size, None]).sum(-1)
         refined.append(subpixel_peak(similarity, window, 2 * radius + 1))
-    return torch.cat(refined)
+    # a peak on the last column or row had its own repeat as the next sample: its parabola shift (+0.5) is undone
+    return torch.minimum(torch.cat(refined), limit)
 
 
 def subpixel_peak(similarity: torch.Tensor, window: torch.Tensor, side: int) -> torch.Tensor:

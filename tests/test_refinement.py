@@ -42,6 +42,16 @@ def test_refined_point_stays_in_the_window_and_in_the_image():
     assert (refined >= 0).all() and (refined[:, 0] <= 31).all() and (refined[:, 1] <= 23).all()
 
 
+def test_a_peak_on_the_last_column_or_row_stays_there():
+    """The window is clamped into the image, repeating the last column and row: no parabola through a repeat."""
+    torch.manual_seed(0)
+    image = torch.rand(1, 3, 24, 32)
+    edge = torch.tensor([[31.0, 5.0], [31.0, 12.0], [10.0, 23.0], [20.0, 23.0], [31.0, 23.0]])
+    refined = GridMatchRefiner(RDNFeature(mchan=1).eval().descriptor, radius=2)(image, image, edge, edge)
+    # the same image: each point's best match is itself, and no pixel lies beyond it to fit a parabola through
+    assert (refined[edge[:, 0] == 31, 0] == 31).all() and (refined[edge[:, 1] == 23, 1] == 23).all()
+
+
 def test_no_matches_and_bad_shapes():
     refiner = GridMatchRefiner(RDNFeature(mchan=1).eval().descriptor)
     image = torch.rand(1, 3, 16, 16)
