@@ -12,7 +12,7 @@ from kornia.feature import LocalFeature, get_laf_center, laf_from_center_scale_o
 from torch import nn
 
 from .checks import check_image, check_points
-from .geometry import grid_points, grid_shape
+from .geometry import coordinate_dtype, grid_points, grid_shape
 from .models import RDN, RDNMaps, optimize_for_inference
 from .models.fen import LATTICE_STRIDE
 from .weights import DEFAULT_WEIGHTS, load_rdn
@@ -127,7 +127,7 @@ class DenseGridDetector(nn.Module):
         if image.ndim != 4:
             raise ValueError(f"image must have shape (B, C, H, W), got {tuple(image.shape)}")
         batch, _, height, width = image.shape
-        points = self.keypoints(height, width, image.device).to(image.dtype if image.is_floating_point() else None)
+        points = self.keypoints(height, width, image.device).to(coordinate_dtype(image.dtype))
         centers = points.unsqueeze(0).expand(batch, -1, -1)
         num_points = centers.shape[1]
         scale = centers.new_full((batch, num_points, 1, 1), float(self.effective_stride(height, width)))
@@ -226,7 +226,11 @@ class RDNDescriptor(nn.Module):
             return self.rdn.encode(image.float(), dense)
 
     def describe(self, maps: RDNMaps, points: torch.Tensor) -> torch.Tensor:
-        """Descriptors :math:`(B, N, 256)` at sub-pixel points :math:`(B, N, 2)` from :meth:`encode`'s maps."""
+        """Descriptors :math:`(B, N, 256)` at sub-pixel points :math:`(B, N, 2)` from :meth:`encode`'s maps, in the
+        points' float dtype."""
+        if not isinstance(points, torch.Tensor) or not points.is_floating_point():
+            got = points.dtype if isinstance(points, torch.Tensor) else type(points).__name__
+            raise TypeError(f"points must be a float tensor (B, N, 2), got {got}")
         with self._autocast(points.device):
             return self.rdn.describe(maps, points.float()).to(points.dtype)
 
@@ -246,7 +250,7 @@ class RDNDescriptor(nn.Module):
         KORNIA_CHECK_LAF(lafs)
         if lafs.shape[0] != image.shape[0]:
             raise ValueError(f"lafs batch size {lafs.shape[0]} differs from the image batch size {image.shape[0]}")
-        points = get_laf_center(lafs).to(image.dtype)
+        points = get_laf_center(lafs).to(coordinate_dtype(image.dtype))
         check_points(points, image.shape[0], "LAF centres")
         if points.shape[1] == 0:
             return image.new_zeros(image.shape[0], 0, RDN.descriptor_dim)

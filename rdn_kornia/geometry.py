@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 
 __all__ = [
+    "coordinate_dtype",
     "from_pixel_corner",
     "grid_points",
     "grid_shape",
@@ -18,6 +19,12 @@ __all__ = [
     "scaling_homography",
     "to_pixel_corner",
 ]
+
+
+def coordinate_dtype(image_dtype: torch.dtype) -> torch.dtype:
+    """The dtype of pixel coordinates for images of ``image_dtype``: its float type, but at least float32 (bfloat16
+    holds only every 4th pixel position at x = 512, float16 every half pixel)."""
+    return torch.promote_types(image_dtype, torch.float32)
 
 
 def grid_shape(height: int, width: int, stride: int, offset: int | None = None) -> tuple[int, int]:

@@ -34,6 +34,7 @@ from torch import nn
 
 from .checks import check_image
 from .feature import GRID_STRIDE, RDNFeature
+from .geometry import coordinate_dtype
 from .matching import descriptor_matcher
 from .refinement import parabola_offset, window_peaks
 
@@ -110,6 +111,7 @@ class RDNMatcher(nn.Module):
             ("neighbours", neighbours, 1),
             ("refine_radius", 0 if refine_radius is None else refine_radius, 0),
             ("consistency_radius", consistency_radius, 1),
+            ("chunk_size", chunk_size, 1),
         ):
             if value < low:
                 raise ValueError(f"RDNMatcher {name} must be >= {low}, got {value}")
@@ -126,16 +128,28 @@ class RDNMatcher(nn.Module):
 
     @torch.inference_mode()
     def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Match each pair ``data["image0"][b]``, ``data["image1"][b]``; the outputs of all pairs, concatenated."""
+        """Match each pair ``data["image0"][b]``, ``data["image1"][b]``; the outputs of all pairs, concatenated.
+
+        ``data["mask0"]``, ``data["mask1"]`` :math:`(B, 1, H, W)` (optional, as for ``LocalFeatureMatcher``) drop the
+        matches whose keypoint lies where its image's mask is 0 (the nearest pixel). Features are always computed
+        here: precomputed ``lafs``/``descriptors`` are refused.
+        """
         if not isinstance(data, dict) or not {"image0", "image1"} <= data.keys():
             keys = sorted(data) if isinstance(data, dict) else type(data).__name__
             raise ValueError(f"RDNMatcher needs a dict with 'image0' and 'image1' (B, C, H, W), got {keys}")
+        if unknown := sorted(data.keys() - {"image0", "image1", "mask0", "mask1"}):
+            raise ValueError(f"RDNMatcher takes image0, image1 and optional mask0, mask1 only, got also {unknown}")
         image0, image1 = data["image0"], data["image1"]
         check_image(image0, "image0")
         check_image(image1, "image1")
         if image0.shape[0] != image1.shape[0]:
             raise ValueError(f"image0 and image1 must hold as many images, got {image0.shape[0]} and {image1.shape[0]}")
+        if image0.device != image1.device:
+            raise ValueError(f"image0 and image1 must be on one device, got {image0.device} and {image1.device}")
+        masks = [_check_mask(data.get(f"mask{i}"), image, f"mask{i}") for i, image in enumerate((image0, image1))]
         pairs = [self.match_pair(image0[b : b + 1], image1[b : b + 1]) for b in range(image0.shape[0])]
+        if masks[0] is not None or masks[1] is not None:
+            pairs = [_masked(pair, masks[0], masks[1], b) for b, pair in enumerate(pairs)]
         keypoints0, keypoints1, confidence = (torch.cat(parts) for parts in zip(*pairs))
         batch_indexes = torch.cat([torch.full((len(pair[0]),), b, dtype=torch.long) for b, pair in enumerate(pairs)])
         return {
@@ -168,7 +182,8 @@ class RDNMatcher(nn.Module):
                 kept = self.consistent(points0, index0, points1, keypoints1)
                 keypoints0, keypoints1, similarity = keypoints0[kept], keypoints1[kept], similarity[kept]
         confidence = 1 - (2 - 2 * similarity).clamp(min=0).sqrt()
-        return keypoints0.to(image0.dtype), keypoints1.to(image0.dtype), confidence.to(image0.dtype)
+        dtype = coordinate_dtype(image0.dtype)
+        return keypoints0.to(dtype), keypoints1.to(dtype), confidence.to(dtype)
 
     def match_grids(
         self, descriptors0: torch.Tensor, points0: torch.Tensor, descriptors1: torch.Tensor, points1: torch.Tensor
@@ -320,12 +335,13 @@ class RDNMatcher(nn.Module):
         return len(self.feature.detector.keypoints(*image.shape[-2:]))
 
     def grid(self, image: torch.Tensor) -> torch.Tensor:
-        """The grid points of an image as :math:`(R, C, 2)` (``border`` must keep the grid rectangular)."""
+        """The grid points of an image as :math:`(R, C, 2)` (the detector's border keeps the grid rectangular)."""
         height, width = image.shape[-2:]
         points = self.feature.detector.keypoints(height, width, image.device)
+        if len(points) == 0:
+            border = self.feature.detector.border
+            raise ValueError(f"no grid keypoint lies on a {height}x{width} image (border {border}): it is too small")
         rows = points[:, 1].unique().numel()
-        if rows == 0 or len(points) % rows:
-            raise ValueError(f"RDNMatcher needs a rectangular grid of keypoints, got {len(points)} on {height}x{width}")
         return points.reshape(rows, -1, 2)
 
     def _lafs(self, keypoints: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
@@ -335,6 +351,30 @@ class RDNMatcher(nn.Module):
         return laf_from_center_scale_ori(
             centres, centres.new_full((*centres.shape[:2], 1, 1), scale), centres.new_zeros(*centres.shape[:2], 1)
         )
+
+
+def _check_mask(mask: torch.Tensor | None, image: torch.Tensor, name: str) -> torch.Tensor | None:
+    """``mask`` :math:`(B, 1, H, W)` of ``image`` :math:`(B, C, H, W)`, checked (``None`` passes)."""
+    if mask is None:
+        return None
+    expected = (image.shape[0], 1, *image.shape[-2:])
+    if not isinstance(mask, torch.Tensor) or tuple(mask.shape) != expected:
+        got = tuple(mask.shape) if isinstance(mask, torch.Tensor) else type(mask).__name__
+        raise ValueError(f"{name} must have shape {expected} like its image, got {got}")
+    return mask
+
+
+def _masked(pair: tuple, mask0: torch.Tensor | None, mask1: torch.Tensor | None, b: int) -> tuple:
+    """One pair's ``(keypoints0, keypoints1, confidence)`` without the matches on a 0 of ``mask0[b]`` or
+    ``mask1[b]``."""
+    keypoints0, keypoints1, confidence = pair
+    keep = torch.ones_like(confidence, dtype=torch.bool)
+    for mask, keypoints in ((mask0, keypoints0), (mask1, keypoints1)):
+        if mask is not None:
+            height, width = mask.shape[-2:]
+            x, y = keypoints.round().long().unbind(-1)
+            keep &= mask[b, 0, y.clamp(0, height - 1), x.clamp(0, width - 1)].to(keypoints.device) > 0
+    return keypoints0[keep], keypoints1[keep], confidence[keep]
 
 
 def affine_residuals(

@@ -5,9 +5,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .checks import check_image
+from .checks import check_image, check_points
 from .feature import GRID_STRIDE, DenseGridDetector, RDNDescriptor
-from .geometry import neighbourhood
+from .geometry import coordinate_dtype, neighbourhood
 from .models import RDNMaps
 
 __all__ = ["GridMatchRefiner", "parabola_offset", "subpixel_peak", "window_peaks"]
@@ -52,6 +52,8 @@ class GridMatchRefiner(nn.Module):
         super().__init__()
         if radius < 1:
             raise ValueError(f"radius must be >= 1, got {radius}")
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
         self.descriptor = descriptor
         self.radius = radius
         self.chunk_size = chunk_size
@@ -76,9 +78,13 @@ class GridMatchRefiner(nn.Module):
                 "keypoints0 and keypoints1 must both be (M, 2), "
                 f"got {tuple(keypoints0.shape)} and {tuple(keypoints1.shape)}"
             )
+        for name, keypoints in (("keypoints0", keypoints0), ("keypoints1", keypoints1)):
+            check_points(keypoints[None], 1, name)
         if keypoints0.shape[0] == 0:
             return keypoints1.clone()
-        queries = self.descriptor.describe(self.descriptor.encode(image0), keypoints0[None].to(image0.dtype))[0]
+        queries = self.descriptor.describe(
+            self.descriptor.encode(image0), keypoints0[None].to(coordinate_dtype(image0.dtype))
+        )[0]
         maps1 = self.descriptor.encode(image1, dense=True)  # the windows are mostly off the grid
         radius = self.radius_for(*image1.shape[-2:])
         return window_peaks(self.descriptor, maps1, queries, keypoints1, radius, self.chunk_size)

@@ -211,6 +211,26 @@ def test_bad_inputs(random_feature):
         RDNMatcher(random_feature, cell=0)
     with pytest.raises(ValueError, match="matcher must be one of"):
         RDNMatcher(random_feature, matcher="bogus")
+    with pytest.raises(ValueError, match="chunk_size must be >= 1"):
+        RDNMatcher(random_feature, chunk_size=0)
+    with pytest.raises(ValueError, match=r"got also \['descriptors0'\]"):  # precomputed features are not used
+        matcher({"image0": image, "image1": image, "descriptors0": torch.rand(1, 64, 256)})
+    with pytest.raises(ValueError, match=r"mask1 must have shape \(1, 1, 32, 32\)"):
+        matcher({"image0": image, "image1": image, "mask1": torch.ones(1, 32, 32)})
+    with pytest.raises(ValueError, match="no grid keypoint lies on a 2x2 image"):  # the first is at (2, 2)
+        matcher({"image0": torch.rand(1, 3, 2, 2), "image1": image})
+
+
+def test_masks_drop_the_matches_on_their_zeros(photo):
+    image = photo[..., 100:196, 150:278].contiguous()  # the same crop twice: matches everywhere
+    matcher = RDNMatcher(RDNFeature.from_pretrained("realphoto_m1"))
+    everything = matcher({"image0": image, "image1": image})
+    mask0, mask1 = torch.ones(1, 1, 96, 128), torch.ones(1, 1, 96, 128)
+    mask0[..., :, :64], mask1[..., :48, :] = 0, 0  # image 0's left half, image 1's top half
+    masked = matcher({"image0": image, "image1": image, "mask0": mask0, "mask1": mask1})
+    expected = (everything["keypoints0"][:, 0] >= 64) & (everything["keypoints1"][:, 1].round() >= 48)
+    assert 0 < len(masked["keypoints0"]) == int(expected.sum()) < len(everything["keypoints0"])
+    assert torch.equal(masked["keypoints1"], everything["keypoints1"][expected])
 
 
 def test_match_pair_and_evaluation_take_the_pair_matcher(photo):

@@ -100,8 +100,29 @@ def test_bad_lafs_and_masks_are_refused():
         (lambda: descriptor_matcher("smnn", 1.5), r"in \(0, 1\]"),
         (lambda: descriptor_matcher("lightglue"), "matcher must be one of"),
         (lambda: GridMatchRefiner(_FEATURE.descriptor, radius=0), "radius must be >= 1"),
+        (lambda: GridMatchRefiner(_FEATURE.descriptor, chunk_size=0), "chunk_size must be >= 1"),
     ],
 )
 def test_bad_arguments_are_refused(build, message):
     with pytest.raises(ValueError, match=message):
         build()
+
+
+def test_integer_or_nan_points_are_refused_by_describe_and_the_refiner():
+    maps = _FEATURE.descriptor.encode(_GOOD)
+    with pytest.raises(TypeError, match="float tensor"):  # not cast to zero descriptors
+        _FEATURE.descriptor.describe(maps, torch.tensor([[[3, 4]]]))
+    refiner = GridMatchRefiner(_FEATURE.descriptor)
+    with pytest.raises(TypeError, match="keypoints1 must be a float tensor"):
+        refiner(_GOOD, _GOOD, torch.zeros(1, 2), torch.zeros(1, 2, dtype=torch.long))
+    with pytest.raises(ValueError, match="keypoints0 contains NaN"):
+        refiner(_GOOD, _GOOD, torch.full((1, 2), float("nan")), torch.zeros(1, 2))
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_half_precision_images_keep_float32_keypoints(dtype):
+    """bfloat16 holds every 4th pixel position at x = 512: keypoints stay float32, on the exact grid."""
+    image = torch.rand(1, 3, 16, 1030)
+    lafs, _ = DenseGridDetector(stride=4)(image.to(dtype))
+    assert lafs.dtype == torch.float32
+    torch.testing.assert_close(lafs, DenseGridDetector(stride=4)(image)[0], rtol=0, atol=0)
