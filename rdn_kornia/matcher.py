@@ -78,7 +78,8 @@ class RDNMatcher(nn.Module):
         chunk_size: blocks matched, and matches refined, at once (bounds the memory).
 
     Shape:
-        - Input: ``image0`` :math:`(B, C, H_0, W_0)`, ``image1`` :math:`(B, C, H_1, W_1)` in [0, 1].
+        - Input: ``image0`` :math:`(B, C, H_0, W_0)`, ``image1`` :math:`(B, C, H_1, W_1)` in [0, 1]; optional
+          ``mask0`` :math:`(B, 1, H_0, W_0)`, ``mask1`` :math:`(B, 1, H_1, W_1)`.
         - Output: ``keypoints0`` / ``keypoints1`` :math:`(M, 2)`, ``lafs0`` / ``lafs1`` :math:`(1, M, 2, 3)`,
           ``confidence`` :math:`(M,)` (``1 -`` descriptor distance, as kornia's), ``batch_indexes`` :math:`(M,)`.
 
@@ -422,10 +423,9 @@ def _scattered(values: torch.Tensor, index: torch.Tensor, length: int) -> torch.
     return values.new_zeros(values.shape[0], length).index_copy_(1, index, values)
 
 
-def _similarity(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+def _similarity(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """The least-squares similarity :math:`(..., 2, 3)` (``[[a, -b, x], [b, a, y]]``, a rotation and zoom then a
     shift) taking points ``source`` to ``target`` :math:`(..., n, 2)`, weighted by ``weights`` :math:`(..., n)`."""
-    weights = torch.ones_like(source[..., 0]) if weights is None else weights
     total = weights.sum(-1, keepdim=True).clamp(min=1e-12)
     mean_source = (weights[..., None] * source).sum(-2) / total
     mean_target = (weights[..., None] * target).sum(-2) / total

@@ -45,8 +45,8 @@ def cell_means(image: torch.Tensor, sizes: tuple[int, ...]) -> dict[int, torch.T
     averages what it covers), :math:`(B, C, \lceil H / k \rceil, \lceil W / k \rceil)`.
 
     Equals ``F.avg_pool2d(image, k, k, ceil_mode=True)`` for every size (to float rounding), but reads the
-    :math:`(B, C, H, W)` input only for the smallest size: a size that is a multiple of a smaller one pools that
-    one's cell sums.
+    :math:`(B, C, H, W)` input only for the smallest size: a size that is a multiple of the size before it (in
+    sorted order) pools that one's cell sums; any other size reads the input again.
     """
     height, width = image.shape[-2:]
     means: dict[int, torch.Tensor] = {}

@@ -97,7 +97,8 @@ class RDNMaps(NamedTuple):
             float32.
         lattice: FEN at the stride-4 grid only, :math:`(B, 128, H_g, W_g)` (:meth:`FEN.lattice`), when ``d_low`` is
             ``None``.
-        image: the image :math:`(B, 3, H, W)` when ``d_low`` is ``None``, to run FEN around points off the grid.
+        image: the image :math:`(B, C, H, W)` as given (grey or RGB) when ``d_low`` is ``None``, to run FEN around
+            points off the grid.
     """
 
     d_low: torch.Tensor | None
