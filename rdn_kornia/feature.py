@@ -121,6 +121,12 @@ class DenseGridDetector(nn.Module):
             points = points[inside]
         return points
 
+    def lafs(self, centres: torch.Tensor, height: int, width: int) -> torch.Tensor:
+        """LAFs :math:`(B, N, 2, 3)` at points :math:`(B, N, 2)` of an image of ``height`` x ``width``: the grid's
+        stride as scale, orientation 0."""
+        scale = centres.new_full((*centres.shape[:2], 1, 1), float(self.effective_stride(height, width)))
+        return laf_from_center_scale_ori(centres, scale, centres.new_zeros(*centres.shape[:2], 1))
+
     def forward(self, image: torch.Tensor, mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         if not isinstance(image, torch.Tensor):
             raise TypeError(f"image must be a torch.Tensor, got {type(image).__name__}")
@@ -128,11 +134,8 @@ class DenseGridDetector(nn.Module):
             raise ValueError(f"image must have shape (B, C, H, W), got {tuple(image.shape)}")
         batch, _, height, width = image.shape
         points = self.keypoints(height, width, image.device).to(coordinate_dtype(image.dtype))
-        centers = points.unsqueeze(0).expand(batch, -1, -1)
-        num_points = centers.shape[1]
-        scale = centers.new_full((batch, num_points, 1, 1), float(self.effective_stride(height, width)))
-        lafs = laf_from_center_scale_ori(centers, scale, centers.new_zeros(batch, num_points, 1))
-        responses = centers.new_ones(batch, num_points)
+        lafs = self.lafs(points.unsqueeze(0).expand(batch, -1, -1), height, width)
+        responses = points.new_ones(batch, len(points))
         if mask is not None:
             if mask.shape[0] != batch or mask.shape[-2:] != (height, width) or mask.numel() != batch * height * width:
                 raise ValueError(f"mask must have shape ({batch}, 1, {height}, {width}), got {tuple(mask.shape)}")

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from kornia.feature import DescriptorMatcher, laf_from_center_scale_ori
+from kornia.feature import DescriptorMatcher
 from torch import nn
 
 from .checks import check_image
@@ -156,8 +156,8 @@ class RDNMatcher(nn.Module):
         return {
             "keypoints0": keypoints0,
             "keypoints1": keypoints1,
-            "lafs0": self._lafs(keypoints0, image0),
-            "lafs1": self._lafs(keypoints1, image1),
+            "lafs0": self.feature.detector.lafs(keypoints0[None], *image0.shape[-2:]),
+            "lafs1": self.feature.detector.lafs(keypoints1[None], *image1.shape[-2:]),
             "confidence": confidence,
             "batch_indexes": batch_indexes.to(keypoints0.device),
         }
@@ -344,14 +344,6 @@ class RDNMatcher(nn.Module):
             raise ValueError(f"no grid keypoint lies on a {height}x{width} image (border {border}): it is too small")
         rows = points[:, 1].unique().numel()
         return points.reshape(rows, -1, 2)
-
-    def _lafs(self, keypoints: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
-        """LAFs :math:`(1, M, 2, 3)` of scale ``stride`` and orientation 0 at keypoints :math:`(M, 2)`."""
-        scale = float(self.feature.detector.effective_stride(*image.shape[-2:]))
-        centres = keypoints[None]
-        return laf_from_center_scale_ori(
-            centres, centres.new_full((*centres.shape[:2], 1, 1), scale), centres.new_zeros(*centres.shape[:2], 1)
-        )
 
 
 def _check_mask(mask: torch.Tensor | None, image: torch.Tensor, name: str) -> torch.Tensor | None:
