@@ -65,7 +65,7 @@ def test_the_narrower_option_ships_beside_the_default_with_its_record():
     assert feature.descriptor.config["mchan"] == 1 and feature.descriptor.config["lattice"]
 
 
-@pytest.mark.parametrize("name", [DEFAULT_WEIGHTS, "realphoto_m1", "realphoto_wide_m2"])
+@pytest.mark.parametrize("name", sorted(set(PRETRAINED) - {"builtin"}))  # the default among them
 def test_shipped_weights_reproduce_their_recorded_accuracy(name):
     feature = RDNFeature.from_pretrained(name)
     reference = weights_record(name)["reference_pair"]
@@ -111,7 +111,7 @@ def test_weights_digest_ignores_folding_and_follows_the_weights():
     assert RDNFeature(mchan=1).settings["weights_sha256"] != plain.settings["weights_sha256"]
 
 
-def test_the_default_is_the_wide_real_photo_lattice_model_with_its_recipe():
+def test_the_wide_fen_real_photo_weights_ship_with_their_recipe():
     feature = RDNFeature.from_pretrained("realphoto")
     record = weights_record("realphoto")
     assert feature.descriptor.config["lattice"] and feature.descriptor.config["mchan"] == 2 and record["steps"] > 0
