@@ -1,7 +1,7 @@
 # An experiment of stop 17, not shipped: the recipe of "realphoto_wide_m2" (the "realphoto" weights fine-tuned on the
 # real-photo benchmark's range of warps: rotation to 45 degrees, scale 0.5-2, perspective 0.5, translation to 0.15) with
-# the strong photometric changes from the first step: each view takes, with probability 0.25, exposure, gamma and a colour
-# cast followed by noise, blur, JPEG or night-like darkening (rdn_kornia.data.illumination), else the mild default.
+# the strong photometric changes from the first step: each view takes, with probability 0.25, exposure, gamma and a
+# colour cast followed by noise, blur, JPEG or night-like darkening (rdn_kornia.data.illumination), else the mild default.
 # Its 4,630 steps (1 h 50 min, the best by val/precision at 4,500) raised real-photo illumination MMA@1/3 to 0.877/0.989
 # (the default: 0.865/0.973) but lowered viewpoint MMA@1/3 to 0.654/0.892 (0.696/0.927): benchmarks/RESULTS.md, stop 17.
 #   rdn-kornia corpus data/corpus && rdn-kornia fit --config conf/rdn_realphoto_wide_illum.yaml
