@@ -83,7 +83,7 @@ def main() -> None:
                     continue
                 times = json.loads(done.stdout.strip().splitlines()[-1])
                 calls = " ".join(f"{seconds:.3f}" for seconds in times)
-                print(f"{time.monotonic() - start:6.1f} s since the loops started, {method:5s}: {calls}", flush=True)
+                print(f"{time.monotonic() - start:6.1f} s since the loops started, {method:12s}: {calls}", flush=True)
 
 
 if __name__ == "__main__":

@@ -257,7 +257,7 @@ class RDNDescriptor(nn.Module):
         check_points(points, image.shape[0], "LAF centres")
         if points.shape[1] == 0:
             return image.new_zeros(image.shape[0], 0, RDN.descriptor_dim)
-        return self.describe(self._encode(image), points)  # the image was checked above
+        return self.describe(self._encode(image), points).to(image.dtype)  # the image was checked above
 
     def dense(self, image: torch.Tensor) -> torch.Tensor:
         """Dense descriptors :math:`(B, 256, H, W)` of an image :math:`(B, C, H, W)`, in the image's dtype."""

@@ -131,15 +131,16 @@ class RDNMatcher(nn.Module):
     def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Match each pair ``data["image0"][b]``, ``data["image1"][b]``; the outputs of all pairs, concatenated.
 
-        ``data["mask0"]``, ``data["mask1"]`` :math:`(B, 1, H, W)` (optional, as for ``LocalFeatureMatcher``) drop the
-        matches whose keypoint lies where its image's mask is 0 (the nearest pixel). Features are always computed
-        here: precomputed ``lafs``/``descriptors`` are refused.
+        ``data["mask0"]``, ``data["mask1"]`` :math:`(B, 1, H, W)` (optional) drop the matches whose keypoint lies
+        where its image's mask is 0 (the nearest pixel). Unlike ``LocalFeatureMatcher``'s, they act after matching:
+        masked grid points still take part in it. Features are always computed here: precomputed ``lafs``,
+        ``responses`` or ``descriptors`` are refused; other keys (a data loader's ``K0``, ``depth0``, ...) are ignored.
         """
         if not isinstance(data, dict) or not {"image0", "image1"} <= data.keys():
             keys = sorted(data) if isinstance(data, dict) else type(data).__name__
             raise ValueError(f"RDNMatcher needs a dict with 'image0' and 'image1' (B, C, H, W), got {keys}")
-        if unknown := sorted(data.keys() - {"image0", "image1", "mask0", "mask1"}):
-            raise ValueError(f"RDNMatcher takes image0, image1 and optional mask0, mask1 only, got also {unknown}")
+        if precomputed := sorted(key for key in data if key.startswith(("lafs", "responses", "descriptors"))):
+            raise ValueError(f"RDNMatcher computes its own features from image0 and image1, got also {precomputed}")
         image0, image1 = data["image0"], data["image1"]
         check_image(image0, "image0")
         check_image(image1, "image1")
@@ -350,10 +351,13 @@ def _check_mask(mask: torch.Tensor | None, image: torch.Tensor, name: str) -> to
     """``mask`` :math:`(B, 1, H, W)` of ``image`` :math:`(B, C, H, W)`, checked (``None`` passes)."""
     if mask is None:
         return None
+    if not isinstance(mask, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(mask).__name__}")
     expected = (image.shape[0], 1, *image.shape[-2:])
-    if not isinstance(mask, torch.Tensor) or tuple(mask.shape) != expected:
-        got = tuple(mask.shape) if isinstance(mask, torch.Tensor) else type(mask).__name__
-        raise ValueError(f"{name} must have shape {expected} like its image, got {got}")
+    if tuple(mask.shape) != expected:
+        raise ValueError(f"{name} must have shape {expected} like its image, got {tuple(mask.shape)}")
+    if mask.device != image.device:
+        raise ValueError(f"{name} must be on its image's device {image.device}, got {mask.device}")
     return mask
 
 
@@ -366,7 +370,7 @@ def _masked(pair: tuple, mask0: torch.Tensor | None, mask1: torch.Tensor | None,
         if mask is not None:
             height, width = mask.shape[-2:]
             x, y = keypoints.round().long().unbind(-1)
-            keep &= mask[b, 0, y.clamp(0, height - 1), x.clamp(0, width - 1)].to(keypoints.device) > 0
+            keep &= mask[b, 0, y.clamp(0, height - 1), x.clamp(0, width - 1)] > 0
     return keypoints0[keep], keypoints1[keep], confidence[keep]
 
 

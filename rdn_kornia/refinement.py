@@ -110,8 +110,8 @@ def window_peaks(
         candidates = descriptor.describe(maps1, window.reshape(1, -1, 2)).reshape(*window.shape[:2], -1)
         similarity = (candidates * queries[start : start + chunk_size, None]).sum(-1)
         refined.append(subpixel_peak(similarity, window, 2 * radius + 1))
-    # a peak on the last column or row had its own repeat as the next sample: its parabola shift (+0.5) is undone
-    return torch.minimum(torch.cat(refined), limit)
+    # a peak on an edge column or row can have its own repeat as a neighbour: no shift past the edge
+    return torch.minimum(torch.cat(refined).clamp(min=0), limit)
 
 
 def subpixel_peak(similarity: torch.Tensor, window: torch.Tensor, side: int) -> torch.Tensor:

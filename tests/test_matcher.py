@@ -215,6 +215,8 @@ def test_bad_inputs(random_feature):
         RDNMatcher(random_feature, chunk_size=0)
     with pytest.raises(ValueError, match=r"got also \['descriptors0'\]"):  # precomputed features are not used
         matcher({"image0": image, "image1": image, "descriptors0": torch.rand(1, 64, 256)})
+    with pytest.raises(TypeError, match="mask0 must be a torch.Tensor"):
+        matcher({"image0": image, "image1": image, "mask0": [[1]]})
     with pytest.raises(ValueError, match=r"mask1 must have shape \(1, 1, 32, 32\)"):
         matcher({"image0": image, "image1": image, "mask1": torch.ones(1, 32, 32)})
     with pytest.raises(ValueError, match="no grid keypoint lies on a 2x2 image"):  # the first is at (2, 2)

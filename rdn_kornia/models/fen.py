@@ -107,6 +107,7 @@ class FEN(nn.Module):
         self.ops = nn.Sequential(*ops)
         self.register_buffer("rgb_mean", torch.tensor(_RGB_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("rgb_std", torch.tensor(_RGB_STD).view(1, 3, 1, 1), persistent=False)
+        self._compiled: dict[int, Callable] = {}  # step -> compiled net (compile)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         return self._evaluate(image, 1)
@@ -128,14 +129,20 @@ class FEN(nn.Module):
         """``torch.compile`` (same arguments) the networks that every entry point runs, tile by tile: the
         full-resolution one (``forward``, :meth:`region`) and the lattice one (:meth:`lattice`).
         ``nn.Module.compile`` would wrap ``forward`` only, which a lattice model's inference never calls."""
-        self._describe = torch.compile(self._describe, *args, **kwargs)
-        self._describe_lattice = torch.compile(self._describe_lattice, *args, **kwargs)
+        self._compiled = {
+            1: torch.compile(self._describe, *args, **kwargs),
+            LATTICE_STRIDE: torch.compile(self._describe_lattice, *args, **kwargs),
+        }
+
+    def __getstate__(self) -> dict:
+        """A copy or a pickle runs eager, as after ``nn.Module.compile``: the compiled nets are bound to this FEN."""
+        return {**super().__getstate__(), "_compiled": {}}
 
     def _evaluate(self, image: torch.Tensor, step: int, box: tuple[int, int, int, int] | None = None) -> torch.Tensor:
         if image.shape[1] == 1:
             image = image.expand(-1, 3, -1, -1)
         height, width = image.shape[-2:]
-        net = self._describe if step == 1 else self._describe_lattice
+        net = self._compiled.get(step) or (self._describe if step == 1 else self._describe_lattice)
         tile = None if self.training else self.tile_size
         if box is None and (tile is None or max(height, width) <= tile):
             return net(image)

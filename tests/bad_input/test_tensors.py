@@ -126,3 +126,4 @@ def test_half_precision_images_keep_float32_keypoints(dtype):
     lafs, _ = DenseGridDetector(stride=4)(image.to(dtype))
     assert lafs.dtype == torch.float32
     torch.testing.assert_close(lafs, DenseGridDetector(stride=4)(image)[0], rtol=0, atol=0)
+    assert _FEATURE.descriptor(_GOOD.to(dtype), _LAFS).dtype == dtype  # descriptors in the image's dtype

@@ -1,4 +1,5 @@
 import copy
+import io
 
 import pytest
 import torch
@@ -65,6 +66,12 @@ def test_compiled_network_gives_the_same_descriptors(lattice):
             compiled.at_points(image.flip(-1), points), rdn.at_points(image.flip(-1), points), atol=1e-5
         )
     assert compiled.state_dict().keys() == optimize_for_inference(rdn).state_dict().keys()  # saves as the eager one
+    copied = copy.deepcopy(compiled)  # runs eager, with its own weights (not the original's compiled nets)
+    for parameter in copied.fen.parameters():
+        parameter.data.zero_()  # its FEN now gives zeros
+    with torch.inference_mode():
+        assert not torch.allclose(copied.at_points(image, points), reference, atol=1e-3)
+    torch.save(compiled, io.BytesIO())  # pickles
 
 
 def test_each_relu_is_fused_with_its_convolution_and_the_parameters_stay():
