@@ -6,7 +6,6 @@ import argparse
 import importlib.util
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -18,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from skimage import data as skimage_data
 
+from rdn_kornia.cpu import cpu_report
 from rdn_kornia.files import atomic_output
 from rdn_kornia.image import to_tensor
 
@@ -25,11 +25,9 @@ OPENCV_MISSING = "cv2 not installed (pip install opencv-python-headless)"
 
 
 def cpu_name() -> str:
-    """The CPU's model name from ``/proc/cpuinfo``, else the machine type."""
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.machine()
+    """The CPU's model name and the instruction sets torch's kernels use on it (AMX, AVX-512, AVX2, or restricted by
+    ``ATEN_CPU_CAPABILITY`` / ``ONEDNN_MAX_CPU_ISA``), for every speed figure's header."""
+    return cpu_report()["label"]
 
 
 def parse_size(text: str) -> tuple[int, int]:

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import torch
+from bench_common import cpu_name
 
 from rdn_kornia import RDNFeature
 from rdn_kornia.evaluation.datasets import HPatchesSequences
@@ -55,7 +56,10 @@ def main() -> None:
         seconds.append(time.perf_counter() - start)
     if seconds:
         sizes = statistics.median(len(item[3]) for item in matched)
-        print(f"check (radius 3): {1e3 * statistics.median(seconds):.1f} ms per pair (median; {sizes:.0f} matches)")
+        print(
+            f"check (radius 3): {1e3 * statistics.median(seconds):.1f} ms per pair (median; {sizes:.0f} matches), "
+            f"{cpu_name()}"
+        )
     settings = [(None, None)] + [(radius, limit) for radius in args.radii for limit in args.thresholds]
     for radius, limit in settings:
         scores = []

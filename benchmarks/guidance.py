@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from bench_common import cpu_name
 from kornia.feature import match_mnn
 from kornia.geometry import transform_points
 
@@ -79,7 +80,7 @@ def main() -> None:
         raise SystemExit(f"no viewpoint sequences v_*_0 in {args.root}: build it with rdn-kornia corpus --benchmark")
     names = ("brute", *methods)
     totals = {name: np.zeros(4) for name in names}  # correct, matches, kept of brute's correct, seconds
-    print(f"view {args.view}; per pair: correct / matches, precision, match_grids seconds")
+    print(f"view {args.view}; per pair: correct / matches, precision, match_grids seconds; {cpu_name()}")
     print(f"{'pair':24s} " + " ".join(f"{name:>28s}" for name in names))
     for sequence in sequences:
         image0, image1 = read_image(sequence / "1.ppm"), read_image(sequence / f"{args.view}.ppm")

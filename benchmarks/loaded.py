@@ -22,7 +22,7 @@ import sys
 import time
 
 import torch
-from bench_common import astronaut, xfeat_missing
+from bench_common import astronaut, cpu_name, xfeat_missing
 from extraction import busy_loops
 
 from rdn_kornia.weights import DEFAULT_WEIGHTS, PRETRAINED
@@ -69,7 +69,7 @@ def main() -> None:
     methods = [method for method in args.methods if method != "xfeat" or xfeat_missing() is None]
     print(
         f"{args.busy_loops} busy loops, {args.threads} threads, {args.calls} calls per fresh process (seconds), "
-        f"RDN weights {args.weights!r}"
+        f"RDN weights {args.weights!r}, {cpu_name()}"
     )
     options = ["--threads", str(args.threads), "--calls", str(args.calls), "--weights", args.weights]
     start = time.monotonic()

@@ -19,7 +19,7 @@ import resource
 import time
 
 import torch
-from bench_common import parse_size, proc_status_mb, run_fresh
+from bench_common import cpu_name, parse_size, proc_status_mb, run_fresh
 
 from rdn_kornia import RDNFeature
 from rdn_kornia.memory import keep_freed_memory
@@ -61,7 +61,10 @@ def main() -> None:
         return
 
     sizes = [f"{height}x{width}" for height, width in args.sizes]
-    print(f"{args.calls} extractions cycling through {', '.join(sizes)}, {args.threads} threads, fresh processes\n")
+    print(
+        f"{args.calls} extractions cycling through {', '.join(sizes)}, {args.threads} threads, fresh processes, "
+        f"{cpu_name()}\n"
+    )
     print("| process | stream time (s) | page faults per call | RSS after each cycle (MB) |\n|---|---|---|---|")
     options = ["--sizes", *sizes, "--calls", str(args.calls), "--threads", str(args.threads)]
     for keep, label in ((True, "calls keep_freed_memory() (the rdn-kornia command)"), (False, "library default")):

@@ -17,6 +17,7 @@ import statistics
 import time
 
 import torch
+from bench_common import cpu_name
 
 from rdn_kornia.data import HomographyDataModule
 from rdn_kornia.memory import keep_freed_memory
@@ -61,7 +62,7 @@ def main() -> None:
     kept = args.keep_freed_memory and keep_freed_memory()
     print(
         f"crop {args.crop_size}, batch {args.batch_size} pair(s), {args.threads} threads, median of {args.steps} steps"
-        f", freed memory kept: {'yes' if kept else 'no'}"
+        f", freed memory kept: {'yes' if kept else 'no'}, {cpu_name()}"
     )
     print("| mchan | step (s) | data loading (s) | data share | peak RSS (MB) |")
     print("|---|---|---|---|---|")

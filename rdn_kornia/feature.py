@@ -12,6 +12,7 @@ from kornia.feature import LocalFeature, get_laf_center, laf_from_center_scale_o
 from torch import nn
 
 from .checks import check_image, check_points
+from .cpu import native_bf16, require_bf16_kernels
 from .geometry import coordinate_dtype, grid_points, grid_shape
 from .models import RDN, RDNMaps, optimize_for_inference
 from .models.fen import LATTICE_STRIDE
@@ -34,15 +35,6 @@ GRID_STRIDE = 4
 #: :class:`RDNFeature`'s cap on keypoints per image (the grid widens evenly above it): mutual-NN matching of two
 #: images then needs at most ``20000**2`` float32 distances. A 480 x 640 image keeps its full stride-4 grid.
 MAX_KEYPOINTS = 20_000
-
-
-def native_bf16() -> bool:
-    """Whether this machine's CPU computes bfloat16 natively (AMX or AVX512-BF16), where bf16 autocast runs RDN about
-    twice as fast as float32; elsewhere bf16 is emulated and slower (``benchmarks/RESULTS.md``)."""
-    try:
-        return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
-    except AttributeError:  # torch.cpu's probes (torch >= 2.1) are private: without them, assume no
-        return False
 
 
 def resolve_bf16(bf16: bool | None) -> bool:
@@ -167,7 +159,8 @@ class RDNDescriptor(nn.Module):
         lattice: HFFM pools FEN's stride-4 grid samples only, so that FEN runs on that grid alone (see
             :class:`~rdn_kornia.models.RDN`); with ``weights`` likewise.
         bf16: compute under bfloat16 autocast (descriptors returned in the input's dtype): faster on CPUs with
-            AMX / AVX512-BF16, slower elsewhere; descriptors differ slightly (``benchmarks/RESULTS.md`` has the cost).
+            AMX / AVX512-BF16; descriptors differ slightly. On a CPU without oneDNN's bfloat16 convolutions (e.g.
+            AVX2 only) the first call refuses ``True`` with :class:`~rdn_kornia.cpu.Bf16Unsupported`.
             ``None``: on where this machine's CPU has native bf16 (:func:`native_bf16`, the default of
             :meth:`RDNFeature.from_pretrained`); :attr:`bf16` holds the choice made.
         optimize: inference only: fold BatchNorm into the convolutions, fuse each ReLU with its convolution and use
@@ -216,7 +209,11 @@ class RDNDescriptor(nn.Module):
         self.rdn = optimize_for_inference(rdn, compile=compile) if optimize else rdn
 
     def _autocast(self, device: torch.device):
-        return torch.autocast(device.type, dtype=torch.bfloat16) if self.bf16 else nullcontext()
+        if not self.bf16:
+            return nullcontext()
+        if device.type == "cpu":
+            require_bf16_kernels()
+        return torch.autocast(device.type, dtype=torch.bfloat16)
 
     def encode(self, image: torch.Tensor, dense: bool = False) -> RDNMaps:
         """FEN's map and HFFM's pooled maps of an image batch :math:`(B, C, H, W)`, for :meth:`describe`
@@ -335,9 +332,9 @@ class RDNFeature(LocalFeature):
         Args:
             weights: a shipped name (``"realphoto_wide_m2"``) or the path of a checkpoint written by this library.
             optimize: fold BatchNorm, fuse the ReLUs, use channels-last memory (inference only; same descriptors).
-            bf16: bfloat16 autocast; by default where the CPU has native bf16 (:func:`native_bf16`): faster there,
-                with the same benchmark MMA to 0.001 (``benchmarks/RESULTS.md``); ``False`` gives float32 descriptors
-                on every machine (see :class:`RDNDescriptor`).
+            bf16: bfloat16 autocast; by default where the CPU has native bf16 (:func:`native_bf16`), where it is
+                faster; ``True`` is refused at the first call on a CPU without bfloat16 convolutions; ``False`` gives
+                float32 descriptors on every machine (see :class:`RDNDescriptor`).
             compile: with ``optimize``, also compile FEN.
             detector_kwargs: ``stride``, ``border``, ``max_keypoints`` of the grid.
         """

@@ -3,8 +3,10 @@ import pytest
 import torch
 from kornia.geometry.ransac import RANSAC
 
-from rdn_kornia import DenseGridDetector, RDNDescriptor, RDNFeature, sample_descriptors
+from rdn_kornia import DenseGridDetector, RDNFeature, sample_descriptors
 from rdn_kornia.feature import GRID_STRIDE, MAX_KEYPOINTS
+
+from .markers import needs_bf16
 
 
 @pytest.fixture(scope="module")
@@ -153,16 +155,17 @@ def test_descriptor_dense_and_sample_agree(feature):
     assert torch.allclose(sparse, sample_descriptors(dense, KF.get_laf_center(lafs)), atol=1e-5)
 
 
-def test_bf16_descriptors_are_close_and_float32(feature):
-    image = torch.rand(1, 3, 48, 48)
-    lafs, _ = feature.detector(image)
-    low_precision = RDNDescriptor(mchan=1, bf16=True).eval()
-    low_precision.load_state_dict(feature.descriptor.state_dict())
+@needs_bf16
+def test_bf16_descriptors_of_the_shipped_weights_are_close_and_float32(photo):
+    """bfloat16 autocast changes the shipped default's descriptors by a small angle, not their meaning."""
+    image = photo[..., 100:196, 120:248]
+    lafs, _ = RDNFeature().detector(image)
     with torch.no_grad():
-        reference = feature.descriptor(image, lafs)
-        low = low_precision(image, lafs)
-    assert low.dtype == torch.float32
-    assert (low - reference).abs().max() < 0.05 and not torch.equal(low, reference)
+        reference = RDNFeature.from_pretrained(bf16=False).descriptor(image, lafs)
+        low = RDNFeature.from_pretrained(bf16=True).descriptor(image, lafs)
+    assert low.dtype == torch.float32 and not torch.equal(low, reference)
+    cosine = (low * reference).sum(-1)
+    assert cosine.min() > 0.99 and cosine.mean() > 0.999  # 8 degrees at worst; a wrong net is near 0
     torch.testing.assert_close(low.norm(dim=-1), torch.ones(low.shape[:2]))  # unit length in float32
 
 

@@ -9,6 +9,11 @@ from torch._dynamo.utils import counters
 from rdn_kornia.geometry import grid_points
 from rdn_kornia.models import RDN, ConvReLU, fold_batch_norm, fuse_conv_relu, optimize_for_inference
 
+from ..markers import needs_bf16
+
+#: the dtypes the fused convolutions compute in: float32 everywhere, bfloat16 where the CPU has its kernels
+DTYPES = [torch.float32, pytest.param(torch.bfloat16, marks=needs_bf16)]
+
 
 def trained_like(rdn: RDN) -> RDN:
     """Non-trivial BatchNorm statistics and affine parameters, as after training."""
@@ -84,8 +89,9 @@ def test_each_relu_is_fused_with_its_convolution_and_the_parameters_stay():
     assert not any(isinstance(m, ConvReLU) for m in optimize_for_inference(rdn, compile=True).modules())
 
 
-@pytest.mark.parametrize("bf16", [False, True])
-def test_fused_convolution_equals_convolution_then_relu(bf16):
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_fused_convolution_equals_convolution_then_relu(dtype):
+    bf16 = dtype == torch.bfloat16
     conv = torch.nn.Conv2d(8, 16, 3, padding=2, dilation=2)
     fused = fuse_conv_relu(torch.nn.Sequential(copy.deepcopy(conv), torch.nn.ReLU()))[0]
     assert isinstance(fused, ConvReLU)
@@ -104,25 +110,28 @@ def test_fused_convolution_equals_convolution_then_relu(bf16):
     assert image.grad is not None and image.grad.abs().sum() > 0
 
 
-def test_fused_convolution_follows_changes_of_its_weights():
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_fused_convolution_follows_changes_of_its_weights(dtype):
     fused = fuse_conv_relu(torch.nn.Sequential(torch.nn.Conv2d(3, 4, 1), torch.nn.ReLU()))[0]
     image = torch.rand(1, 3, 5, 5)
-    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+    bf16 = dtype == torch.bfloat16
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         before = fused(image)
     with torch.no_grad():
         fused.weight.neg_()
         fused.bias.fill_(-10.0)
-    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         after = fused(image)
     assert before.gt(0).any() and not after.gt(0).any()  # negated filters, negative bias: all clipped to 0
 
 
-def test_a_network_optimised_under_inference_mode_runs():
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_a_network_optimised_under_inference_mode_runs(dtype):
     """Parameters created under inference_mode are inference tensors (no version counter): still usable."""
     rdn = trained_like(RDN(mchan=1, lattice=True))
     image = torch.rand(1, 3, 40, 52)
     with torch.inference_mode():
         optimized = optimize_for_inference(rdn)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
             descriptors = optimized.at_points(image, torch.tensor([[[2.0, 6.0], [10.0, 14.0]]]))
     assert descriptors.shape == (1, 2, 256) and descriptors.isfinite().all()

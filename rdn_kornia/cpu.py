@@ -1,0 +1,118 @@
+"""What this CPU computes with: whether it has bfloat16 natively or at all, and which instruction set torch's kernels
+(ATen's and oneDNN's) use, restricted or not (``ATEN_CPU_CAPABILITY``, ``ONEDNN_MAX_CPU_ISA``)."""
+
+from __future__ import annotations
+
+import functools
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+__all__ = ["Bf16Unsupported", "bf16_kernels", "cpu_report", "native_bf16", "onednn_isa", "require_bf16_kernels"]
+
+#: the environment variables that restrict torch's CPU kernels to a lower instruction set
+RESTRICTIONS = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA")
+
+
+class Bf16Unsupported(ValueError):
+    """``bf16=True`` on a CPU without oneDNN's bfloat16 convolutions."""
+
+
+@functools.cache
+def native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AMX or AVX512-BF16): where bf16 autocast is faster than
+    float32. The hardware's answer: ``ONEDNN_MAX_CPU_ISA`` does not change it."""
+    try:
+        return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+    except AttributeError:  # torch.cpu's probes (torch >= 2.1) are private: without them, assume no
+        return False
+
+
+@functools.cache
+def bf16_kernels() -> bool:
+    """Whether oneDNN has bfloat16 convolutions on this CPU at all (AMX, AVX-512 BW/VL/DQ or AVX-NE-CONVERT):
+    without them a fused bfloat16 convolution raises inside torch. True where :func:`native_bf16` is."""
+    try:
+        return native_bf16() or bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def require_bf16_kernels() -> None:
+    """Refuse bfloat16 on a CPU without oneDNN's bfloat16 convolutions (:func:`bf16_kernels`).
+
+    Raises:
+        Bf16Unsupported: names the CPU's instruction set and the options that run there.
+    """
+    if not bf16_kernels():
+        raise Bf16Unsupported(
+            "bf16=True (--bf16) needs a CPU with bfloat16 convolutions (AMX, AVX-512 BW/VL/DQ or AVX-NE-CONVERT), "
+            f"and this one has {torch.backends.cpu.get_cpu_capability()}: leave bf16 unset (bfloat16 only where the "
+            "CPU has it natively) or pass bf16=False (--no-bf16) for float32"
+        )
+
+
+_ONEDNN_PROBE = """
+import torch
+image, weight = torch.rand(1, 16, 32, 32), torch.rand(16, 16, 3, 3)
+with torch.backends.mkldnn.verbose(torch.backends.mkldnn.VERBOSE_ON):  # a oneDNN convolution, whatever the size
+    torch.ops.mkldnn._convolution_pointwise(image, weight, None, [1, 1], [1, 1], [1, 1], 1, "none", [], "")
+"""
+
+
+@functools.cache
+def onednn_isa() -> str:
+    """The instruction set oneDNN dispatches to in this environment (``ONEDNN_MAX_CPU_ISA`` included), as its
+    verbose mode prints it (``"Intel AVX2"``), or ``"unknown"``. Runs one convolution in a child process (about a
+    second), since oneDNN prints it once per process."""
+    try:
+        result = subprocess.run(
+            [sys.executable, "-c", _ONEDNN_PROBE], capture_output=True, text=True, timeout=120, env=os.environ.copy()
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    for line in result.stdout.splitlines():
+        if ",cpu,isa:" in line:
+            return line.split(",cpu,isa:", 1)[1].strip()
+    return "unknown"
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _hardware_isa() -> str:
+    probes = (("AMX", "_is_amx_tile_supported"), ("AVX-512", "_is_avx512_supported"), ("AVX2", "_is_avx2_supported"))
+    for name, probe in probes:
+        if getattr(torch.cpu, probe, lambda: False)():
+            return name
+    return platform.machine()
+
+
+def cpu_report() -> dict[str, object]:
+    """The CPU and the kernels torch runs on it, for benchmark records: ``cpu`` (model name), ``isa`` (the
+    hardware's best of AMX / AVX-512 / AVX2), ``aten`` and ``onednn`` (what the kernels use here), ``restricted``
+    (the restricting environment variables that are set), ``native_bf16`` and ``label``, one line for a table."""
+    restricted = {name: os.environ[name] for name in RESTRICTIONS if os.environ.get(name)}
+    report: dict[str, object] = {
+        "cpu": _cpu_name(),
+        "isa": _hardware_isa(),
+        "aten": torch.backends.cpu.get_cpu_capability(),
+        "onednn": onednn_isa(),
+        "restricted": restricted,
+        "native_bf16": native_bf16(),
+    }
+    kernels = f"ATen {report['aten']}, oneDNN {report['onednn']}"
+    where = f"restricted by {', '.join(f'{k}={v}' for k, v in restricted.items())}: " if restricted else ""
+    report["label"] = f"{report['cpu']} ({report['isa']}; {where}{kernels})"
+    return report

@@ -1,0 +1,75 @@
+import os
+
+import pytest
+import torch
+
+import rdn_kornia.cpu
+import rdn_kornia.feature
+from rdn_kornia import RDNFeature
+from rdn_kornia.cli import main
+from rdn_kornia.cpu import Bf16Unsupported, bf16_kernels, cpu_report, onednn_isa
+
+
+@pytest.fixture
+def image():
+    return torch.rand(1, 3, 40, 56)
+
+
+def _without_bf16(monkeypatch) -> None:
+    """This process as on a CPU without any bfloat16: torch's probes read the hardware, so fake their answers."""
+    monkeypatch.setattr(rdn_kornia.feature, "native_bf16", lambda: False)
+    monkeypatch.setattr(rdn_kornia.cpu, "bf16_kernels", lambda: False)
+
+
+def test_without_native_bf16_the_default_is_float32_and_equals_bf16_false(monkeypatch, image):
+    _without_bf16(monkeypatch)
+    feature = RDNFeature.from_pretrained()
+    assert feature.descriptor.bf16 is False and feature.settings["bf16"] is False
+    with torch.no_grad():
+        descriptors = feature(image)[2]
+        float32 = RDNFeature.from_pretrained(bf16=False)(image)[2]
+    assert descriptors.dtype == torch.float32 and torch.equal(descriptors, float32)
+
+
+def test_bf16_true_without_bf16_kernels_is_refused_at_the_first_call_by_name(monkeypatch, image):
+    _without_bf16(monkeypatch)
+    for feature in (RDNFeature.from_pretrained(bf16=True), RDNFeature(mchan=1, bf16=True).eval()):
+        with pytest.raises(Bf16Unsupported, match=r"bf16=True .*bfloat16 convolutions.*bf16=False \(--no-bf16\)"):
+            feature(image)
+        with pytest.raises(Bf16Unsupported):
+            feature.descriptor.encode(image)
+
+
+def test_the_command_line_refuses_bf16_in_one_line(monkeypatch, tmp_path, capsys):
+    _without_bf16(monkeypatch)
+    output = tmp_path / "demo.png"
+    assert main(["demo", "--bf16", "--output", str(output)]) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert error[-1].startswith("error: bf16=True (--bf16) needs a CPU") and "--no-bf16" in error[-1]
+    assert not output.exists()
+
+
+@pytest.mark.skipif(bf16_kernels(), reason="this CPU has bfloat16 convolutions: the refusal is faked above")
+def test_on_this_cpu_without_bf16_kernels_bf16_true_is_refused_for_real(image):
+    with pytest.raises(Bf16Unsupported, match=torch.backends.cpu.get_cpu_capability()):
+        RDNFeature.from_pretrained(bf16=True)(image)
+
+
+def test_the_cpu_report_names_the_kernels_in_use():
+    report = cpu_report()
+    assert report["aten"] == torch.backends.cpu.get_cpu_capability()
+    assert f"ATen {report['aten']}" in report["label"] and f"oneDNN {report['onednn']}" in report["label"]
+    if torch.backends.mkldnn.is_available() and torch.backends.cpu.get_cpu_capability() != "DEFAULT":
+        assert report["onednn"] != "unknown"
+
+
+@pytest.mark.skipif(not os.environ.get("ONEDNN_MAX_CPU_ISA"), reason="only under ONEDNN_MAX_CPU_ISA (.ci/run)")
+def test_a_restricted_instruction_set_takes_effect():
+    """``.ci/run``'s second pass restricts torch to AVX2: ATen and oneDNN must both obey."""
+    asked = os.environ["ONEDNN_MAX_CPU_ISA"].upper()
+    isa = onednn_isa().upper().replace(" ", "").replace("-", "").replace(".", "")
+    assert asked.replace("_", "").replace(".", "") in isa, (asked, onednn_isa())
+    assert "AVX512" not in isa and "AMX" not in isa
+    if os.environ.get("ATEN_CPU_CAPABILITY"):
+        assert torch.backends.cpu.get_cpu_capability() == os.environ["ATEN_CPU_CAPABILITY"].upper()
+    assert cpu_report()["restricted"]["ONEDNN_MAX_CPU_ISA"] == os.environ["ONEDNN_MAX_CPU_ISA"]
