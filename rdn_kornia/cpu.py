@@ -22,24 +22,34 @@ class Bf16Unsupported(ValueError):
     """``bf16=True`` on a CPU without oneDNN's bfloat16 convolutions."""
 
 
+def _restriction_allows_bf16() -> bool:
+    """Whether ``ONEDNN_MAX_CPU_ISA``, if set, leaves oneDNN an instruction set with bfloat16 (AVX-512, AMX, or
+    AVX2_VNNI_2 with AVX-NE-CONVERT); torch's probes read the hardware and ignore it."""
+    cap = os.environ.get("ONEDNN_MAX_CPU_ISA", "").strip().upper()
+    return not cap or cap == "ALL" or cap.startswith(("AVX512", "AMX", "AVX10", "AVX2_VNNI_2"))
+
+
 @functools.cache
 def native_bf16() -> bool:
-    """Whether this CPU computes bfloat16 natively (AMX or AVX512-BF16): where bf16 autocast is faster than
-    float32. The hardware's answer: ``ONEDNN_MAX_CPU_ISA`` does not change it."""
+    """Whether this CPU computes bfloat16 natively (AMX or AVX512-BF16), where bf16 autocast is faster than
+    float32, and ``ONEDNN_MAX_CPU_ISA`` does not restrict oneDNN below it."""
     try:
-        return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+        native = torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported()
     except AttributeError:  # torch.cpu's probes (torch >= 2.1) are private: without them, assume no
         return False
+    return bool(native) and _restriction_allows_bf16()
 
 
 @functools.cache
 def bf16_kernels() -> bool:
-    """Whether oneDNN has bfloat16 convolutions on this CPU at all (AMX, AVX-512 BW/VL/DQ or AVX-NE-CONVERT):
-    without them a fused bfloat16 convolution raises inside torch. True where :func:`native_bf16` is."""
+    """Whether oneDNN has bfloat16 convolutions on this CPU at all (AMX, AVX-512 BW/VL/DQ or AVX-NE-CONVERT, and
+    no ``ONEDNN_MAX_CPU_ISA`` below them): without them a fused bfloat16 convolution raises inside torch. True where
+    :func:`native_bf16` is."""
     try:
-        return native_bf16() or bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        supported = native_bf16() or bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):
         return False
+    return supported and _restriction_allows_bf16()
 
 
 def require_bf16_kernels() -> None:

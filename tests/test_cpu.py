@@ -73,3 +73,10 @@ def test_a_restricted_instruction_set_takes_effect():
     if os.environ.get("ATEN_CPU_CAPABILITY"):
         assert torch.backends.cpu.get_cpu_capability() == os.environ["ATEN_CPU_CAPABILITY"].upper()
     assert cpu_report()["restricted"]["ONEDNN_MAX_CPU_ISA"] == os.environ["ONEDNN_MAX_CPU_ISA"]
+
+
+@pytest.mark.parametrize(("cap", "allows"), [("AVX2", False), ("SSE41", False), ("AVX512_CORE_AMX", True), ("", True)])
+def test_a_onednn_restriction_below_avx512_rules_bf16_out(monkeypatch, cap, allows):
+    """torch's probes read the hardware: under ``ONEDNN_MAX_CPU_ISA=AVX2`` an AMX CPU must choose as an AVX2 one."""
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", cap)
+    assert rdn_kornia.cpu._restriction_allows_bf16() is allows
