@@ -1,7 +1,8 @@
 """Two small applications of the library: ``demo`` (a built-in photo and a warped copy) and ``match`` (two files).
 
 Both take ready-made kornia matchers and write one PNG; the ``rdn-kornia`` command builds the matchers from its
-options.
+options. ``match`` refuses, from the files' headers and before decoding them, a pair whose matching would need more
+memory than the system has available (:func:`match_memory`, :func:`available_memory`).
 """
 
 from __future__ import annotations
@@ -18,10 +19,20 @@ from .data import builtin_images, sample_homography_pair, seeded_generator
 from .evaluation.plots import plot_matches
 from .evaluation.protocol import CORRECT_THRESHOLD, MatchExample
 from .files import refuse_existing
-from .image import read_image
+from .image import image_size, read_image
 from .matching import match_pair
 
-__all__ = ["demo", "match_files"]
+__all__ = ["FALLBACK_MEMORY", "available_memory", "demo", "match_files", "match_memory"]
+
+#: the memory :func:`available_memory` assumes where the system does not report it (no ``/proc/meminfo``)
+FALLBACK_MEMORY = 8 * 2**30
+#: bytes per pixel of the grid matcher's largest maps on the CPU: FEN's 128 float32 channels at every pixel of image 1
+#: (the refinement windows lie off the grid), and at the stride-4 grid points of image 0
+_DENSE_MAP_BYTES, _LATTICE_MAP_BYTES = 128 * 4, 128 * 4 // 16
+#: bytes per pixel of an image as PIL decodes it (4-byte pixels) plus the array read from it, and as a float32 RGB batch
+_DECODED_BYTES, _BATCH_BYTES = 4 + 4, 3 * 4
+#: the heap grows to about twice the live maps: freed tile activations and temporaries stay in it beside them
+_HEAP_MARGIN = 2
 
 
 def demo(
@@ -55,6 +66,7 @@ def demo(
     image0, image1 = image0[None], image1[None]
     lines, examples = [], []
     for label, matcher in matchers.items():
+        _check_grid(matcher, image1, f"the {crop_size} x {crop_size} crop of {photo!r}")
         matches = match_pair(matcher, image0, image1)
         errors = (transform_points(H_0to1[None], matches.points0[None])[0] - matches.points1).norm(dim=-1)
         correct = errors <= CORRECT_THRESHOLD
@@ -87,9 +99,17 @@ def match_files(
 
     Returns:
         one line: keypoints, matches, RANSAC inliers.
+
+    Raises:
+        ValueError: :func:`match_memory` of the pair exceeds :func:`available_memory` (checked from the headers,
+            before decoding; the message names the images, their sizes and a ``--max-size`` that fits), the
+            matcher's grid has no point on an image (a ``--stride`` wider than the image), or an image cannot be read.
     """
     output = refuse_existing(output, overwrite)
+    _refuse_unaffordable(matcher, Path(path0), Path(path1), max_size)
     image0, image1 = read_image(path0, max_size), read_image(path1, max_size)
+    for path, image in ((path0, image0), (path1, image1)):
+        _check_grid(matcher, image, f"image {path}")
     matches = match_pair(matcher, image0, image1)
     inliers = torch.zeros(len(matches.points0), dtype=torch.bool)
     if len(matches.points0) >= 8:
@@ -100,3 +120,73 @@ def match_files(
         f"{matches.num_keypoints0} / {matches.num_keypoints1} keypoints, {len(inliers)} matches, "
         f"{int(inliers.sum())} RANSAC inliers (green; rejected red)"
     )
+
+
+def match_memory(size0: tuple[int, int], size1: tuple[int, int], max_size: int | None, network: bool = True) -> int:
+    """About the most memory in bytes that :func:`match_files` holds for two image files of ``(W, H)`` ``size0`` and
+    ``size1`` shrunk to ``max_size`` (``None``: whole), with the command's grid matcher on the CPU.
+
+    It counts what grows with the pixels: each file decoded at full size (PIL's 4-byte pixels and the array read
+    from them) and as the float32 RGB batch it is matched as; with ``network`` (the matcher runs on the CPU), FEN's
+    128-channel float32 map of image 1 at every pixel (the refinement windows read pixels off the grid) and of
+    image 0 at the stride-4 grid points. All of it twice over: the freed tile activations and temporaries stay in
+    the heap beside the live maps (the command keeps freed memory for reuse,
+    :func:`~rdn_kornia.memory.keep_freed_memory`). The weights and one tile's activations do not grow with the
+    image and are left out.
+
+    Example:
+        >>> match_memory((640, 480), (640, 480), None) < 2**30
+        True
+        >>> match_memory((4000, 3000), (4000, 3000), None) > 10 * match_memory((4000, 3000), (4000, 3000), 1024)
+        True
+    """
+    total = 0
+    for index, (width, height) in enumerate((size0, size1)):
+        scale = 1.0 if max_size is None else min(1.0, max_size / max(width, height))
+        matched = width * height * scale * scale
+        total += _DECODED_BYTES * width * height + _BATCH_BYTES * matched
+        if network:
+            total += (_DENSE_MAP_BYTES if index == 1 else _LATTICE_MAP_BYTES) * matched
+    return int(_HEAP_MARGIN * total)
+
+
+def available_memory() -> int:
+    """The memory in bytes that can be allocated without swapping: ``MemAvailable`` of ``/proc/meminfo``, or
+    :data:`FALLBACK_MEMORY` where the system does not report it."""
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024  # in kB
+    except (OSError, ValueError, IndexError):
+        pass
+    return FALLBACK_MEMORY
+
+
+def _refuse_unaffordable(matcher: torch.nn.Module, path0: Path, path1: Path, max_size: int | None) -> None:
+    """Raise ``ValueError`` when :func:`match_memory` of the files exceeds :func:`available_memory`, naming the
+    images, their sizes and the largest power-of-two ``--max-size`` that fits (from the headers only)."""
+    sizes = image_size(path0), image_size(path1)
+    parameter = next(matcher.parameters(), None)
+    network = parameter is None or parameter.device.type == "cpu"
+    needed, available = match_memory(*sizes, max_size, network), available_memory()
+    if needed <= available:
+        return
+    fitting = [2**k for k in range(14, 7, -1) if match_memory(*sizes, 2**k, network) <= available]
+    advice = f"pass --max-size {fitting[0]} or less" if fitting else "not even --max-size 256 fits: free some memory"
+    images = " and ".join(f"{path} ({width} x {height} px)" for path, (width, height) in zip((path0, path1), sizes))
+    raise ValueError(
+        f"matching {images} at --max-size {max_size or 0} needs about {needed / 2**30:.1f} GiB, more than the "
+        f"{available / 2**30:.1f} GiB available: {advice}"
+    )
+
+
+def _check_grid(matcher: torch.nn.Module, image: torch.Tensor, name: str) -> None:
+    """Refuse an image on which the matcher's keypoint grid (``--stride``) has no point, naming both."""
+    num_keypoints = getattr(matcher, "num_keypoints", None)
+    if num_keypoints is not None and num_keypoints(image) == 0:
+        height, width = image.shape[-2:]
+        raise ValueError(
+            f"--stride is wider than {name} ({width} x {height} px as matched): no grid point lies on it; give a "
+            f"--stride of at most {min(height, width)}"
+        )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["RANGE_TOLERANCE", "check_image", "check_points"]
+__all__ = ["RANGE_TOLERANCE", "check_image", "check_image_layout", "check_points"]
 
 #: how far pixel values may stray outside [0, 1] (rounding, resampling) before an image is refused: one 8-bit level
 RANGE_TOLERANCE = 1.0 / 255.0
@@ -22,16 +22,7 @@ def check_image(image: torch.Tensor, name: str = "image") -> None:
         ...
         ValueError: image must hold values in [0, 1] (kornia's convention), got [255, 255]: divide 0..255 images by 255
     """
-    if not isinstance(image, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(image).__name__}")
-    if image.ndim != 4:
-        raise ValueError(f"{name} must have shape (B, C, H, W), got {tuple(image.shape)} (rank {image.ndim})")
-    if image.shape[1] not in (1, 3):
-        raise ValueError(f"{name} must have 1 (grey) or 3 (RGB) channels, got {image.shape[1]} in {tuple(image.shape)}")
-    if not image.is_floating_point():
-        raise TypeError(f"{name} must be a float tensor in [0, 1], got dtype {image.dtype}; divide uint8 images by 255")
-    if image.numel() == 0:
-        raise ValueError(f"{name} is empty: shape {tuple(image.shape)}")
+    check_image_layout(image, name)
     low, high = (float(value) for value in torch.aminmax(image))
     if low != low or high != high or abs(low) == float("inf") or abs(high) == float("inf"):
         raise ValueError(f"{name} contains NaN or Inf pixels")
@@ -42,6 +33,21 @@ def check_image(image: torch.Tensor, name: str = "image") -> None:
         raise ValueError(
             f"{name} must hold values in [0, 1] (kornia's convention), got [{low:.4g}, {high:.4g}]: {hint}"
         )
+
+
+def check_image_layout(image: torch.Tensor, name: str = "image") -> None:
+    """Refuse anything but a non-empty float tensor :math:`(B, 1, H, W)` or :math:`(B, 3, H, W)`: what
+    :func:`check_image` checks without reading a pixel, for entry points that pass the image on to one that does."""
+    if not isinstance(image, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(image).__name__}")
+    if image.ndim != 4:
+        raise ValueError(f"{name} must have shape (B, C, H, W), got {tuple(image.shape)} (rank {image.ndim})")
+    if image.shape[1] not in (1, 3):
+        raise ValueError(f"{name} must have 1 (grey) or 3 (RGB) channels, got {image.shape[1]} in {tuple(image.shape)}")
+    if not image.is_floating_point():
+        raise TypeError(f"{name} must be a float tensor in [0, 1], got dtype {image.dtype}; divide uint8 images by 255")
+    if image.numel() == 0:
+        raise ValueError(f"{name} is empty: shape {tuple(image.shape)}")
 
 
 def check_points(points: torch.Tensor, batch_size: int, name: str = "points") -> None:

@@ -11,7 +11,7 @@ from kornia.core.check import KORNIA_CHECK_LAF
 from kornia.feature import LocalFeature, get_laf_center, laf_from_center_scale_ori
 from torch import nn
 
-from .checks import check_image, check_points
+from .checks import check_image_layout
 from .cpu import native_bf16, require_bf16_kernels
 from .geometry import coordinate_dtype, grid_points, grid_shape
 from .models import RDN, RDNMaps, optimize_for_inference
@@ -215,50 +215,37 @@ class RDNDescriptor(nn.Module):
             require_bf16_kernels()
         return torch.autocast(device.type, dtype=torch.bfloat16)
 
-    def encode(self, image: torch.Tensor, dense: bool = False) -> RDNMaps:
-        """FEN's map and HFFM's pooled maps of an image batch :math:`(B, C, H, W)`, for :meth:`describe`
-        (``dense``: FEN at every pixel even where only the grid is needed, for many points off the grid)."""
-        check_image(image)
-        return self._encode(image, dense)
-
-    def _encode(self, image: torch.Tensor, dense: bool = False) -> RDNMaps:
+    def encode(self, image: torch.Tensor, dense: bool = False, name: str = "image") -> RDNMaps:
+        """FEN's map and HFFM's pooled maps of an image batch :math:`(B, C, H, W)` (checked, and named ``name`` in
+        errors), for :meth:`describe` (``dense``: FEN at every pixel even where only the grid is needed, for many
+        points off the grid)."""
+        check_image_layout(image, name)  # before float() could hide an integer image; the network reads the pixels
         with self._autocast(image.device):
-            return self.rdn.encode(image.float(), dense)
+            return self.rdn.encode(image.float(), dense, name)
 
-    def describe(self, maps: RDNMaps, points: torch.Tensor) -> torch.Tensor:
-        """Descriptors :math:`(B, N, 256)` at sub-pixel points :math:`(B, N, 2)` from :meth:`encode`'s maps, in the
-        points' float dtype."""
+    def describe(self, maps: RDNMaps, points: torch.Tensor, name: str = "points") -> torch.Tensor:
+        """Descriptors :math:`(B, N, 256)` at sub-pixel points :math:`(B, N, 2)` (checked, and named ``name`` in
+        errors) from :meth:`encode`'s maps, in the points' float dtype."""
         if not isinstance(points, torch.Tensor) or not points.is_floating_point():
             got = points.dtype if isinstance(points, torch.Tensor) else type(points).__name__
-            raise TypeError(f"points must be a float tensor (B, N, 2), got {got}")
+            raise TypeError(f"{name} must be a float tensor (B, N, 2), got {got}")
         with self._autocast(points.device):
-            return self.rdn.describe(maps, points.float()).to(points.dtype)
-
-    @property
-    def has_offset_head(self) -> bool:
-        """Whether the weights carry the learned sub-pixel head (:meth:`refine`)."""
-        return self.rdn.offset_head is not None
-
-    def refine(self, maps1: RDNMaps, queries: torch.Tensor, points1: torch.Tensor) -> torch.Tensor:
-        """Matched image-1 points :math:`(M, 2)` moved to sub-pixel positions by the offset head, from image 1's
-        :meth:`encode` maps and the matches' image-0 descriptors :math:`(M, 256)` (:meth:`RDN.refine`)."""
-        with self._autocast(points1.device):
-            return self.rdn.refine(maps1, queries.float(), points1.float()).to(points1.dtype)
+            return self.rdn.describe(maps, points.float(), name=name).to(points.dtype)
 
     def forward(self, image: torch.Tensor, lafs: torch.Tensor) -> torch.Tensor:
-        check_image(image)
+        check_image_layout(image)
         KORNIA_CHECK_LAF(lafs)
         if lafs.shape[0] != image.shape[0]:
             raise ValueError(f"lafs batch size {lafs.shape[0]} differs from the image batch size {image.shape[0]}")
         points = get_laf_center(lafs).to(coordinate_dtype(image.dtype))
-        check_points(points, image.shape[0], "LAF centres")
+        maps = self.encode(image)
         if points.shape[1] == 0:
             return image.new_zeros(image.shape[0], 0, RDN.descriptor_dim)
-        return self.describe(self._encode(image), points).to(image.dtype)  # the image was checked above
+        return self.describe(maps, points, "LAF centres").to(image.dtype)
 
     def dense(self, image: torch.Tensor) -> torch.Tensor:
         """Dense descriptors :math:`(B, 256, H, W)` of an image :math:`(B, C, H, W)`, in the image's dtype."""
-        check_image(image)
+        check_image_layout(image)
         with self._autocast(image.device):
             return self.rdn(image.float()).to(image.dtype)
 

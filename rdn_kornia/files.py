@@ -19,7 +19,9 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
 
     A process killed at any moment leaves either the old ``path`` or the new one, never a partial file (the
     temporary file may be left behind: its name starts with ``.<name>.`` and ends with ``.partial``). On an
-    exception the temporary file is removed and ``path`` is untouched.
+    exception the temporary file is removed and ``path`` is untouched. An ``OSError`` of the write that names no
+    other file (a full disk, a lost permission) is raised again with ``path`` as its file name, which its message
+    shows: ``[Errno 28] No space left on device: '<path>'``.
 
     Example:
         >>> import tempfile
@@ -31,15 +33,34 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = _new_partial(path)
+    partial = None
     try:
+        partial = _new_partial(path)
         yield partial
         _fsync(partial)
         os.replace(partial, path)
         _fsync(path.parent)
-    except BaseException:
-        partial.unlink(missing_ok=True)
+    except BaseException as error:
+        if partial is not None:
+            partial.unlink(missing_ok=True)
+        if isinstance(error, OSError) and _names_no_other_file(error, partial, path):
+            raise _naming(error, path) from error
         raise
+
+
+def _names_no_other_file(error: OSError, *paths: Path | None) -> bool:
+    if error.filename is None:
+        return True
+    if isinstance(error.filename, int):  # a file descriptor
+        return False
+    return Path(os.fsdecode(error.filename)) in paths
+
+
+def _naming(error: OSError, path: Path) -> OSError:
+    """``error`` with ``path`` as its file name (same ``errno``, hence same subclass, e.g. ``PermissionError``)."""
+    if error.errno is None:
+        return OSError(f"cannot write {path}: {error}")
+    return OSError(error.errno, error.strerror, str(path))
 
 
 @contextmanager

@@ -94,14 +94,24 @@ def to_tensor(array: np.ndarray) -> torch.Tensor:
 
 
 def _open(path: Path) -> Image.Image:
-    if not path.is_file():
-        raise FileNotFoundError(f"image file not found: {path}")
+    _check_file(path)
     try:
         return Image.open(path)
     except Image.DecompressionBombError as error:
         raise _too_large(path, error) from error
     except _DECODE_ERRORS as error:
         raise ValueError(f"cannot read image {path}: {error}") from error
+
+
+def _check_file(path: Path) -> None:
+    """Refuse a ``path`` that is not a regular file before opening it (reading a FIFO would wait for a writer)."""
+    if path.is_file():
+        return
+    if path.is_dir():
+        raise IsADirectoryError(f"image {path} is a folder, not an image file")
+    if path.exists():
+        raise OSError(f"image {path} is not a regular file (a FIFO, socket or device): give an image file")
+    raise FileNotFoundError(f"image file not found: {path}")
 
 
 def _too_large(path: Path, error: Exception) -> ValueError:
@@ -116,6 +126,8 @@ def image_size(path: str | Path) -> tuple[int, int]:
 
     Raises:
         FileNotFoundError: the file does not exist.
+        IsADirectoryError: ``path`` is a folder.
+        OSError: ``path`` is not a regular file (a FIFO, socket or device).
         ValueError: the file is not an image PIL can read, or is over PIL's decompression-bomb limit.
     """
     path = Path(path)
@@ -173,6 +185,8 @@ def read_image(path: str | Path, max_size: int | None = None) -> torch.Tensor:
 
     Raises:
         FileNotFoundError: the file does not exist.
+        IsADirectoryError: ``path`` is a folder.
+        OSError: ``path`` is not a regular file (a FIFO, socket or device).
         ValueError: the file is not a readable image, is over PIL's decompression-bomb limit, or is a float image
             with values outside [0, 1] (or a signed one with negative values); the message names the file.
     """

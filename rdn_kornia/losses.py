@@ -1,13 +1,11 @@
-"""RDN's losses: D2-Net's triplet margin ranking loss without the detection-score weighting, and a localisation loss
-that makes the true match the most similar pixel of its neighbourhood."""
+"""RDN's loss: D2-Net's triplet margin ranking loss without the detection-score weighting."""
 
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["LocalisationLoss", "TripletMarginRankingLoss", "window_offsets"]
+__all__ = ["TripletMarginRankingLoss"]
 
 
 class TripletMarginRankingLoss(nn.Module):
@@ -91,44 +89,3 @@ class TripletMarginRankingLoss(nn.Module):
         cells = (exclude_around[:, None, :] - grid[None]).abs().amax(-1) / self.loss_stride
         # 5 is above the largest possible distance (2 - 2cos <= 4), so excluded candidates are never the minimum
         return distance.masked_fill(cells <= self.safe_radius, 5.0).amin(dim=1)
-
-
-def window_offsets(radius: int) -> torch.Tensor:
-    """The pixel offsets ``(dx, dy)`` of a :math:`(2r + 1)^2` window, row-major, the centre at index
-    :math:`((2r + 1)^2 - 1) / 2`: :math:`((2r + 1)^2, 2)`."""
-    steps = torch.arange(-radius, radius + 1, dtype=torch.float32)
-    dy, dx = torch.meshgrid(steps, steps, indexing="ij")
-    return torch.stack([dx, dy], -1).reshape(-1, 2)
-
-
-class LocalisationLoss(nn.Module):
-    r"""Cross-entropy of the true match among the pixels around it: :math:`-\log \operatorname{softmax}_w(a \cdot
-    p_w / T)_{c}`, averaged over anchors.
-
-    The triplet loss's negatives lie a loss-grid cell or more from the true match, so nothing in it tells the true
-    match from a pixel 2 px away; this loss does. ``window`` holds image 1's descriptors at the true match plus each
-    of :func:`window_offsets` (sub-pixel positions sampled bilinearly by the caller), ``c`` is the centre offset.
-
-    Args:
-        temperature: the softmax temperature ``T`` on cosine similarities.
-
-    Raises:
-        ValueError: ``temperature <= 0``.
-
-    Shape:
-        - anchors: :math:`(K, D)`, unit length; window: :math:`(K, W, D)`, :math:`W = (2r + 1)^2`.
-        - Output: a scalar (zero, still back-propagating, when ``K == 0``).
-    """
-
-    def __init__(self, temperature: float = 0.05) -> None:
-        if not temperature > 0:
-            raise ValueError(f"temperature must be > 0, got {temperature}")
-        super().__init__()
-        self.temperature = temperature
-
-    def forward(self, anchors: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
-        if anchors.shape[0] == 0:
-            return (anchors.sum() + window.sum()) * 0.0
-        logits = torch.einsum("kd,kwd->kw", anchors, window) / self.temperature
-        centre = torch.full((anchors.shape[0],), window.shape[1] // 2, dtype=torch.long, device=anchors.device)
-        return F.cross_entropy(logits, centre)

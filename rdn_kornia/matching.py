@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import torch
 from kornia.feature import DescriptorMatcher, LocalFeatureMatcher, laf_is_filled
 
-from .checks import check_image
+from .checks import check_image_layout
 
 __all__ = ["MATCHER_MODES", "RATIO_MODES", "Matches", "Refiner", "descriptor_matcher", "match_pair"]
 
@@ -86,7 +86,7 @@ def match_pair(
         (64, 2)
     """
     for name, image in (("image0", image0), ("image1", image1)):
-        check_image(image, name)
+        check_image_layout(image, name)  # the matcher reads the pixels and checks them
         if image.shape[0] != 1:
             raise ValueError(f"{name} must hold one image (1, C, H, W), got {tuple(image.shape)}")
     device = next(itertools.chain(matcher.parameters(), matcher.buffers()), torch.empty(0)).device

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .checks import check_image, check_points
+from .checks import check_image, check_image_layout, check_points
 from .feature import GRID_STRIDE, DenseGridDetector, RDNDescriptor
 from .geometry import coordinate_dtype, neighbourhood
 from .models import RDNMaps
@@ -70,7 +70,7 @@ class GridMatchRefiner(nn.Module):
         self, image0: torch.Tensor, image1: torch.Tensor, keypoints0: torch.Tensor, keypoints1: torch.Tensor
     ) -> torch.Tensor:
         for name, image in (("image0", image0), ("image1", image1)):
-            check_image(image, name)
+            check_image_layout(image, name)
             if image.shape[0] != 1:
                 raise ValueError(f"{name} must hold one image (1, C, H, W), got {tuple(image.shape)}")
         if keypoints0.shape != keypoints1.shape or keypoints0.ndim != 2 or keypoints0.shape[-1] != 2:
@@ -81,11 +81,12 @@ class GridMatchRefiner(nn.Module):
         for name, keypoints in (("keypoints0", keypoints0), ("keypoints1", keypoints1)):
             check_points(keypoints[None], 1, name)
         if keypoints0.shape[0] == 0:
+            check_image(image0, "image0")
+            check_image(image1, "image1")
             return keypoints1.clone()
-        queries = self.descriptor.describe(
-            self.descriptor.encode(image0), keypoints0[None].to(coordinate_dtype(image0.dtype))
-        )[0]
-        maps1 = self.descriptor.encode(image1, dense=True)  # the windows are mostly off the grid
+        maps0 = self.descriptor.encode(image0, name="image0")
+        queries = self.descriptor.describe(maps0, keypoints0[None].to(coordinate_dtype(image0.dtype)))[0]
+        maps1 = self.descriptor.encode(image1, dense=True, name="image1")  # the windows are mostly off the grid
         radius = self.radius_for(*image1.shape[-2:])
         return window_peaks(self.descriptor, maps1, queries, keypoints1, radius, self.chunk_size)
 

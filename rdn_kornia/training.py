@@ -7,34 +7,37 @@ says what differs.
 
 from __future__ import annotations
 
+import argparse
 import copy
 import importlib.util
 import os
+import signal
 import sys
+import threading
 import warnings
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, NoReturn
 
 import jsonargparse
 import lightning as L
 import torch
-import torch.nn.functional as F
 from kornia.feature import match_mnn
 from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, ProgressBar, TQDMProgressBar
 from lightning.pytorch.cli import LightningCLI, LRSchedulerTypeTuple, instantiate_class
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.plugins.io import TorchCheckpointIO
+from lightning.pytorch.utilities.exceptions import SIGTERMException
+from lightning.pytorch.utilities.rank_zero import rank_zero_info
 
 from .data.datamodule import HomographyDataModule, MegaDepthDataModule
 from .evaluation.metrics import MatchingPrecision
 from .files import atomic_output
 from .geometry import grid_points
-from .losses import LocalisationLoss, TripletMarginRankingLoss, window_offsets
+from .losses import TripletMarginRankingLoss
 from .models import RDN, load_r2d2_weights
-from .models.fen import LATTICE_STRIDE, widen_fen
-from .models.rdn import clamp_to_lattice
+from .models.fen import widen_fen
 from .weights import load_rdn, read_checkpoint
 
 __all__ = [
@@ -65,9 +68,6 @@ class StepOutput(NamedTuple):
     anchors: torch.Tensor
     candidates1: torch.Tensor
     grid: torch.Tensor
-    # mean pixel error from the true matches before and after the offset head
-    refinement_errors: tuple[torch.Tensor, torch.Tensor] | None
-    localised: torch.Tensor | None  # (K,) bool: the true match is the most similar pixel of its window
 
 
 class RDNTraining(L.LightningModule):
@@ -83,20 +83,10 @@ class RDNTraining(L.LightningModule):
         pool_sizes: HFFM's pooling cell sizes.
         lattice: HFFM pools FEN's stride-4 grid samples only, so that inference runs FEN on that grid alone
             (:class:`~rdn_kornia.models.RDN`); training still runs FEN at every pixel.
-        offset_head: train the learned sub-pixel head too (:meth:`~rdn_kornia.models.RDN.refine`): for each anchor,
-            the stride-4 grid point of image 1 nearest its true match (in training, moved by a grid step with
-            probability 1/4 per axis, as a match one point off would be) must be moved onto the true match.
-        offset_weight: the weight of the head's smooth-L1 loss (in pixels) beside the triplet loss.
-        localisation_weight: the weight of :class:`~rdn_kornia.losses.LocalisationLoss` beside the triplet loss
-            (0: not computed): the true match must be the most similar pixel of the window around it.
-        localisation_radius: that window's radius in pixels (a :math:`(2r + 1)^2` window).
-        localisation_temperature: its softmax temperature on cosine similarities.
-        localisation_anchors: the anchors per pair it reads, drawn at random among those whose window lies inside
-            image 1.
         init_weights: RDN weights to start from (a shipped name such as ``"builtin"``, or a file of this library):
             fine-tuning; their ``pool_sizes`` must be this model's and ``mchan`` this model's or a divisor of it (a
             narrower FEN is widened to compute the same function, :func:`~rdn_kornia.models.fen.widen_fen`);
-            ``lattice`` may differ (the same parameters, another pooling); a missing offset head starts untrained.
+            ``lattice`` may differ (the same parameters, another pooling).
         r2d2_weights: an R2D2 checkpoint to initialise FEN from (the paper's recipe).
         freeze_fen: train HFFM only; FEN also keeps its BatchNorm statistics.
         margin: the triplet margin.
@@ -119,12 +109,6 @@ class RDNTraining(L.LightningModule):
         mchan: int = 4,
         pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
         lattice: bool = False,
-        offset_head: bool = False,
-        offset_weight: float = 0.5,
-        localisation_weight: float = 0.0,
-        localisation_radius: int = 3,
-        localisation_temperature: float = 0.05,
-        localisation_anchors: int = 64,
         init_weights: str | None = None,
         r2d2_weights: str | None = None,
         freeze_fen: bool = False,
@@ -139,20 +123,11 @@ class RDNTraining(L.LightningModule):
         super().__init__()
         if mchan < 1:
             raise ValueError(f"mchan must be >= 1, got {mchan}")
-        for name, weight in (("offset_weight", offset_weight), ("localisation_weight", localisation_weight)):
-            if not weight >= 0:
-                raise ValueError(f"{name} must be >= 0, got {weight}")
-        for name, count in (
-            ("localisation_radius", localisation_radius),
-            ("localisation_anchors", localisation_anchors),
-        ):
-            if count < 1:
-                raise ValueError(f"{name} must be >= 1, got {count}")
         if not precision_threshold > 0:
             raise ValueError(f"precision_threshold must be > 0 pixels, got {precision_threshold}")
         _check_optimizer(optimizer or ADAM, lr_scheduler or STEP_LR)
         self.save_hyperparameters()
-        self.rdn = RDN(mchan=mchan, pool_sizes=tuple(pool_sizes), lattice=lattice, offset_head=offset_head)
+        self.rdn = RDN(mchan=mchan, pool_sizes=tuple(pool_sizes), lattice=lattice)
         if init_weights is not None:
             self._start_from(init_weights)
         if r2d2_weights is not None:
@@ -162,8 +137,6 @@ class RDNTraining(L.LightningModule):
                 warnings.warn("freeze_fen=True without r2d2_weights freezes a randomly initialised FEN", stacklevel=2)
             self.rdn.fen.requires_grad_(False).eval()  # Lightning keeps the modes it finds when fit starts
         self.loss = TripletMarginRankingLoss(margin, safe_radius, loss_stride, min_correspondences)
-        self.localisation_loss = LocalisationLoss(localisation_temperature)
-        self.register_buffer("window", window_offsets(localisation_radius), persistent=False)
         self.val_precision = MatchingPrecision(precision_threshold)
         self.test_precision = MatchingPrecision(precision_threshold)
 
@@ -171,10 +144,8 @@ class RDNTraining(L.LightningModule):
         """Load ``init_weights`` into the network; a narrower FEN is widened to this ``mchan`` (:func:`widen_fen`)."""
         start = load_rdn(init_weights)
         wider = start.config["mchan"] != self.rdn.config["mchan"]
-        if (
-            start.config["pool_sizes"] != self.rdn.config["pool_sizes"]
-            or (start.offset_head is not None and self.rdn.offset_head is None)
-            or (wider and self.rdn.config["mchan"] % start.config["mchan"])
+        if start.config["pool_sizes"] != self.rdn.config["pool_sizes"] or (
+            wider and self.rdn.config["mchan"] % start.config["mchan"]
         ):
             raise ValueError(
                 f"init_weights {init_weights} hold {start.config}, this model is {self.rdn.config} (mchan may be a "
@@ -185,7 +156,7 @@ class RDNTraining(L.LightningModule):
             widen_fen(start.fen, self.rdn.fen)
             state = {key: value for key, value in state.items() if not key.startswith("fen.")}
         missing, _ = self.rdn.load_state_dict(state, strict=False)
-        expected = {key for key in missing if key.startswith("offset_head.") or (wider and key.startswith("fen."))}
+        expected = {key for key in missing if wider and key.startswith("fen.")}
         if set(missing) - expected:
             raise ValueError(f"init_weights {init_weights} lack {sorted(set(missing) - expected)}")
 
@@ -200,104 +171,34 @@ class RDNTraining(L.LightningModule):
         return self.rdn(image)
 
     def _step(self, batch: dict[str, torch.Tensor]) -> StepOutput:
-        """The losses, the anchors :math:`(B, M, D)`, image 1's grid descriptors :math:`(B, G, D)`, the grid, the
-        offset head's errors and the localisation windows' outcome.
+        """The loss, the anchors :math:`(B, M, D)`, image 1's grid descriptors :math:`(B, G, D)` and the grid.
 
-        Only the descriptors the losses read are computed (the ``at_points`` path): FEN runs densely, the HFFM head
-        at the anchors, the warped positions, the loss grid, the neighbourhoods the offset head reads and the windows
-        of the localisation loss.
+        Only the descriptors the loss reads are computed (the ``at_points`` path): FEN runs densely, the HFFM head
+        at the anchors, the warped positions and the loss grid.
         """
         image0, image1 = batch["image0"], batch["image1"]
         points0, points1, valid = batch["points0"], batch["points1"], batch["valid"]
         batch_size, num_points = points0.shape[:2]
-        grid = grid_points(*image0.shape[-2:], self.hparams.loss_stride, device=image0.device)
-        extra1 = [points1, grid[None].expand(batch_size, -1, -1)]
-        if self.rdn.offset_head is not None:
-            starts = self._offset_starts(points1, image1.shape[-2:])
-            extra1.append(self.rdn.neighbourhood(starts.flatten(0, 1), image1.shape[-2:]).view(batch_size, -1, 2))
-        if self.hparams.localisation_weight > 0:
-            chosen, kept = self._localisation_anchors(points1, valid, image1.shape[-2:])
-            centres = points1.gather(1, chosen[..., None].expand(-1, -1, 2)).nan_to_num(0.0)
-            extra1.append((centres[:, :, None] + self.window).flatten(1, 2))
-        sizes = [part.shape[1] for part in extra1]
-        # image 0 needs its anchors and the grid; zeros for the rest keep the batch rectangular
-        points = torch.cat([points0, extra1[1], points0.new_zeros(batch_size, sum(sizes[2:]), 2)], 1)
+        grid = grid_points(*image0.shape[-2:], self.hparams.loss_stride, device=image0.device)[None]
+        grid = grid.expand(batch_size, -1, -1)
         descriptors0, descriptors1 = self.rdn.at_points(
-            torch.cat([image0, image1]), torch.cat([points, torch.cat(extra1, 1)])
+            torch.cat([image0, image1]), torch.cat([torch.cat([points0, grid], 1), torch.cat([points1, grid], 1)])
         ).chunk(2)
-        anchors, candidates0 = descriptors0[:, : sizes[0]], descriptors0[:, sizes[0] : sum(sizes[:2])]
-        positives, candidates1, *extras = descriptors1.split(sizes, dim=1)
-        loss = self.loss(anchors, positives, candidates0, candidates1, points0, points1, grid, valid)
-        errors = localised = None
-        if self.rdn.offset_head is not None and bool(valid.any()):
-            offset_loss, errors = self._offset_loss(anchors[valid], extras[0], starts[valid], points1[valid], valid)
-            loss = loss + self.hparams.offset_weight * offset_loss
-        if self.hparams.localisation_weight > 0:
-            queries = anchors.gather(1, chosen[..., None].expand(-1, -1, anchors.shape[-1]))[kept]
-            window = extras[-1].reshape(batch_size, chosen.shape[1], self.window.shape[0], -1)[kept]
-            loss = loss + self.hparams.localisation_weight * self.localisation_loss(queries, window)
-            localised = torch.einsum("kd,kwd->kw", queries, window).argmax(-1) == self.window.shape[0] // 2
-        return StepOutput(loss, anchors, candidates1, grid, errors, localised)
-
-    def _offset_loss(
-        self,
-        queries: torch.Tensor,
-        neighbours: torch.Tensor,
-        starts: torch.Tensor,
-        truths: torch.Tensor,
-        valid: torch.Tensor,
-    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-        """The offset head's smooth-L1 loss for the valid anchors :math:`(K, D)` (``valid`` :math:`(B, M)`) from their
-        ``starts`` :math:`(K, 2)` (``neighbours``: image 1's descriptors around every start, :math:`(B, 9 M, D)`), and
-        the mean distances to the ``truths`` :math:`(K, 2)` before and after the head."""
-        neighbours = neighbours.reshape(*valid.shape, 9, -1)[valid]
-        refined = starts + self.rdn.offset_head(queries, neighbours)
-        errors = (starts - truths).norm(dim=-1).mean(), (refined - truths).norm(dim=-1).mean()
-        return F.smooth_l1_loss(refined, truths, beta=1.0), errors
-
-    def _localisation_anchors(
-        self, points1: torch.Tensor, valid: torch.Tensor, size: tuple[int, int]
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``localisation_anchors`` indices per pair :math:`(B, K)` drawn among the valid correspondences whose window
-        lies inside image 1 of ``size``, and whether each index is such a correspondence :math:`(B, K)` (a pair with
-        fewer has some that are not)."""
-        radius = self.hparams.localisation_radius
-        height, width = size
-        x, y = points1.nan_to_num(-1.0).unbind(-1)
-        inside = valid & (x >= radius) & (y >= radius) & (x <= width - 1 - radius) & (y <= height - 1 - radius)
-        count = min(self.hparams.localisation_anchors, points1.shape[1])
-        scores = torch.rand(inside.shape, device=points1.device).masked_fill(~inside, -1.0)
-        chosen = scores.topk(count, dim=1).indices
-        return chosen, inside.gather(1, chosen)
-
-    def _offset_starts(self, points1: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        """Where the offset head starts for true matches :math:`(B, M, 2)`: the nearest stride-4 grid point (in
-        training moved up to one grid step with probability 1/4 per axis), inside the grid of an image of ``size``."""
-        stride, half = LATTICE_STRIDE, LATTICE_STRIDE // 2
-        nearest = ((points1.nan_to_num(0.0, 0.0, 0.0) - half) / stride).round()  # no true match: any start
-        if self.training:
-            nearest = nearest + torch.randint_like(nearest, -1, 2) * (torch.rand_like(nearest) < 0.25)
-        return clamp_to_lattice(nearest * stride + half, size)
+        anchors, candidates0 = descriptors0[:, :num_points], descriptors0[:, num_points:]
+        positives, candidates1 = descriptors1[:, :num_points], descriptors1[:, num_points:]
+        loss = self.loss(anchors, positives, candidates0, candidates1, points0, points1, grid[0], valid)
+        return StepOutput(loss, anchors, candidates1, grid[0])
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         step = self._step(batch)
         self.log("train/loss", step.loss, prog_bar=True, batch_size=batch["image0"].shape[0])
-        if step.refinement_errors is not None:
-            self.log("train/refined_error", step.refinement_errors[1], batch_size=batch["image0"].shape[0])
-        if step.localised is not None and step.localised.numel():
-            self.log("train/localised", step.localised.float().mean(), batch_size=batch["image0"].shape[0])
         return step.loss
 
     def _evaluate(self, batch: dict[str, torch.Tensor], stage: str, precision: MatchingPrecision) -> None:
         """Loss and mutual-NN matching precision of the anchors against image 1's grid, logged as ``stage/...``."""
-        loss, anchors, candidates1, grid, errors, localised = self._step(batch)
+        loss, anchors, candidates1, grid = self._step(batch)
         batch_size = batch["image0"].shape[0]
         self.log(f"{stage}/loss", loss, prog_bar=True, batch_size=batch_size, sync_dist=True)
-        if localised is not None and localised.numel():  # the share of windows peaking at the true match
-            self.log(f"{stage}/localised", localised.float().mean(), batch_size=batch_size, sync_dist=True)
-        if errors is not None:  # mean distances to the true matches, in pixels
-            self.log(f"{stage}/grid_error", errors[0], batch_size=batch_size, sync_dist=True)
-            self.log(f"{stage}/refined_error", errors[1], batch_size=batch_size, sync_dist=True)
         for b, pairs in enumerate(self._matches(anchors, candidates1)):
             pairs = pairs[batch["valid"][b, pairs[:, 0]]]  # only matches whose anchor has a ground truth
             precision.update(grid[pairs[:, 1]], batch["points1"][b, pairs[:, 0]])
@@ -368,7 +269,15 @@ class RunCheckpoint(ModelCheckpoint):
     Without ``dirpath`` the checkpoints go to ``<trainer.default_root_dir>/checkpoints`` (not the logger's versioned
     folder), so ``--ckpt_path last`` finds them when resuming. A new ``fit`` into a folder that already holds
     checkpoints is refused: resume it with ``--ckpt_path last`` or choose another ``--trainer.default_root_dir``.
+
+    A fit that Lightning stops for SIGTERM (at the end of a batch, where the state is whole; SIGINT too under
+    ``rdn-kornia fit``, see :class:`RDNLightningCLI`) writes ``last.ckpt`` there at the step it reached, so that
+    ``--ckpt_path last`` loses no step (:attr:`signal_checkpoint`). A fit stopped by any other exception saves what
+    ``save_on_exception`` says, as in ``ModelCheckpoint``.
     """
+
+    #: the ``(path, global step)`` of the checkpoint written when a signal stopped the fit, else ``None``
+    signal_checkpoint: tuple[Path, int] | None = None
 
     def directory(self, trainer: L.Trainer) -> Path:
         """The folder of this run's checkpoints (``dirpath``, or ``<default_root_dir>/checkpoints``)."""
@@ -412,6 +321,18 @@ class RunCheckpoint(ModelCheckpoint):
         super().on_validation_end(trainer, pl_module)
         self._save_latest(trainer, not self._should_save_on_train_epoch_end(trainer))
 
+    def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
+        if not isinstance(exception, SIGTERMException):
+            super().on_exception(trainer, pl_module, exception)
+        elif not (trainer.sanity_checking or trainer.fast_dev_run or trainer.global_step == 0):
+            candidates = self._monitor_candidates(trainer)
+            if self.save_last:
+                self._save_last_checkpoint(trainer, candidates)
+            else:  # the steps are not lost either way
+                self.last_model_path = self.format_checkpoint_name(candidates, self.CHECKPOINT_NAME_LAST)
+                self._save_checkpoint(trainer, self.last_model_path)
+            self.signal_checkpoint = Path(self.last_model_path), trainer.global_step
+
     def _save_latest(self, trainer: L.Trainer, due: bool) -> None:
         """Write ``last.ckpt`` where Lightning saves (``due``) if it did not: from 2.5 on it writes it only when a best
         checkpoint was written at the same step, so after the last improvement it kept an old state, which
@@ -452,7 +373,14 @@ class RDNLightningCLI(LightningCLI):
 
     The loss grid is one setting: ``model.loss_stride`` is linked to ``data.init_args.loss_stride``. Before a
     subcommand runs, the options, the data (for this package's data modules) and ``--ckpt_path`` are checked; what
-    fails raises :class:`BadRunInput` naming the option or file.
+    fails raises :class:`BadRunInput` naming the option or file. Options are never abbreviated (``--model.lr`` is
+    unknown, not ``--model.lr_scheduler``), and a command line that does not parse raises ``argparse.ArgumentError``
+    (jsonargparse's ``exit_on_error=False``).
+
+    ``fit`` stops cleanly for SIGTERM (Lightning's own handling: at the end of a batch) and SIGINT alike, saves
+    ``last.ckpt`` at the step reached (:class:`RunCheckpoint`) and exits with status 128 + the signal's number (143
+    for SIGTERM, 130 for SIGINT), so that a scheduler that preempts the job sees it stopped and ``--ckpt_path last``
+    resumes it. A second SIGINT interrupts at once, without saving.
     """
 
     def __init__(self, args: Sequence[str] | None = None, run: bool = True, **kwargs: Any) -> None:
@@ -462,6 +390,7 @@ class RDNLightningCLI(LightningCLI):
             "save_config_kwargs": {"overwrite": False},
             "auto_configure_optimizers": False,
             **kwargs,
+            "parser_kwargs": {"allow_abbrev": False, "exit_on_error": False, **kwargs.get("parser_kwargs", {})},
         }
         super().__init__(RDNTraining, L.LightningDataModule, args=args, run=run, **kwargs)
 
@@ -516,6 +445,35 @@ class RDNLightningCLI(LightningCLI):
     def before_fit(self) -> None:
         self._check_run("fit")
 
+    def fit(self, **kwargs: Any) -> None:
+        """``trainer.fit`` (LightningCLI runs a subcommand through the method of its name where there is one), stopped
+        by SIGTERM or SIGINT as the class says."""
+        try:
+            with _sigint_stops_like_sigterm() as received:
+                self.trainer.fit(**kwargs)
+        except SIGTERMException:
+            self._exit_stopped(signal.Signals(received[0]) if received else signal.SIGTERM)
+        except SystemExit as stop:  # Lightning turns a KeyboardInterrupt into exit status 1
+            if isinstance(stop.__context__, KeyboardInterrupt):
+                self._exit_stopped(signal.SIGINT)
+            raise
+
+    def _exit_stopped(self, signum: signal.Signals) -> NoReturn:
+        """Say what a stopped fit saved, then exit with status 128 + ``signum``."""
+        saved = [
+            callback.signal_checkpoint
+            for callback in self.trainer.checkpoint_callbacks
+            if isinstance(callback, RunCheckpoint) and callback.signal_checkpoint is not None
+        ]
+        if self.trainer.is_global_zero:
+            outcome = (
+                f"saved {saved[0][0]} at step {saved[0][1]}; resume with --ckpt_path last"
+                if saved
+                else "nothing saved (before the first step, or interrupted mid-step)"
+            )
+            print(f"rdn-kornia fit: stopped by {signum.name}: {outcome}", file=sys.stderr)
+        raise SystemExit(128 + signum) from None
+
     def before_validate(self) -> None:
         self._check_run("validate")
 
@@ -553,6 +511,35 @@ class RDNLightningCLI(LightningCLI):
                 self.datamodule.setup(stage)
 
 
+@contextmanager
+def _sigint_stops_like_sigterm() -> Iterator[list[int]]:
+    """Inside the block the first SIGINT that arrives while a ``Trainer`` runs goes to the SIGTERM handler Lightning
+    installed for the run, so the run stops at the end of a batch with its state whole; the signal is appended to
+    the list yielded, and a second SIGINT interrupts at once. Before the run installs its handler SIGINT interrupts
+    as usual; where SIGINT is ignored (a background job), or off the main thread, nothing changes."""
+    received: list[int] = []
+    previous = signal.getsignal(signal.SIGINT)
+    if previous is signal.SIG_IGN or threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+
+    def stop(signum: int, frame: Any) -> None:
+        lightning_handler = signal.getsignal(signal.SIGTERM)
+        signal.signal(signal.SIGINT, previous)
+        if not callable(lightning_handler):  # no run yet: SIGINT as before
+            (previous if callable(previous) else signal.default_int_handler)(signum, frame)
+            return
+        received.append(signum)
+        rank_zero_info("SIGINT: stopping at the end of this batch (SIGINT again stops at once, without saving)")
+        lightning_handler(signum, frame)
+
+    signal.signal(signal.SIGINT, stop)
+    try:
+        yield received
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def _check_lightning_checkpoint(path: str | Path) -> None:
     """Refuse a ``--ckpt_path`` that is missing, not loadable with ``weights_only=True``, or not Lightning's."""
     checkpoint = read_checkpoint(path, what="--ckpt_path checkpoint")
@@ -580,9 +567,11 @@ def _config_imports_restricted() -> Iterator[None]:
 def lightning_main(args: Sequence[str]) -> None:
     """Run a LightningCLI subcommand (``fit --config conf/quickstart.yaml`` ...).
 
-    A :class:`BadRunInput` becomes ``error: <message>`` on stderr and exit status 2; any other error keeps its
-    traceback. While it runs, a config's ``class_path`` may only name classes of :data:`CONFIG_IMPORTS`
-    (jsonargparse's import allowlist, restored afterwards), so a downloaded config cannot run code.
+    A :class:`BadRunInput` or a command line that does not parse becomes ``error: <message>`` (one line) on stderr
+    and exit status 2; any other error keeps its traceback; a fit stopped by a signal exits as
+    :class:`RDNLightningCLI` says. While it runs, a config's ``class_path`` may only name classes of
+    :data:`CONFIG_IMPORTS` (jsonargparse's import allowlist, restored afterwards), so a downloaded config cannot run
+    code.
     """
     with _config_imports_restricted(), warnings.catch_warnings():
         # the args below are the rdn-kornia command line itself, not a second set of arguments
@@ -591,4 +580,8 @@ def lightning_main(args: Sequence[str]) -> None:
             RDNLightningCLI(args=list(args))
         except BadRunInput as error:
             print(f"error: {error}", file=sys.stderr)
+            raise SystemExit(2) from None
+        except argparse.ArgumentError as error:
+            command = f"rdn-kornia {args[0]} --help" if args else "rdn-kornia fit --help"
+            print(f"error: {' '.join(str(error).split())} ({command} lists the options)", file=sys.stderr)
             raise SystemExit(2) from None

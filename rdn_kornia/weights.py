@@ -130,11 +130,12 @@ def load_rdn(weights: str | Path = DEFAULT_WEIGHTS) -> RDN:
             for key, value in checkpoint["state_dict"].items()
             if key.startswith(_LIGHTNING_PREFIX)
         }
+    if config.get("offset_head"):
+        raise ValueError(f"{path} holds a learned offset head, which this version of RDN no longer has")
     rdn = RDN(
         mchan=int(config.get("mchan", 4)),
         pool_sizes=tuple(config.get("pool_sizes", (64, 32, 16, 8))),
         lattice=bool(config.get("lattice", False)),  # files from before the option pool every pixel
-        offset_head=bool(config.get("offset_head", False)),  # and have no offset head
     )
     try:
         result = rdn.load_state_dict(state, strict=False)

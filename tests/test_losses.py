@@ -1,11 +1,9 @@
-import math
-
 import pytest
 import torch
 import torch.nn.functional as F
 
 from rdn_kornia.geometry import grid_points
-from rdn_kornia.losses import LocalisationLoss, TripletMarginRankingLoss, window_offsets
+from rdn_kornia.losses import TripletMarginRankingLoss
 from rdn_kornia.models import sample_descriptors
 
 SIZE, STRIDE = 64, 8  # an 8 x 8 loss grid
@@ -103,31 +101,3 @@ def test_pairs_without_enough_correspondences_contribute_nothing():
     empty = loss_fn()(maps0, maps1, points0.expand(2, -1, -1), points1.expand(2, -1, -1), valid)
     empty.backward()
     assert empty == 0.0 and torch.isfinite(maps0.grad).all()
-
-
-def test_window_offsets_are_row_major_around_a_centre_of_zero():
-    offsets = window_offsets(2)
-    assert offsets.shape == (25, 2)
-    assert offsets[12].tolist() == [0.0, 0.0]
-    assert offsets[13].tolist() == [1.0, 0.0] and offsets[17].tolist() == [0.0, 1.0]  # x first, then y
-    assert offsets.abs().amax().item() == 2.0
-
-
-def test_localisation_loss_known_values():
-    """Centre equal to the anchor and the rest orthogonal: log(1 + (W - 1) exp(-1 / T)); a flat window: log W."""
-    anchors = torch.eye(4)[:1]  # (1, 4)
-    window = torch.zeros(1, 9, 4)
-    window[0, :, 1] = 1.0
-    window[0, 4] = anchors[0]
-    loss = LocalisationLoss(temperature=0.5)
-    assert loss(anchors, window).item() == pytest.approx(math.log(1 + 8 * math.exp(-2.0)), rel=1e-5)
-    assert loss(anchors, torch.ones(1, 9, 4) / 2.0).item() == pytest.approx(math.log(9.0), rel=1e-5)
-    off_centre = window.clone()
-    off_centre[0, [3, 4]] = off_centre[0, [4, 3]]  # the anchor's look-alike one pixel left of the true match
-    assert loss(anchors, off_centre) > loss(anchors, window) + 1.0
-    empty = torch.zeros(0, 4, requires_grad=True)
-    value = loss(empty, torch.zeros(0, 9, 4))
-    value.backward()
-    assert value.item() == 0.0 and empty.grad is not None
-    with pytest.raises(ValueError, match="temperature"):
-        LocalisationLoss(temperature=0.0)

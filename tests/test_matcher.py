@@ -6,7 +6,8 @@ import torch.nn.functional as F
 
 from rdn_kornia import RDNFeature
 from rdn_kornia.geometry import grid_points
-from rdn_kornia.matcher import MIN_SUPPORT, RDNMatcher, affine_residuals
+from rdn_kornia.matcher import MIN_SUPPORT, MatcherConfig, RDNMatcher, affine_residuals
+from rdn_kornia.weights import DEFAULT_WEIGHTS
 
 SUBPIXEL_SHIFT = torch.tensor([2.6, 1.3])  # off the stride-4 grid in x and y
 
@@ -79,12 +80,11 @@ def test_guided_equals_brute_force_on_shifted_random_descriptors(random_feature)
     assert touching(found_guided) == touching(found_brute) == twins
 
 
-def test_guided_equals_brute_force_on_a_photo_shifted_by_grid_steps(photo):
-    """Shifted by (24, 8) px, multiples of the stride: the grid points' twins are the answer, where unambiguous.
-
-    With the ``"builtin"`` weights. With the ``"realphoto"`` lattice weights the guided stage misses about 3.5 % of
-    the clear twins, in one corner where the coarse blocks match wrongly (the translation guidance missed as many)."""
-    shipped_feature = RDNFeature.from_pretrained("builtin")
+@pytest.mark.parametrize("weights", ["builtin", DEFAULT_WEIGHTS])
+def test_guided_equals_brute_force_on_a_photo_shifted_by_grid_steps(photo, weights):
+    """Shifted by (24, 8) px, multiples of the stride: the grid points' twins are the answer, where unambiguous, and
+    the guided stage finds all but 0.5 % of them (a coarse prediction may miss at the edge)."""
+    shipped_feature = RDNFeature.from_pretrained(weights)
     image0, image1 = photo[..., 100:292, 100:356], photo[..., 92:284, 76:332]  # content moves by (+24, +8)
     matcher = RDNMatcher(shipped_feature, refine=False)
     points = matcher.grid(image0)
@@ -102,7 +102,7 @@ def test_guided_equals_brute_force_on_a_photo_shifted_by_grid_steps(photo):
     known = set(zip(pairs0[clear].tolist(), pairs1[clear].tolist()))
     assert len(known) > 0.5 * rows * cols
     assert known <= brute_force(*descriptors)
-    assert len(known - found_guided) <= 0.005 * len(known)  # a coarse prediction may miss at the edge
+    assert len(known - found_guided) <= 0.005 * len(known)
 
 
 @pytest.mark.parametrize(("angle", "zoom"), [(45.0, 1.0), (0.0, 1.6), (0.0, 1 / 1.6)])
@@ -137,12 +137,12 @@ def test_land_fits_a_similarity_through_wrong_coarse_matches(random_feature):
     to1[wrong] = torch.rand(len(wrong), 2) * 300
     blocks = torch.tensor([9, 27, 45])  # wrong matches
     corners = grid[blocks, None] + torch.tensor([[-6.0, -6.0], [6.0, -6.0], [-6.0, 6.0], [6.0, 6.0]])  # (3, 4, 2)
-    landed = RDNMatcher(random_feature)._land(corners, grid, to1, 16.0)
+    landed = RDNMatcher(random_feature).guided.land(corners, grid, to1, 16.0)
     torch.testing.assert_close(landed, corners @ matrix.T + shift)
-    one = RDNMatcher(random_feature, neighbours=1)._land(corners, grid, to1, 16.0)
+    one = RDNMatcher(random_feature, neighbours=1).guided.land(corners, grid, to1, 16.0)
     torch.testing.assert_close(one, corners + (to1 - grid)[blocks, None])
     two = torch.tensor([[0.0, 0.0], [10.0, 0.0]])
-    zoomed = RDNMatcher(random_feature)._land(corners, two, 5 * two, 16.0)
+    zoomed = RDNMatcher(random_feature).guided.land(corners, two, 5 * two, 16.0)
     torch.testing.assert_close(zoomed, corners + (4 * two).median(0).values)
 
 
@@ -183,7 +183,7 @@ def test_refined_positions_under_rotation_and_zoom(photo, shipped_feature, angle
 
 def test_output_like_local_feature_matcher(random_feature):
     images = {"image0": torch.rand(2, 3, 48, 64), "image1": torch.rand(2, 3, 40, 56)}
-    out = RDNMatcher(random_feature, matcher=KF.DescriptorMatcher("smnn", 0.95), max_residual=None)(images)
+    out = RDNMatcher(random_feature, matcher="smnn", threshold=0.95, max_residual=None)(images)
     reference = KF.LocalFeatureMatcher(random_feature, KF.DescriptorMatcher("mnn"))(images)
     assert out.keys() == reference.keys()
     count = len(out["keypoints0"])
@@ -237,47 +237,16 @@ def test_masks_drop_the_matches_on_their_zeros(photo):
 
 def test_match_pair_and_evaluation_take_the_pair_matcher(photo):
     from rdn_kornia.evaluation.methods import build_feature, build_pair_matcher
-    from rdn_kornia.matching import descriptor_matcher, match_pair
+    from rdn_kornia.matching import match_pair
 
     feature = build_feature("rdn", random_init=True, mchan=1, stride=8)
-    matcher = build_pair_matcher("rdn", feature, descriptor_matcher("mnn"))
+    matcher = build_pair_matcher("rdn", feature, MatcherConfig(max_residual=None))
     image0, image1 = photo[..., 100:196, 100:228], photo[..., 100:196, 108:236]
     matches = match_pair(matcher, image0, image1)
-    assert isinstance(matcher, RDNMatcher) and matches.num_keypoints0 == matches.num_keypoints1 == 12 * 16
+    assert isinstance(matcher, RDNMatcher) and matcher.check is None
+    assert isinstance(build_pair_matcher("xfeat", feature, MatcherConfig("smnn", 0.8)).matcher, KF.DescriptorMatcher)
+    assert matches.num_keypoints0 == matches.num_keypoints1 == 12 * 16
     assert matches.points0.shape == matches.points1.shape and matches.points0.dtype == torch.float32
-
-
-def test_offset_head_moves_matches_and_needs_no_dense_encoding(tmp_path, photo, monkeypatch):
-    from rdn_kornia import RDN, save_rdn
-
-    rdn = RDN(mchan=1, pool_sizes=(8,), lattice=True, offset_head=True).eval()
-    torch.nn.init.zeros_(rdn.offset_head.mlp[-1].weight)
-    rdn.offset_head.mlp[-1].bias.data = torch.tensor([0.75, -0.5])  # a known, constant offset
-    feature = RDNFeature(weights=save_rdn(rdn, tmp_path / "head.pt")).eval()
-    assert feature.descriptor.has_offset_head
-    image = photo[..., 100:196, 150:246].contiguous()
-    dense_calls = []
-    encode = feature.descriptor.encode
-    monkeypatch.setattr(
-        feature.descriptor, "encode", lambda im, dense=False: dense_calls.append(dense) or encode(im, dense)
-    )
-    grid, moved = RDNMatcher(feature, refine=False), RDNMatcher(feature, max_residual=None)
-    plain, refined = grid({"image0": image, "image1": image}), moved({"image0": image, "image1": image})
-    assert not any(dense_calls)  # FEN on the stride-4 grid only, even for refinement
-    parabola = RDNMatcher(feature, offset_head=False, max_residual=None)({"image0": image, "image1": image})
-    assert not dense_calls[-1] and not torch.equal(parabola["keypoints1"], refined["keypoints1"])  # grid parabola
-    RDNMatcher(feature, offset_head=False, refine_radius=1)({"image0": image, "image1": image})
-    assert dense_calls[-1]  # the pixel windows need FEN off the grid
-    assert torch.equal(plain["keypoints0"], refined["keypoints0"]) and len(plain["keypoints0"]) > 100
-    torch.testing.assert_close(
-        refined["keypoints1"] - plain["keypoints1"], torch.tensor([0.75, -0.5]).expand_as(plain["keypoints1"])
-    )
-
-
-def test_refine_without_an_offset_head_says_so(random_feature):
-    maps = random_feature.descriptor.encode(torch.rand(1, 3, 32, 32))
-    with pytest.raises(ValueError, match="no offset head"):
-        random_feature.descriptor.refine(maps, torch.rand(3, 256), torch.full((3, 2), 6.0))
 
 
 def test_max_distance_drops_the_matches_of_larger_descriptor_distance(photo, shipped_feature):
@@ -318,9 +287,9 @@ def test_max_residual_keeps_the_matches_consistent_with_their_neighbours(photo, 
     points0 = matcher.grid(image0)
     index0 = ((every["keypoints0"] - points0[0, 0]) / (points0[1, 1] - points0[0, 0])).round().long()
     index0 = index0[:, 1] * points0.shape[1] + index0[:, 0]
-    kept = affine_residuals(points0, index0, every["keypoints1"], matcher.consistency_radius)
-    kept = kept <= matcher.residual_limit(matcher.grid(image1))
-    assert torch.equal(kept, matcher.consistent(points0, index0, matcher.grid(image1), every["keypoints1"]))
+    kept = affine_residuals(points0, index0, every["keypoints1"], matcher.config.consistency_radius)
+    kept = kept <= matcher.check.residual_limit(matcher.grid(image1))
+    assert torch.equal(kept, matcher.check(points0, index0, matcher.grid(image1), every["keypoints1"]))
     assert 0.5 < kept.float().mean() < 1  # the check drops some of this pair's matches, keeps most
     for key in ("keypoints0", "keypoints1", "confidence"):
         torch.testing.assert_close(checked[key], every[key][kept])
@@ -348,10 +317,10 @@ def test_the_pixel_window_and_wider_check_are_the_defaults_on_grids_wider_than_s
         return grid_points(96, 144, stride).reshape(96 // stride, 144 // stride, 2)
 
     default = RDNMatcher(random_feature)
-    assert default.window_radius(grid(4)) == 0 and default.window_radius(grid(12)) == 1
-    assert RDNMatcher(random_feature, refine_radius=0).window_radius(grid(12)) == 0
-    assert RDNMatcher(random_feature, refine_radius=2).window_radius(grid(4)) == 2
-    assert RDNMatcher(random_feature, refine=False).window_radius(grid(12)) == 0
+    assert default.refiner.window_radius(grid(4)) == 0 and default.refiner.window_radius(grid(12)) == 1
+    assert RDNMatcher(random_feature, refine_radius=0).refiner.window_radius(grid(12)) == 0
+    assert RDNMatcher(random_feature, refine_radius=2).refiner.window_radius(grid(4)) == 2
+    assert RDNMatcher(random_feature, refine=False).refiner is None
     # and the neighbours' check's bound grows with the stride beyond 4
-    assert default.residual_limit(grid(4)) == 1.0 and default.residual_limit(grid(12)) == 3.0
-    assert RDNMatcher(random_feature, max_residual=0.5).residual_limit(grid(8)) == 1.0
+    assert default.check.residual_limit(grid(4)) == 1.0 and default.check.residual_limit(grid(12)) == 3.0
+    assert RDNMatcher(random_feature, max_residual=0.5).check.residual_limit(grid(8)) == 1.0

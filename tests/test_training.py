@@ -1,7 +1,5 @@
 """RDNTraining through Lightning's public loop: it learns, freezes FEN on request, and refuses bad options."""
 
-import math
-
 import lightning as L
 import pytest
 import torch
@@ -60,11 +58,6 @@ def test_r2d2_initialisation(tmp_path, r2d2_state_dict):
         ({"loss_stride": 0}, "loss_stride"),
         ({"min_correspondences": 0}, "min_correspondences"),
         ({"precision_threshold": 0.0}, "precision_threshold"),
-        ({"offset_weight": -1.0}, "offset_weight"),
-        ({"localisation_weight": -1.0}, "localisation_weight"),
-        ({"localisation_radius": 0}, "localisation_radius"),
-        ({"localisation_anchors": 0}, "localisation_anchors"),
-        ({"localisation_temperature": 0.0}, "temperature"),
         ({"pool_sizes": (64, 0)}, "pool_sizes"),
         ({"optimizer": {"class_path": "torch.optim.Adam", "init_args": {"lr": 0.0}}}, "lr"),
         ({"optimizer": {"class_path": "torch.optim.Adam", "init_args": {"lr": 1e-3, "betas": (2.0, 0.9)}}}, "Adam"),
@@ -100,40 +93,3 @@ def test_fine_tuning_a_wider_fen_starts_at_the_narrow_weights_function():
     with torch.no_grad():
         cosine = (module.rdn.at_points(image, points) * shipped.at_points(image, points)).sum(-1)
     assert cosine.min() > 0.999
-
-
-def test_offset_head_loss_starts_at_the_nearest_grid_point_and_adds_to_the_triplet_loss(photo):
-    batch = next(iter(one_pair(photo, 96)))
-    torch.manual_seed(0)
-    with_head = RDNTraining(mchan=1, lattice=True, offset_head=True, min_correspondences=16).eval()
-    without = RDNTraining(mchan=1, lattice=True, min_correspondences=16).eval()
-    without.rdn.load_state_dict(with_head.rdn.state_dict(), strict=False)
-    with torch.no_grad():
-        step, plain = with_head._step(batch), without._step(batch)
-    valid = batch["valid"]
-    truth = batch["points1"][valid]
-    nearest = ((truth - 2) / 4).round().clamp(0, 23) * 4 + 2  # the stride-4 grid of a 96-px crop: 2, 6, ..., 94
-    torch.testing.assert_close(step.refinement_errors[0], (nearest - truth).norm(dim=-1).mean())
-    assert plain.refinement_errors is None
-    assert step.loss > plain.loss  # the head's smooth-L1 term, near its start (offsets about 0)
-    torch.testing.assert_close(step.refinement_errors[1], step.refinement_errors[0], atol=0.05, rtol=0)
-
-
-def test_localisation_loss_reads_windows_inside_image_1_and_adds_to_the_triplet_loss(photo):
-    batch = next(iter(one_pair(photo, 96)))
-    torch.manual_seed(0)
-    plain = RDNTraining(mchan=1, lattice=True, min_correspondences=16).eval()
-    localising = RDNTraining(mchan=1, lattice=True, min_correspondences=16, localisation_weight=1.0)
-    localising.rdn.load_state_dict(plain.rdn.state_dict())
-    localising.eval()
-    chosen, kept = localising._localisation_anchors(batch["points1"], batch["valid"], (96, 96))
-    assert chosen.shape == (1, 64) and bool(kept.all())
-    centres = batch["points1"][0, chosen[0]]
-    assert bool(((centres >= 2) & (centres <= 93)).all())  # the 5 x 5 windows lie inside the 96-px crop
-    assert bool(batch["valid"][0, chosen[0]].all()) and chosen[0].unique().numel() == 64
-    with torch.no_grad():
-        step, reference = localising._step(batch), plain._step(batch)
-    assert plain.hparams.localisation_weight == 0 and reference.localised is None
-    assert step.localised.shape == (64,)
-    # same weights, same triplet term: the difference is the cross-entropy, at most log 25 for a random network
-    assert 0 < (step.loss - reference.loss).item() < math.log(25.0) + 1.0

@@ -11,7 +11,7 @@ def test_save_and_load_round_trip(tmp_path):
     rdn = RDN(mchan=2, pool_sizes=(32, 8)).eval()
     path = save_rdn(rdn, tmp_path / "w.pt", {"note": "test"})
     loaded = load_rdn(path).eval()
-    assert loaded.config == {"mchan": 2, "pool_sizes": [32, 8], "lattice": False, "offset_head": False}
+    assert loaded.config == {"mchan": 2, "pool_sizes": [32, 8], "lattice": False}
     image = torch.rand(1, 3, 40, 40)
     assert torch.allclose(loaded(image), rdn(image))
     assert weights_record(path) == {"note": "test"}
@@ -19,17 +19,12 @@ def test_save_and_load_round_trip(tmp_path):
         save_rdn(rdn, path)
 
 
-def test_offset_head_round_trips_and_old_files_load_without_one(tmp_path):
-    rdn = RDN(mchan=1, pool_sizes=(8,), lattice=True, offset_head=True).eval()
-    torch.nn.init.normal_(rdn.offset_head.mlp[-1].weight)  # not the zero start, so that loading is visible
-    loaded = load_rdn(save_rdn(rdn, tmp_path / "head.pt")).eval()
-    assert loaded.config["offset_head"]
-    query, neighbours = torch.rand(4, 256), torch.rand(4, 9, 256)
-    torch.testing.assert_close(loaded.offset_head(query, neighbours), rdn.offset_head(query, neighbours))
-    assert load_rdn("builtin").offset_head is None  # files from before the head
-    module = RDNTraining(mchan=1, lattice=True, offset_head=True, init_weights="builtin")
-    assert torch.equal(module.rdn.fen.ops[0].weight, load_rdn("builtin").fen.ops[0].weight)
-    assert module.rdn.offset_head.mlp[-1].weight.abs().max() < 0.01  # the head starts untrained, near zero
+def test_a_file_with_an_offset_head_is_refused_by_name(tmp_path):
+    rdn = RDN(mchan=1, pool_sizes=(8,))
+    torch.save({"config": {**rdn.config, "offset_head": True}, "state_dict": rdn.state_dict()}, tmp_path / "h.pt")
+    with pytest.raises(ValueError, match="h.pt holds a learned offset head"):
+        load_rdn(tmp_path / "h.pt")
+    assert "offset_head" not in load_rdn(DEFAULT_WEIGHTS).config  # the shipped files' "offset_head: false" is read
 
 
 def test_lightning_checkpoint_exports_small_weights(tmp_path):

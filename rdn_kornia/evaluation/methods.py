@@ -28,7 +28,6 @@ from kornia.color import rgb_to_grayscale
 from kornia.core.check import KORNIA_CHECK_LAF
 from kornia.feature import (
     DenseSIFTDescriptor,
-    DescriptorMatcher,
     LocalFeature,
     LocalFeatureMatcher,
     SIFTFeature,
@@ -38,7 +37,8 @@ from torch import nn
 
 from ..checks import check_image
 from ..feature import GRID_STRIDE, MAX_KEYPOINTS, DenseGridDetector, build_rdn_feature
-from ..matcher import RDNMatcher
+from ..matcher import MatcherConfig, RDNMatcher
+from ..matching import descriptor_matcher
 from ..models import sample_descriptors
 from ..refinement import GridMatchRefiner
 from ..weights import DEFAULT_WEIGHTS
@@ -186,22 +186,14 @@ def build_feature(
     raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
 
 
-def build_pair_matcher(
-    method: str,
-    feature: nn.Module,
-    matcher: DescriptorMatcher,
-    refine_radius: int | None = None,
-    max_distance: float | None = None,
-    max_residual: float | None = 1.0,
-) -> nn.Module:
-    """What ``method`` matches a pair with: :class:`~rdn_kornia.matcher.RDNMatcher` for ``rdn`` (``matcher`` in its
-    coarse stage, ``refine_radius`` its pixel window, ``max_distance`` and ``max_residual`` its match filters), else
-    ``LocalFeatureMatcher(feature, matcher)``."""
+def build_pair_matcher(method: str, feature: nn.Module, config: MatcherConfig | None = None) -> nn.Module:
+    """What ``method`` matches a pair with: :class:`~rdn_kornia.matcher.RDNMatcher` of ``config`` (default
+    :class:`~rdn_kornia.matcher.MatcherConfig`'s) for ``rdn``, else ``LocalFeatureMatcher(feature, kornia's
+    DescriptorMatcher of config.matcher and config.threshold)``."""
+    config = config or MatcherConfig()
     if method == "rdn":
-        return RDNMatcher(
-            feature, matcher, refine_radius=refine_radius, max_distance=max_distance, max_residual=max_residual
-        )
-    return LocalFeatureMatcher(feature, matcher)
+        return RDNMatcher(feature, config)
+    return LocalFeatureMatcher(feature, descriptor_matcher(config.matcher, config.threshold))
 
 
 def build_refiner(method: str, feature: nn.Module) -> GridMatchRefiner | None:

@@ -45,9 +45,7 @@ from tqdm import tqdm
 from ..files import atomic_output
 from ..geometry import scale_points
 from ..image import image_size, read_image
-from ..matcher import GUIDANCE, RDNMatcher
-from ..matching import RATIO_MODES
-from .extract import feature_settings
+from ..matcher import RDNMatcher
 from .h5 import (
     SETTINGS_ATTR,
     check_output,
@@ -62,7 +60,8 @@ from .h5 import (
     shard_path,
     write_group,
 )
-from .match import _new_pairs, read_pairs
+from .lock import output_lock
+from .match import read_pairs, unique_pairs
 
 __all__ = ["DEFAULT_MERGE_TOLERANCE", "match_dense", "merge_keypoints"]
 
@@ -160,24 +159,6 @@ def _matches0(
     return matches0, scores0
 
 
-def _matcher_settings(matcher: RDNMatcher) -> dict[str, Any]:
-    coarse = matcher.matcher
-    return {
-        "feature": feature_settings(matcher.feature),
-        "coarse": {"mode": coarse.match_mode, "threshold": coarse.th if coarse.match_mode in RATIO_MODES else None},
-        "cell": matcher.cell,
-        "radius": matcher.radius,
-        "neighbours": matcher.neighbours,
-        "guidance": GUIDANCE,
-        "refine": matcher.refine,
-        "refine_radius": matcher.refine_radius,
-        "offset_head": matcher.offset_head,
-        "max_distance": matcher.max_distance,
-        "max_residual": matcher.max_residual,
-        "consistency_radius": matcher.consistency_radius,
-    }
-
-
 def _image_sizes(image_dir: Path, pairs: Sequence[Pair], pairs_path: Path) -> dict[str, tuple[int, int]]:
     """``(W, H)`` of every image the pairs name, read from the headers; refuses missing and unreadable images."""
     if not image_dir.is_dir():
@@ -267,10 +248,13 @@ def match_dense(
 
     Outputs written by an earlier run with the same settings and pairs are left as they are; outputs written with
     other settings or pairs, or not by rdn-kornia, are refused unless ``overwrite``, which starts afresh. A killed run
-    keeps its finished pairs for the next one (see the module's notes); the outputs are written at the end.
+    keeps its finished pairs for the next one (see the module's notes); the outputs are written at the end. A second
+    run on a live ``features`` or ``matches`` refuses (:func:`~rdn_kornia.hloc.lock.output_lock`).
 
     Args:
-        image_dir: the folder that the names of ``pairs`` are relative to.
+        image_dir: the folder that the names of ``pairs`` are relative to; names that leave it, absolute or with
+            ``'..'``, are refused (:func:`~rdn_kornia.hloc.match.check_image_name`), as are pairs whose keys collide
+            (:func:`~rdn_kornia.hloc.match.unique_pairs`).
         pairs: lines ``name0 name1``; a pair is matched once whatever its order.
         features: the features file to write: the merged keypoints.
         matches: the matches file to write.
@@ -292,36 +276,39 @@ def match_dense(
         raise ValueError(f"merge_tolerance must be a positive number of pixels, got {merge_tolerance}")
     if features.resolve() == matches.resolve():
         raise ValueError(f"the features and matches outputs are one file, {features}: choose two")
-    pair_list = _new_pairs(read_pairs(pairs), set())
+    pair_list = unique_pairs(read_pairs(pairs), pairs)
     if not pair_list:
         raise ValueError(f"{pairs} holds no pairs")
     sizes = _image_sizes(image_dir, pair_list, pairs)
     matcher = RDNMatcher() if matcher is None else matcher
-    run = {"matcher": _matcher_settings(matcher), "max_size": max_size}
+    run = {"matcher": matcher.settings, "max_size": max_size}
     pair_settings = settings_json(run)  # what the per-pair matches depend on
     digest = hashlib.sha256("\n".join(f"{name0} {name1}" for name0, name1 in pair_list).encode()).hexdigest()
     settings = settings_json({**run, "merge_tolerance": merge_tolerance, "pairs": digest})
     cache = matches.with_name(f"{matches.name}.pairs.h5")
-    if not overwrite:
-        check_output(features, settings, "features")
-        check_output(matches, settings, "matches")
-        if features.exists() and matches.exists():
-            cache.unlink(missing_ok=True)  # left by a run killed just after it replaced both outputs
-            print(f"all {len(pair_list)} pairs of {pairs} are in {matches}: nothing to match")
-            return features, matches
-    done = set() if overwrite else completed_names(cache, pair_settings, "per-pair matches")
-    resume_shards(cache, pair_settings, overwrite)
-    remove_partials(features)
-    remove_partials(matches)
-    todo = [pair for pair in pair_list if names_to_pair(*pair) not in done]
-    print(f"matching {len(todo)} of {len(pair_list)} pairs of {pairs}, then merging into {features} and {matches}")
-    if todo:
-        with new_shard(cache, 0, pair_settings) as file:
-            for pair in tqdm(todo, desc="match-dense", disable=not progress):
-                write_group(file, names_to_pair(*pair), *_match_pair(matcher, image_dir, pair, sizes, max_size))
-        merge_shards(cache, [shard_path(cache, 0)], pair_settings, keep_output=not overwrite)
-    with atomic_output(matches) as matches_partial, atomic_output(features) as features_partial:
-        _write_outputs(cache, pair_list, sizes, merge_tolerance, settings, features_partial, matches_partial, progress)
-        matches.unlink(missing_ok=True)  # features is replaced first: an old matches file must not index it
-    cache.unlink()
+    with output_lock(matches), output_lock(features):  # both outputs, and the per-pair matches beside matches
+        if not overwrite:
+            check_output(features, settings, "features")
+            check_output(matches, settings, "matches")
+            if features.exists() and matches.exists():
+                cache.unlink(missing_ok=True)  # left by a run killed just after it replaced both outputs
+                print(f"all {len(pair_list)} pairs of {pairs} are in {matches}: nothing to match")
+                return features, matches
+        done = set() if overwrite else completed_names(cache, pair_settings, "per-pair matches")
+        resume_shards(cache, pair_settings, overwrite)
+        remove_partials(features)
+        remove_partials(matches)
+        todo = [pair for pair in pair_list if names_to_pair(*pair) not in done]
+        print(f"matching {len(todo)} of {len(pair_list)} pairs of {pairs}, then merging into {features} and {matches}")
+        if todo:
+            with new_shard(cache, 0, pair_settings) as file:
+                for pair in tqdm(todo, desc="match-dense", disable=not progress):
+                    write_group(file, names_to_pair(*pair), *_match_pair(matcher, image_dir, pair, sizes, max_size))
+            merge_shards(cache, [shard_path(cache, 0)], pair_settings, keep_output=not overwrite)
+        with atomic_output(matches) as matches_partial, atomic_output(features) as features_partial:
+            _write_outputs(
+                cache, pair_list, sizes, merge_tolerance, settings, features_partial, matches_partial, progress
+            )
+            matches.unlink(missing_ok=True)  # features is replaced first: an old matches file must not index it
+        cache.unlink()
     return features, matches

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,17 @@ from torch.utils.data import DataLoader, Dataset
 
 from ..geometry import scale_points
 from ..image import image_size, list_images, read_image
-from .h5 import completed_names, merge_shards, new_shard, resume_shards, settings_json, shards, write_group
+from .h5 import (
+    check_output,
+    completed_names,
+    merge_shards,
+    new_shard,
+    resume_shards,
+    settings_json,
+    shards,
+    write_group,
+)
+from .lock import output_lock, remove_stale_lock
 
 __all__ = ["FeatureExtraction", "ImageFolder", "ShardedFeatureWriter", "extract_features", "feature_settings"]
 
@@ -110,7 +121,8 @@ class ShardedFeatureWriter(BasePredictionWriter):
     At ``setup`` rank 0 merges the shards an interrupted run left behind (with ``overwrite`` it deletes them); at
     ``teardown``, after a barrier, it merges this run's shards (with ``overwrite``, without the old output). An image
     predicted twice (a sampler that pads with duplicates) is written once. After an exception the shards stay for the
-    next run to merge.
+    next run to merge. Its caller holds the output's lock (:func:`~rdn_kornia.hloc.lock.output_lock`) for
+    ``predict``, as :func:`extract_features` does, so that the shards it merges are never those of a live run.
 
     Args:
         output: the features file.
@@ -188,8 +200,9 @@ def extract_features(
 
     Images already in ``output`` are skipped and never rewritten; an ``output`` written with other settings, or not
     by rdn-kornia, is refused unless ``overwrite``, which starts afresh. The output is replaced in one step at the
-    end, so a kill at any moment loses nothing that the next run does not redo. Under ``strategy='ddp'`` Lightning
-    runs this script once per process: every process must reach this call with the same arguments.
+    end, so a kill at any moment loses nothing that the next run does not redo. A second run on a live ``output``
+    refuses (:func:`~rdn_kornia.hloc.lock.output_lock`). Under ``strategy='ddp'`` Lightning runs this script once
+    per process: every process must reach this call with the same arguments.
 
     Args:
         image_dir: the image folder; names are paths relative to it with ``'/'``.
@@ -212,14 +225,11 @@ def extract_features(
     image_dir, output = Path(image_dir), Path(output)
     names = [path.relative_to(image_dir).as_posix() for path in list_images(image_dir)]
     settings = settings_json({"feature": feature_settings(feature), "max_size": max_size, "float16": float16})
-    done = set() if overwrite else completed_names(output, settings, "features")
-    todo = [name for name in names if name not in done]
-    leftovers = [] if overwrite else shards(output)
-    if not todo and not leftovers:
-        _say(f"all {len(names)} images of {image_dir} are in {output}: nothing to extract")
+    nothing = f"all {len(names)} images of {image_dir} are in {output}: nothing to extract"
+    if not overwrite and not shards(output) and set(names) <= set(check_output(output, settings, "features")):
+        remove_stale_lock(output)  # a run killed after its merge, before it let go of the lock, left it
+        _say(nothing)
         return output
-    merging = f", merging {len(leftovers)} shard(s) of an interrupted run" if leftovers else ""
-    _say(f"extracting {len(todo)} of {len(names)} images of {image_dir} into {output}{merging}")
     output.parent.mkdir(parents=True, exist_ok=True)
     trainer = L.Trainer(
         logger=False,
@@ -230,11 +240,22 @@ def extract_features(
         callbacks=[ShardedFeatureWriter(output, settings, float16, overwrite)],
         **trainer_kwargs,
     )
-    if 0 < len(todo) < trainer.world_size:  # Lightning's sampler wants >= 1 image per rank: repeats are written once
-        todo = (todo * trainer.world_size)[: trainer.world_size]
-    dataset = ImageFolder(image_dir, todo, max_size)
-    loader = DataLoader(dataset, batch_size=1, num_workers=num_workers, collate_fn=_one)
-    trainer.predict(FeatureExtraction(feature), loader, return_predictions=False)
+    # the trainer knows this process's rank: global rank zero holds the lock from before it reads the output and its
+    # shards until the merge of predict's teardown is in place; the other ranks read only
+    with output_lock(output) if trainer.is_global_zero else nullcontext():
+        done = set() if overwrite else completed_names(output, settings, "features")
+        todo = [name for name in names if name not in done]
+        leftovers = [] if overwrite else shards(output)
+        if not todo and not leftovers:  # a run that ended meanwhile did it all
+            _say(nothing)
+            return output
+        merging = f", merging {len(leftovers)} shard(s) of an interrupted run" if leftovers else ""
+        _say(f"extracting {len(todo)} of {len(names)} images of {image_dir} into {output}{merging}")
+        if 0 < len(todo) < trainer.world_size:  # Lightning's sampler wants >= 1 image per rank: repeats written once
+            todo = (todo * trainer.world_size)[: trainer.world_size]
+        dataset = ImageFolder(image_dir, todo, max_size)
+        loader = DataLoader(dataset, batch_size=1, num_workers=num_workers, collate_fn=_one)
+        trainer.predict(FeatureExtraction(feature), loader, return_predictions=False)
     return output
 
 

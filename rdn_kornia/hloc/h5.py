@@ -4,7 +4,9 @@ Results are never written into the output itself. A writer appends each result t
 (``<output>.rank<R>.h5``) as a group that is complete once it carries :data:`COMPLETE_ATTR`; :func:`merge_shards`
 then builds the new output in a temporary file beside it (a copy of the old output plus the shards' complete
 groups), moves it into place with ``os.replace`` and deletes the shards only after that. A process killed at any
-moment therefore leaves the old output intact and the shards that hold the rest; the next run merges them.
+moment therefore leaves the old output intact and the shards that hold the rest; the next run merges them. Each run
+holds the output's lock (:mod:`rdn_kornia.hloc.lock`) while it does this, so the shards it finds beside the output are
+never those of a live run.
 """
 
 from __future__ import annotations
@@ -82,6 +84,8 @@ def _group_names(file: h5py.File, keep: Callable[[h5py.HLObject], bool], parent:
 def open_h5(path: Path, mode: str = "r") -> h5py.File:
     """``h5py.File`` with errors that name the file (h5py's own say only "unable to open file")."""
     if mode == "r" and not path.is_file():
+        if path.exists():
+            raise ValueError(f"{path} is not a regular file (a FIFO, a folder or a device?), so not an HDF5 file")
         raise FileNotFoundError(f"HDF5 file not found: {path}")
     try:
         return h5py.File(path, mode)

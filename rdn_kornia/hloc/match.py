@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from contextlib import ExitStack
 from pathlib import Path
 
 import h5py
@@ -25,26 +26,80 @@ from .h5 import (
     shard_path,
     write_group,
 )
+from .lock import output_lock
 
-__all__ = ["match_descriptors", "match_pairs", "read_pairs"]
+__all__ = ["check_image_name", "match_descriptors", "match_pairs", "read_pairs", "unique_pairs"]
 
 _INT16_MAX = int(np.iinfo(np.int16).max)
 
 
 def read_pairs(path: str | Path) -> list[tuple[str, str]]:
-    """Pairs of image names from lines ``name0 name1`` (blank lines and ``#`` comments skipped)."""
+    """Pairs of image names from lines ``name0 name1`` (blank lines and ``#`` comments skipped).
+
+    Refuses what is not a regular UTF-8 text file (a FIFO, a folder, binary data) and names that do not stay inside
+    the image folder (:func:`check_image_name`), each naming the file and the line.
+    """
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise FileNotFoundError(f"pairs file not found: {path}")
+    if not path.is_file():
+        raise ValueError(f"pairs file {path} is not a regular file (a FIFO, a folder or a device?)")
+    try:
+        text = path.read_bytes().decode()
+    except UnicodeDecodeError as error:
+        raise ValueError(f"pairs file {path} is not UTF-8 text (byte {error.start}: {error.reason})") from None
     pairs = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(text.splitlines(), start=1):
+        if "\0" in line:
+            raise ValueError(f"{path}:{number}: a NUL byte: the pairs file is binary, not 'name0 name1' lines")
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         fields = line.split()
         if len(fields) != 2:
             raise ValueError(f"{path}:{number}: expected 'name0 name1', got {line!r}")
+        for name in fields:
+            check_image_name(name, f"{path}:{number}")
         pairs.append((fields[0], fields[1]))
     return pairs
+
+
+def check_image_name(name: str, where: str) -> None:
+    """Refuse an image name that is not a path inside the image folder as :func:`~rdn_kornia.hloc.extract_features`
+    writes it: relative, with ``'/'``, without ``'.'``, ``'..'`` or empty parts (``where`` starts the message).
+
+    Example:
+        >>> check_image_name("db/a.jpg", "pairs.txt:1")
+        >>> check_image_name("../a.jpg", "pairs.txt:1")
+        Traceback (most recent call last):
+        ValueError: pairs.txt:1: image name '../a.jpg' leaves the image folder or is not in its normal form (names \
+are relative paths with '/', without '.', '..' or empty parts)
+    """
+    if any(part in ("", ".", "..") for part in name.split("/")):
+        raise ValueError(
+            f"{where}: image name {name!r} leaves the image folder or is not in its normal form (names are relative "
+            "paths with '/', without '.', '..' or empty parts)"
+        )
+
+
+def unique_pairs(pairs: Iterable[tuple[str, str]], source: str | Path) -> list[tuple[str, str]]:
+    """Each pair once whatever its order (hloc's rule), in first-seen order; refuses two pairs of ``source`` that
+    hloc's :func:`~rdn_kornia.hloc.names_to_pair` maps to one ``matches.h5`` key, in either order (``'q/x.jpg'`` and
+    ``'q-x.jpg'``): one group would be written for both, or found for the other.
+
+    Example:
+        >>> unique_pairs([("a.jpg", "b.jpg"), ("b.jpg", "a.jpg"), ("a.jpg", "c.jpg")], "pairs.txt")
+        [('a.jpg', 'b.jpg'), ('a.jpg', 'c.jpg')]
+    """
+    kept: dict[str, tuple[str, str]] = {}
+    for name0, name1 in pairs:
+        key = min(names_to_pair(name0, name1), names_to_pair(name1, name0))
+        first = kept.setdefault(key, (name0, name1))
+        if first not in ((name0, name1), (name1, name0)):
+            raise ValueError(
+                f"{source}: pairs '{first[0]} {first[1]}' and '{name0} {name1}' have one key in matches.h5, {key!r} "
+                "or its reverse (hloc's names_to_pair writes '/' as '-'): rename one of the images"
+            )
+    return list(kept.values())
 
 
 @torch.inference_mode()
@@ -80,33 +135,41 @@ def match_descriptors(
 
 
 def _new_pairs(pairs: Iterable[tuple[str, str]], done: set[str]) -> list[tuple[str, str]]:
-    """hloc's rule: a pair is matched once whatever its order, and pairs already ``done`` are skipped."""
-    todo: dict[tuple[str, str], None] = {}
-    for name0, name1 in pairs:
-        if (name1, name0) in todo or {names_to_pair(name0, name1), names_to_pair(name1, name0)} & done:
-            continue
-        todo[(name0, name1)] = None
-    return list(todo)
+    """The pairs whose key is not ``done`` in either order."""
+    return [pair for pair in pairs if not {names_to_pair(*pair), names_to_pair(*pair[::-1])} & done]
 
 
 def _descriptors(file: h5py.File, path: Path, name: str, device: torch.device) -> torch.Tensor:
-    """The descriptors :math:`(N, D)` of image ``name``, refusing missing, misshapen and non-finite ones."""
-    group = file[name]
-    if "descriptors" not in group:
-        raise ValueError(f"{path}: image {name!r} has no 'descriptors' dataset")
-    descriptors = group["descriptors"][()]
-    if descriptors.ndim != 2:
-        raise ValueError(f"{path}: image {name!r} has descriptors of shape {descriptors.shape}, expected (D, N)")
+    """The descriptors :math:`(N, D)` of image ``name`` (checked by :func:`_check_features`), refusing non-finite
+    ones."""
+    descriptors = file[name]["descriptors"][()]
     if not np.isfinite(descriptors).all():
         raise ValueError(f"{path}: image {name!r} has non-finite (NaN or Inf) descriptors; extract it again")
     return torch.from_numpy(descriptors).to(device, torch.float32).T
 
 
-def _check_names(file: h5py.File, path: Path, pairs: Sequence[tuple[str, str]], pairs_path: Path) -> None:
+def _check_features(file: h5py.File, path: Path, pairs: Sequence[tuple[str, str]], pairs_path: Path) -> None:
+    """Before anything is written: refuse images of ``pairs`` that ``file`` lacks, that have no descriptors or
+    misshapen ones, and pairs whose two images have descriptors of different sizes."""
     missing = sorted({name for pair in pairs for name in pair} - set(list_h5_names(file)))
     if missing:
         shown = ", ".join(repr(name) for name in missing[:5]) + (" ..." if len(missing) > 5 else "")
         raise ValueError(f"{path} has no features for {len(missing)} image(s) named in {pairs_path}: {shown}")
+    sizes = {}
+    for name in sorted({name for pair in pairs for name in pair}):
+        group = file[name]
+        if "descriptors" not in group:
+            raise ValueError(f"{path}: image {name!r} has no 'descriptors' dataset")
+        shape = group["descriptors"].shape
+        if len(shape) != 2:
+            raise ValueError(f"{path}: image {name!r} has descriptors of shape {shape}, expected (D, N)")
+        sizes[name] = shape[0]
+    for name0, name1 in pairs:
+        if sizes[name0] != sizes[name1]:
+            raise ValueError(
+                f"{path}: the pair '{name0} {name1}' of {pairs_path} cannot be matched: {name0!r} has "
+                f"{sizes[name0]}-D descriptors, {name1!r} {sizes[name1]}-D (extracted by two features?)"
+            )
 
 
 def match_pairs(
@@ -124,7 +187,9 @@ def match_pairs(
     Pairs already in ``output`` (in either order) are skipped; an ``output`` written with another matcher or
     features file, or not by rdn-kornia, is refused unless ``overwrite``, which starts afresh. New pairs go to a
     shard beside ``output`` that is merged into it in one step at the end (:func:`~rdn_kornia.hloc.h5.merge_shards`):
-    after a kill at any moment the next run keeps the pairs that the shard holds and matches the rest.
+    after a kill at any moment the next run keeps the pairs that the shard holds and matches the rest. Bad input
+    (names, colliding pair keys, descriptors of two sizes in a pair) is refused before anything is written, and a
+    second run on a live ``output`` refuses (:func:`~rdn_kornia.hloc.lock.output_lock`).
 
     Args:
         features: hloc's ``features.h5`` (from :func:`~rdn_kornia.hloc.extract_features` or any hloc extractor).
@@ -145,8 +210,9 @@ def match_pairs(
     match = descriptor_matcher(matcher, threshold)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     pair_list = read_pairs(pairs)
-    with open_h5(features) as feature_file:
-        _check_names(feature_file, features, pair_list, pairs)
+    unique = unique_pairs(pair_list, pairs)
+    with open_h5(features) as feature_file, ExitStack() as locked:
+        _check_features(feature_file, features, unique, pairs)
         settings = settings_json(
             {
                 "matcher": matcher,
@@ -156,9 +222,10 @@ def match_pairs(
                 or {"path": str(features.resolve()), "bytes": features.stat().st_size},
             }
         )
+        locked.enter_context(output_lock(output))  # until the merge is in place, before the output is read
         done = set() if overwrite else completed_names(output, settings, "matches")
         resume_shards(output, settings, overwrite)
-        todo = _new_pairs(pair_list, done)
+        todo = _new_pairs(unique, done)
         if not todo and output.exists() and not overwrite:
             print(f"all {len(pair_list)} pairs of {pairs} are in {output}: nothing to match")
             return output
@@ -169,5 +236,5 @@ def match_pairs(
                 descriptors1 = _descriptors(feature_file, features, name1, device)
                 matches0, scores0 = match_descriptors(descriptors0, descriptors1, match)
                 write_group(file, names_to_pair(name0, name1), {"matches0": matches0, "matching_scores0": scores0})
-    merge_shards(output, [shard_path(output, 0)], settings, keep_output=not overwrite)
+        merge_shards(output, [shard_path(output, 0)], settings, keep_output=not overwrite)
     return output

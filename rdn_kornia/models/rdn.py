@@ -9,13 +9,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..checks import check_image, check_points
-from ..geometry import neighbourhood
+from ..checks import check_image, check_image_layout, check_points
 from .fen import FEN, LATTICE_STRIDE, is_channels_last
 from .hffm import HFFM, sample_upsampled, size_tensor
-from .offset import OffsetHead
 
-__all__ = ["RDN", "RDNMaps", "clamp_to_lattice", "sample_descriptors"]
+__all__ = ["RDN", "RDNMaps", "sample_descriptors"]
 
 
 def sample_descriptors(dense: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -35,15 +33,6 @@ def sample_descriptors(dense: torch.Tensor, points: torch.Tensor) -> torch.Tenso
     grid = (2.0 * points / scale - 1.0).unsqueeze(2)
     samples = F.grid_sample(dense, grid, mode="bilinear", padding_mode="border", align_corners=True)
     return F.normalize(samples.squeeze(-1).transpose(1, 2), dim=-1)
-
-
-def clamp_to_lattice(points: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """Points of the stride-4 grid (pixels ``4 i + 2``) :math:`(..., 2)` moved onto its nearest point inside an
-    image of ``size`` ``(H, W)``."""
-    half = LATTICE_STRIDE // 2
-    last = torch.tensor([size[1] - 1 - half, size[0] - 1 - half], device=points.device)
-    last = (last.div(LATTICE_STRIDE, rounding_mode="floor") * LATTICE_STRIDE + half).clamp(min=half)
-    return torch.minimum(points.clamp(min=half), last.to(points.dtype))
 
 
 def _gather_pixels(feature_map: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -132,8 +121,9 @@ class RDN(nn.Module):
         pool_sizes: HFFM's pooling cell sizes in pixels (multiples of 4 with ``lattice``).
         tile_size: FEN's tile side in eval mode (see :class:`FEN`); ``None`` never tiles.
         lattice: pool the stride-4 grid samples of FEN's output only; images need a side of at least 3 px.
-        offset_head: add the learned sub-pixel head (:class:`~rdn_kornia.models.offset.OffsetHead`) that
-            :meth:`refine` runs on matches.
+
+    Each public method checks its image and points once (:func:`~rdn_kornia.checks.check_image`); ``name`` is the
+    image's or the points' name in the errors, for callers that pass theirs on.
 
     Example:
         >>> rdn = RDN(mchan=1).eval()
@@ -154,12 +144,10 @@ class RDN(nn.Module):
         pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
         tile_size: int | None = 1024,
         lattice: bool = False,
-        offset_head: bool = False,
     ) -> None:
         super().__init__()
         self.fen = FEN(mchan=mchan, dim=128, tile_size=tile_size)
         self.hffm = HFFM(in_dim=128, pool_sizes=pool_sizes, out_dim=128, lattice=lattice)
-        self.offset_head = OffsetHead() if offset_head else None
 
     @property
     def lattice(self) -> bool:
@@ -173,7 +161,6 @@ class RDN(nn.Module):
             "mchan": self.fen.mchan,
             "pool_sizes": list(self.hffm.pool_sizes),
             "lattice": self.lattice,
-            "offset_head": self.offset_head is not None,
         }
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
@@ -189,7 +176,7 @@ class RDN(nn.Module):
         d_low = self.fen(image)
         return F.normalize(torch.cat([d_low, self.hffm(d_low)], dim=1).float(), dim=1)  # float32: see describe
 
-    def encode(self, image: torch.Tensor, dense: bool = False) -> RDNMaps:
+    def encode(self, image: torch.Tensor, dense: bool = False, name: str = "image") -> RDNMaps:
         """FEN's map and HFFM's pooled branches of an image batch, for :meth:`describe`.
 
         Args:
@@ -197,18 +184,15 @@ class RDN(nn.Module):
             dense: with ``lattice``, run FEN at every pixel even in eval mode (for many points off the grid, e.g.
                 refinement windows); without ``lattice`` FEN always does.
         """
-        self._check_image(image)
-        return self._encode(image, dense)
-
-    def _encode(self, image: torch.Tensor, dense: bool) -> RDNMaps:
+        self._check_image(image, name)
         if not self.lattice or dense or self.training:
             d_low = self.fen(image)
             return RDNMaps(d_low, _float32(self.hffm.pool(d_low)))
         lattice = self.fen.lattice(image)
         return RDNMaps(None, _float32(self.hffm.pool_lattice(lattice, *image.shape[-2:])), lattice, image)
 
-    def _check_image(self, image: torch.Tensor) -> None:
-        check_image(image)
+    def _check_image(self, image: torch.Tensor, name: str = "image") -> None:
+        check_image(image, name)
         if self.lattice and min(image.shape[-2:]) < 3:
             raise ValueError(
                 f"RDN(lattice=True) pools FEN at the stride-4 grid points (pixels 4 i + 2), and an image side under "
@@ -225,15 +209,18 @@ class RDN(nn.Module):
         Returns:
             :math:`(B, N, 256)`, equal to ``sample_descriptors(self(image), points)``.
         """
-        self._check_image(image)
+        check_image_layout(image)
         check_points(points, image.shape[0])
-        if points.shape[1] == 0:
-            return image.new_zeros(image.shape[0], 0, self.descriptor_dim)
         # with lattice, FEN only on the grid when every point is a grid point, else FEN everywhere at once
         dense = self.lattice and not bool(points.remainder(LATTICE_STRIDE).eq(LATTICE_STRIDE // 2).all())
-        return self.describe(self._encode(image, dense), points)
+        maps = self.encode(image, dense)
+        if points.shape[1] == 0:
+            return maps.pooled[0].new_zeros(image.shape[0], 0, self.descriptor_dim)
+        return self.describe(maps, points)
 
-    def describe(self, maps: RDNMaps, points: torch.Tensor, all_neighbours: bool = False) -> torch.Tensor:
+    def describe(
+        self, maps: RDNMaps, points: torch.Tensor, all_neighbours: bool = False, name: str = "points"
+    ) -> torch.Tensor:
         """Descriptors at sub-pixel points from :meth:`encode`'s maps (points outside take the border value).
 
         Args:
@@ -246,8 +233,7 @@ class RDN(nn.Module):
         Returns:
             :math:`(B, N, 256)`, unit length.
         """
-        batch_size = maps.pooled[0].shape[0]
-        check_points(points, batch_size)
+        check_points(points, maps.pooled[0].shape[0], name)
         batch, num_points = points.shape[:2]
         if num_points == 0:
             return maps.pooled[0].new_zeros(batch, 0, self.descriptor_dim)
@@ -281,29 +267,6 @@ class RDN(nn.Module):
             return descriptors
         descriptors = descriptors.reshape(batch, num_points, num_used, self.descriptor_dim)
         return F.normalize((descriptors * weights.unsqueeze(-1)).sum(dim=2), dim=-1)
-
-    def refine(self, maps1: RDNMaps, queries: torch.Tensor, points1: torch.Tensor) -> torch.Tensor:
-        """Sub-pixel positions of matches in image 1 by the offset head (``offset_head=True``).
-
-        Args:
-            maps1: ``self.encode(image1)`` of one image.
-            queries: the image-0 descriptors of the matches :math:`(M, 256)`.
-            points1: their matched image-1 points :math:`(M, 2)`, best on the stride-4 grid (pixels ``4 i + 2``), where
-                the neighbourhood the head reads needs no FEN run.
-
-        Returns:
-            :math:`(M, 2)`, ``points1`` moved by the predicted offsets.
-        """
-        if self.offset_head is None:
-            raise ValueError("this RDN has no offset head: build it with offset_head=True and train it")
-        neighbours = self.describe(maps1, self.neighbourhood(points1, maps1.size)[None])[0]
-        return points1 + self.offset_head(queries, neighbours.reshape(len(points1), 9, -1))
-
-    @staticmethod
-    def neighbourhood(points: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        """:func:`~rdn_kornia.geometry.neighbourhood` of points :math:`(M, 2)` at stride 4, kept on the
-        stride-4 grid of an image of ``size`` ``(H, W)`` (edge points repeat their row or column): :math:`(9 M, 2)`."""
-        return clamp_to_lattice(neighbourhood(points, LATTICE_STRIDE), size).reshape(-1, 2)
 
     def _head(
         self, maps: RDNMaps, d_low: torch.Tensor, pixels: torch.Tensor, out: torch.Tensor | None = None

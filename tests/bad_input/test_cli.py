@@ -1,13 +1,19 @@
 """Bad input through every ``rdn-kornia`` subcommand: exit status 2 and one ``error:`` line that names the problem,
 nothing of the user's overwritten, no code run from a data file."""
 
+import errno
 import os
+import re
+import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
 
+from rdn_kornia import apps
+from rdn_kornia.apps import available_memory, match_memory
 from rdn_kornia.cli import main
 
 
@@ -32,6 +38,103 @@ def test_missing_and_damaged_images_are_named(tmp_path, pair, capsys):
     for bad in (tmp_path / "missing.png", garbage):
         assert main(["match", str(bad), pair[1], "--output", str(tmp_path / "m.png")]) == 2
         assert str(bad) in _error(capsys)
+
+
+def test_a_folder_or_fifo_given_as_an_image_is_named_as_such(tmp_path, pair, capsys):
+    """A folder named like an image, or a FIFO (which a reader would wait on for ever), is refused before opening."""
+    folder, fifo = tmp_path / "dir.jpg", tmp_path / "pipe.png"
+    folder.mkdir()
+    os.mkfifo(fifo)
+    for bad, what in ((folder, "is a folder"), (fifo, "not a regular file")):
+        for images in ([str(bad), pair[1]], [pair[0], str(bad)]):
+            assert main(["match", *images, "--output", str(tmp_path / "m.png")]) == 2
+            line = _error(capsys)
+            assert str(bad) in line and what in line and "not found" not in line, line
+    assert not (tmp_path / "m.png").exists()
+
+
+def test_a_stride_wider_than_the_image_names_the_stride_and_the_size(tmp_path, pair, capsys):
+    assert main(["match", *pair, "--stride", "100000", "--output", str(tmp_path / "m.png")]) == 2
+    line = _error(capsys)
+    assert "--stride" in line and "a.png" in line and "128 x 96 px" in line and "at most 96" in line, line
+    assert "too small" not in line
+    assert main(["match", *pair, "--stride", "96", "--output", str(tmp_path / "m.png")]) == 0  # the bound it names
+
+
+def test_the_memory_estimate_counts_the_dense_map_and_shrinks_with_max_size():
+    side = 10_000
+    whole = match_memory((side, side), (side, side), None)
+    assert whole >= 128 * 4 * side * side  # at least FEN's dense float32 map of image 1, the largest tensor
+    assert match_memory((side, side), (side, side), 1024) < whole / 20
+    assert match_memory((side, side), (side, side), None, network=False) < whole / 10  # the maps live on the GPU
+    assert match_memory((2 * side, side), (side, side), None) > whole
+    assert 2**20 <= available_memory()
+
+
+def test_an_image_too_large_for_memory_is_refused_from_its_header(tmp_path, pair, capsys, monkeypatch):
+    """A 20000 x 20000 PNG of zeros (a few MB on disk) at --max-size 0: refused in one line before decoding."""
+    big = tmp_path / "big.png"
+    Image.new("L", (20_000, 20_000)).save(big, compress_level=1)
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", None)  # a trusted file: PIL's own bomb check does not stop it
+    if match_memory((20_000, 20_000), (128, 96), None) <= available_memory():
+        pytest.skip("this machine has the memory to match a 20000 x 20000 image")
+
+    def decode(*args, **kwargs):
+        raise AssertionError("the image was decoded before its size was checked")
+
+    monkeypatch.setattr(apps, "read_image", decode)
+    assert main(["match", str(big), pair[1], "--max-size", "0", "--output", str(tmp_path / "m.png")]) == 2
+    line = _error(capsys)
+    assert str(big) in line and "20000 x 20000 px" in line and "--max-size 0" in line and "GiB available" in line
+    fitting = int(re.search(r"pass --max-size (\d+)", line).group(1))  # the advice holds
+    assert match_memory((20_000, 20_000), (128, 96), fitting) <= available_memory()
+    assert match_memory((20_000, 20_000), (128, 96), 2 * fitting) > available_memory()
+    assert not (tmp_path / "m.png").exists()
+
+
+@pytest.fixture
+def full_disk(tmp_path, monkeypatch):
+    """A folder on a 256 kB tmpfs that the test fills (mounted where this runs as root), else a folder whose PNG
+    writes fail with ENOSPC half-way (``Figure.savefig`` patched); yields the folder and a function that fills it."""
+    folder = tmp_path / "disk"
+    folder.mkdir()
+    mount = ["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(folder)]
+    mounted = os.geteuid() == 0 and subprocess.run(mount, capture_output=True).returncode == 0
+
+    def fill() -> None:
+        if mounted:
+            with open(folder / "filler", "wb", buffering=0) as filler:
+                try:
+                    while True:
+                        filler.write(b"\0" * 4096)
+                except OSError as error:
+                    assert error.errno == errno.ENOSPC
+        else:
+            from matplotlib.figure import Figure
+
+            def savefig(self, path, **kwargs):
+                Path(path).write_bytes(b"\x89PNG half")
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+            monkeypatch.setattr(Figure, "savefig", savefig)
+
+    yield folder, fill
+    if mounted:
+        subprocess.run(["umount", str(folder)], check=True)
+
+
+def test_a_full_disk_names_the_output_and_keeps_the_earlier_one(tmp_path, pair, capsys, full_disk):
+    folder, fill = full_disk
+    output = folder / "matches.png"
+    assert main(["match", *pair, "--stride", "8", "--output", str(output)]) == 0  # the user's earlier output
+    earlier = output.read_bytes()
+    capsys.readouterr()
+    fill()
+    assert main(["match", *pair, "--overwrite", "--output", str(output)]) == 2
+    line = _error(capsys)
+    assert str(output) in line and "No space left on device" in line, line
+    assert output.read_bytes() == earlier  # whole: the new picture never replaced it
+    assert not list(folder.glob(".*.partial"))
 
 
 def test_an_existing_output_is_refused_and_kept(tmp_path, pair, capsys):

@@ -72,6 +72,10 @@ CASES = {
     "truncated_ckpt": (lambda tmp: [checkpoint(tmp, b"PK\x03\x04" + b"\x00" * 100)], ["given.ckpt"]),
     "not_a_fit_ckpt": (lambda tmp: [checkpoint(tmp, {"state_dict": {}})], ["given.ckpt", "Lightning"]),
     "nothing_to_resume": (lambda tmp: ["--ckpt_path=last"], ["--ckpt_path last", "checkpoints"]),
+    # the model has no lr; an abbreviation must not turn it into --model.lr_scheduler
+    "model_lr_unknown": (lambda tmp: ["--model.lr=-1e-3"], ["unrecognized", "--model.lr=-1e-3", "--help"]),
+    "option_prefix": (lambda tmp: ["--model.pool=8"], ["unrecognized", "--model.pool=8"]),
+    "option_type": (lambda tmp: ["--model.mchan=wide"], ["model.mchan", "wide"]),
 }
 
 
@@ -85,5 +89,5 @@ def test_bad_fit_input_is_one_line_naming_it(case, tmp_path, capsys):
     assert exit_info.value.code == 2
     assert error.startswith("error: ") and stderr.count("error: ") == 1, stderr
     assert all(word in error for word in named), error
-    assert "weights_only=False" not in stderr and "Traceback" not in stderr
+    assert "weights_only=False" not in stderr and "Traceback" not in stderr and "usage:" not in stderr
     assert not (tmp_path / "run" / "checkpoints").exists()  # nothing ran

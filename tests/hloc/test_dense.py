@@ -256,7 +256,7 @@ def test_killed_run_resumes_to_the_clean_result(images, tmp_path, matcher, clean
     folder.mkdir()
     target = partial(match_dense, images, pairs, folder / "features.h5", folder / "matches.h5", matcher, **QUIET)
     assert run(target, kill_at) is None
-    left = sorted(p.name for p in folder.iterdir() if not p.name.endswith(".partial"))
+    left = sorted(p.name for p in folder.iterdir() if not p.name.endswith((".partial", ".lock")))  # a kill leaves both
     if kill_at == ("File.flush", 3):  # the first pair was finished, the second cut short
         with h5py.File(folder / "matches.h5.pairs.h5.rank0.h5", "r") as shard:
             assert complete_names(shard) == ["a.png/b.png"]

@@ -1,0 +1,23 @@
+"""RDNMatcher and its stages: coarse block matching, guided window matching, sub-pixel refinement and the
+neighbours' check, under one :class:`MatcherConfig`."""
+
+from .check import MIN_SUPPORT, SUPPORT_GATE, NeighbourCheck, affine_residuals
+from .coarse import CoarseMatcher
+from .config import MatcherConfig
+from .guided import GUIDANCE, MAX_ZOOM, GuidedMatcher
+from .pipeline import RDNMatcher
+from .subpixel import SubpixelRefiner
+
+__all__ = [
+    "GUIDANCE",
+    "MAX_ZOOM",
+    "MIN_SUPPORT",
+    "SUPPORT_GATE",
+    "CoarseMatcher",
+    "GuidedMatcher",
+    "MatcherConfig",
+    "NeighbourCheck",
+    "RDNMatcher",
+    "SubpixelRefiner",
+    "affine_residuals",
+]

@@ -1,0 +1,184 @@
+"""RDNMatcher: extract, match and refine an image pair on RDN's grid, with kornia ``LocalFeatureMatcher``'s interface.
+
+Grid keypoints let matching use the grid's structure instead of all-pairs distances (O(N) memory, not O(N^2)), in
+four stages, each a module of its own under one :class:`~rdn_kornia.matcher.MatcherConfig`:
+
+1. coarse (:class:`~rdn_kornia.matcher.CoarseMatcher`): blocks of grid points matched by their mean descriptors;
+2. guided (:class:`~rdn_kornia.matcher.GuidedMatcher`): each block's points matched in the window of image 1 where a
+   similarity fitted to its nearest coarse matches lands it, mutually;
+3. refined (:class:`~rdn_kornia.matcher.SubpixelRefiner`): the image-1 points moved to the sub-pixel peak of
+   descriptor similarity;
+4. checked (:class:`~rdn_kornia.matcher.NeighbourCheck`): a refined match kept where the affine fit to its
+   neighbours' matches agrees with it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import nn
+
+from ..checks import check_image_layout
+from ..feature import RDNFeature
+from ..geometry import coordinate_dtype
+from .check import NeighbourCheck
+from .coarse import CoarseMatcher
+from .config import MatcherConfig
+from .guided import GUIDANCE, GuidedMatcher
+from .subpixel import SubpixelRefiner
+
+__all__ = ["RDNMatcher"]
+
+
+class RDNMatcher(nn.Module):
+    r"""Extract RDN on both images' grids, match them coarse-to-fine and refine the matches to sub-pixel positions.
+
+    Called like ``kornia.feature.LocalFeatureMatcher``: ``out = matcher({"image0": image0, "image1": image1})``.
+
+    Args:
+        feature: the grid feature (default :meth:`RDNFeature.from_pretrained`).
+        config: the stages' options (default :class:`MatcherConfig`'s defaults).
+        options: single options of :class:`MatcherConfig` over ``config``'s, e.g. ``max_residual=None``.
+
+    Shape:
+        - Input: ``image0`` :math:`(B, C, H_0, W_0)`, ``image1`` :math:`(B, C, H_1, W_1)` in [0, 1]; optional
+          ``mask0`` :math:`(B, 1, H_0, W_0)`, ``mask1`` :math:`(B, 1, H_1, W_1)`.
+        - Output: ``keypoints0`` / ``keypoints1`` :math:`(M, 2)`, ``lafs0`` / ``lafs1`` :math:`(1, M, 2, 3)`,
+          ``confidence`` :math:`(M,)` (``1 -`` descriptor distance, as kornia's), ``batch_indexes`` :math:`(M,)`.
+
+    Example:
+        >>> matcher = RDNMatcher(RDNFeature(mchan=1).eval(), max_residual=None)
+        >>> out = matcher({"image0": torch.rand(1, 3, 64, 64), "image1": torch.rand(1, 3, 64, 64)})
+        >>> out["keypoints0"].shape[-1], out["lafs0"].shape[0]
+        (2, 1)
+    """
+
+    def __init__(self, feature: RDNFeature | None = None, config: MatcherConfig | None = None, **options) -> None:
+        super().__init__()
+        self.config = dataclasses.replace(config or MatcherConfig(), **options)
+        c = self.config
+        self.feature = RDNFeature.from_pretrained() if feature is None else feature
+        self.coarse = CoarseMatcher(c.cell, c.matcher, c.threshold)
+        self.guided = GuidedMatcher(c.cell, c.radius, c.neighbours, c.chunk_size)
+        self.refiner = SubpixelRefiner(c.refine_radius, c.chunk_size) if c.refine else None
+        self.check = None if c.max_residual is None else NeighbourCheck(c.max_residual, c.consistency_radius)
+
+    @property
+    def settings(self) -> dict:
+        """What the matches depend on, JSON-ready: the feature's :attr:`~RDNFeature.settings` and the options."""
+        return {"feature": self.feature.settings, "guidance": GUIDANCE, **self.config.settings()}
+
+    @torch.inference_mode()
+    def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Match each pair ``data["image0"][b]``, ``data["image1"][b]``; the outputs of all pairs, concatenated.
+
+        ``data["mask0"]``, ``data["mask1"]`` :math:`(B, 1, H, W)` (optional) drop the matches whose keypoint lies
+        where its image's mask is 0 (the nearest pixel). Unlike ``LocalFeatureMatcher``'s, they act after matching:
+        masked grid points still take part in it. Features are always computed here: precomputed ``lafs``,
+        ``responses`` or ``descriptors`` are refused; other keys (a data loader's ``K0``, ``depth0``, ...) are ignored.
+        """
+        if not isinstance(data, dict) or not {"image0", "image1"} <= data.keys():
+            keys = sorted(data) if isinstance(data, dict) else type(data).__name__
+            raise ValueError(f"RDNMatcher needs a dict with 'image0' and 'image1' (B, C, H, W), got {keys}")
+        if precomputed := sorted(key for key in data if key.startswith(("lafs", "responses", "descriptors"))):
+            raise ValueError(f"RDNMatcher computes its own features from image0 and image1, got also {precomputed}")
+        image0, image1 = data["image0"], data["image1"]
+        check_image_layout(image0, "image0")
+        check_image_layout(image1, "image1")
+        if image0.shape[0] != image1.shape[0]:
+            raise ValueError(f"image0 and image1 must hold as many images, got {image0.shape[0]} and {image1.shape[0]}")
+        if image0.device != image1.device:
+            raise ValueError(f"image0 and image1 must be on one device, got {image0.device} and {image1.device}")
+        masks = [_check_mask(data.get(f"mask{i}"), image, f"mask{i}") for i, image in enumerate((image0, image1))]
+        pairs = [self.match_pair(image0[b : b + 1], image1[b : b + 1]) for b in range(image0.shape[0])]
+        if masks[0] is not None or masks[1] is not None:
+            pairs = [_masked(pair, masks[0], masks[1], b) for b, pair in enumerate(pairs)]
+        keypoints0, keypoints1, confidence = (torch.cat(parts) for parts in zip(*pairs))
+        batch_indexes = torch.cat([torch.full((len(pair[0]),), b, dtype=torch.long) for b, pair in enumerate(pairs)])
+        return {
+            "keypoints0": keypoints0,
+            "keypoints1": keypoints1,
+            "lafs0": self.feature.detector.lafs(keypoints0[None], *image0.shape[-2:]),
+            "lafs1": self.feature.detector.lafs(keypoints1[None], *image1.shape[-2:]),
+            "confidence": confidence,
+            "batch_indexes": batch_indexes.to(keypoints0.device),
+        }
+
+    def match_pair(self, image0: torch.Tensor, image1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Keypoints :math:`(M, 2)` in both images and confidences :math:`(M,)` of one pair :math:`(1, C, H, W)`."""
+        descriptor = self.feature.descriptor
+        points0, points1 = (self.grid(image) for image in (image0, image1))
+        maps0 = descriptor.encode(image0, name="image0")
+        dense = self.refiner is not None and self.refiner.window_radius(points1) > 0  # windows lie off the grid
+        maps1 = descriptor.encode(image1, dense=dense, name="image1")
+        descriptors0 = descriptor.describe(maps0, points0.reshape(1, -1, 2)).reshape(*points0.shape[:2], -1)
+        descriptors1 = descriptor.describe(maps1, points1.reshape(1, -1, 2)).reshape(*points1.shape[:2], -1)
+        index0, index1, similarity = self.match_grids(descriptors0, points0, descriptors1, points1)
+        if self.config.max_distance is not None:
+            kept = similarity >= 1 - self.config.max_distance**2 / 2  # distance <= max_distance
+            index0, index1, similarity = index0[kept], index1[kept], similarity[kept]
+        keypoints0, keypoints1 = points0.reshape(-1, 2)[index0], points1.reshape(-1, 2)[index1]
+        if self.refiner is not None and len(index0):
+            flat0 = descriptors0.flatten(0, 1)
+            keypoints1 = self.refiner(descriptor, maps1, flat0, index0, similarity, descriptors1, points1, index1)
+            if self.check is not None:
+                kept = self.check(points0, index0, points1, keypoints1)
+                keypoints0, keypoints1, similarity = keypoints0[kept], keypoints1[kept], similarity[kept]
+        confidence = 1 - (2 - 2 * similarity).clamp(min=0).sqrt()
+        dtype = coordinate_dtype(image0.dtype)
+        return keypoints0.to(dtype), keypoints1.to(dtype), confidence.to(dtype)
+
+    def match_grids(
+        self, descriptors0: torch.Tensor, points0: torch.Tensor, descriptors1: torch.Tensor, points1: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The coarse and guided stages on two grids of unit descriptors :math:`(R_i, C_i, D)` at pixels
+        :math:`(R_i, C_i, 2)`: flat indices :math:`(M,)` into each grid and the cosine similarities :math:`(M,)`."""
+        from0, to1 = self.coarse(descriptors0, points0, descriptors1, points1)
+        # the windows score in bfloat16 where the descriptors were computed in it (twice as fast with AMX)
+        scoring = torch.bfloat16 if self.feature.descriptor.bf16 else descriptors0.dtype
+        return self.guided(descriptors0, points0, descriptors1, points1, from0, to1, scoring)
+
+    def num_keypoints(self, image: torch.Tensor) -> int:
+        """The grid points of an image :math:`(B, C, H, W)`: the keypoints this matcher matches."""
+        return len(self.feature.detector.keypoints(*image.shape[-2:]))
+
+    def grid(self, image: torch.Tensor) -> torch.Tensor:
+        """The grid points of an image as :math:`(R, C, 2)` (the detector's border keeps the grid rectangular)."""
+        height, width = image.shape[-2:]
+        points = self.feature.detector.keypoints(height, width, image.device)
+        if len(points) == 0:
+            detector = self.feature.detector
+            raise ValueError(
+                f"no grid keypoint lies on a {height}x{width} image with stride {detector.stride} and border "
+                f"{detector.border}: the image is too small for the grid, or the stride too large for the image"
+            )
+        rows = points[:, 1].unique().numel()
+        return points.reshape(rows, -1, 2)
+
+
+def _check_mask(mask: torch.Tensor | None, image: torch.Tensor, name: str) -> torch.Tensor | None:
+    """``mask`` :math:`(B, 1, H, W)` of ``image`` :math:`(B, C, H, W)`, checked (``None`` passes)."""
+    if mask is None:
+        return None
+    if not isinstance(mask, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(mask).__name__}")
+    expected = (image.shape[0], 1, *image.shape[-2:])
+    if tuple(mask.shape) != expected:
+        raise ValueError(f"{name} must have shape {expected} like its image, got {tuple(mask.shape)}")
+    if mask.device != image.device:
+        raise ValueError(f"{name} must be on its image's device {image.device}, got {mask.device}")
+    return mask
+
+
+def _masked(pair: tuple, mask0: torch.Tensor | None, mask1: torch.Tensor | None, b: int) -> tuple:
+    """One pair's ``(keypoints0, keypoints1, confidence)`` without the matches on a 0 of ``mask0[b]`` or
+    ``mask1[b]``."""
+    keypoints0, keypoints1, confidence = pair
+    keep = torch.ones_like(confidence, dtype=torch.bool)
+    for mask, keypoints in ((mask0, keypoints0), (mask1, keypoints1)):
+        if mask is not None:
+            height, width = mask.shape[-2:]
+            x, y = keypoints.round().long().unbind(-1)
+            keep &= mask[b, 0, y.clamp(0, height - 1), x.clamp(0, width - 1)] > 0
+    return keypoints0[keep], keypoints1[keep], confidence[keep]

@@ -1,0 +1,151 @@
+"""Correspondences into a COLMAP database, two-view verification and incremental mapping, all through pycolmap.
+
+- **Cameras** (:func:`write_database`): ``SIMPLE_RADIAL`` (COLMAP's default model) with the focal length that
+  COLMAP infers from the file (EXIF, else ``1.2 * max(W, H)``), one per image (``per-image``), one for all
+  (``single``, images of one size), or, with ``auto``, one per group of images of one size and one inferred camera
+  (COLMAP's own ``AUTO`` rule, which reads the same EXIF). Each camera gets a trivial rig and each image a trivial
+  frame, as pycolmap's own importer makes them.
+- **Keypoints** go in with COLMAP's pixel convention (the top-left pixel's corner at ``(0, 0)``: kornia's ``+ 0.5``),
+  without descriptors; **matches** as the raw matches of each pair.
+- **Verification** is COLMAP's (:func:`pycolmap.geometric_verification` on the matched pairs: RANSAC of
+  E / F / H per pair, the two-view geometries that the mapper reads); **mapping** is
+  :func:`pycolmap.incremental_mapping`, seeded.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import torch
+
+from ..geometry import to_pixel_corner
+
+__all__ = [
+    "CAMERA_MODES",
+    "colmap_log_level",
+    "incremental_mapping",
+    "model_statistics",
+    "verify_matches",
+    "write_database",
+]
+
+CAMERA_MODES: tuple[str, ...] = ("auto", "single", "per-image")
+_CAMERA_MODEL = "SIMPLE_RADIAL"
+
+
+def _cameras(paths: Sequence[Path], sizes: Sequence[tuple[int, int]], mode: str) -> list[pycolmap.Camera]:
+    """The camera of each image (shared objects where images share one), ids from 1."""
+    if mode not in CAMERA_MODES:
+        raise ValueError(f"camera mode must be one of {', '.join(CAMERA_MODES)}, got {mode!r}")
+    if mode == "single" and len(set(sizes)) > 1:
+        raise ValueError(f"camera mode 'single' needs images of one size, got {len(set(sizes))} sizes: {set(sizes)}")
+    options = pycolmap.ImageReaderOptions(camera_model=_CAMERA_MODEL)
+    groups: dict[object, pycolmap.Camera] = {}
+    cameras = []
+    for index, (path, size) in enumerate(zip(paths, sizes)):
+        camera = pycolmap.infer_camera_from_image(path, options)
+        if (camera.width, camera.height) != size:  # COLMAP's reader and ours disagree: trust the size we matched in
+            camera = pycolmap.Camera.create_from_model_name(0, _CAMERA_MODEL, 1.2 * max(size), *size)
+        inferred = (size, tuple(camera.params.tolist()), camera.has_prior_focal_length)
+        key = {"single": 0, "per-image": index, "auto": inferred}[mode]
+        if key not in groups:
+            camera.camera_id = len(groups) + 1
+            groups[key] = camera
+        cameras.append(groups[key])
+    return cameras
+
+
+def write_database(
+    database: Path,
+    names: Sequence[str],
+    paths: Sequence[Path],
+    sizes: Sequence[tuple[int, int]],
+    keypoints: Sequence[np.ndarray],
+    matches: dict[tuple[int, int], np.ndarray],
+    camera_mode: str = "auto",
+) -> None:
+    """A new COLMAP database of cameras, images (ids ``1 + index``), keypoints and raw matches.
+
+    Args:
+        database: the file to create (must not exist).
+        names: image names relative to the image folder, as the mapper reads them.
+        paths: the image files (for the cameras' EXIF).
+        sizes: ``(W, H)`` of each image file.
+        keypoints: per image :math:`(N_i, 2)`, kornia's pixel-centre convention, pixels of the file.
+        matches: per pair ``(i, j)`` :math:`(M, 2)` keypoint indices.
+        camera_mode: one of :data:`CAMERA_MODES`.
+    """
+    if database.exists():
+        raise FileExistsError(f"{database} exists: the database must be new")
+    cameras = _cameras(paths, sizes, camera_mode)
+    layout = pycolmap.Reconstruction()  # builds the trivial rigs and frames COLMAP 3.12+ databases need
+    for camera in {camera.camera_id: camera for camera in cameras}.values():
+        layout.add_camera_with_trivial_rig(camera)
+    for index, (name, camera) in enumerate(zip(names, cameras)):
+        layout.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=camera.camera_id, image_id=index + 1))
+    with pycolmap.Database.open(database) as db:
+        for camera in layout.cameras.values():
+            db.write_camera(camera, use_camera_id=True)
+        for rig in layout.rigs.values():
+            db.write_rig(rig, use_rig_id=True)
+        for frame in layout.frames.values():
+            db.write_frame(frame, use_frame_id=True)
+        for image in layout.images.values():
+            db.write_image(image, use_image_id=True)
+        for index, points in enumerate(keypoints):
+            corner = to_pixel_corner(torch.from_numpy(np.asarray(points, np.float64))).numpy()
+            db.write_keypoints(index + 1, corner.astype(np.float32).reshape(-1, 2))
+        for (i, j), pair_matches in matches.items():
+            db.write_matches(i + 1, j + 1, np.asarray(pair_matches, np.uint32).reshape(-1, 2))
+
+
+def verify_matches(database: Path, num_threads: int = -1, seed: int = 0) -> int:
+    """COLMAP's two-view geometric verification of every matched pair of ``database``; the verified pairs."""
+    options = pycolmap.TwoViewGeometryOptions()
+    options.ransac.random_seed = seed
+    pycolmap.geometric_verification(
+        database,
+        verifier_options=pycolmap.GeometricVerifierOptions(num_threads=num_threads),
+        pairing_options=pycolmap.ExistingMatchedPairingOptions(),
+        two_view_geometry_options=options,
+    )
+    with pycolmap.Database.open(database) as db:
+        return int(db.num_verified_image_pairs())
+
+
+def incremental_mapping(
+    database: Path, image_dir: Path, scratch: Path, num_threads: int = -1, seed: int = 0
+) -> list[pycolmap.Reconstruction]:
+    """COLMAP's incremental mapper on ``database``: its models, the most registered images first (COLMAP writes
+    them into ``scratch`` as it finds them; the caller writes the sorted ones)."""
+    options = pycolmap.IncrementalPipelineOptions(num_threads=num_threads, random_seed=seed)
+    scratch.mkdir(parents=True, exist_ok=True)
+    models = pycolmap.incremental_mapping(database, image_dir, scratch, options)
+    return sorted(models.values(), key=lambda model: -model.num_reg_images())
+
+
+def model_statistics(model: pycolmap.Reconstruction) -> dict[str, float | int]:
+    """Registered images, 3D points, mean track length, observations and reprojection error (pixels) of a model."""
+    return {
+        "registered_images": int(model.num_reg_images()),
+        "points3D": int(model.num_points3D()),
+        "mean_track_length": float(model.compute_mean_track_length()),
+        "mean_observations_per_image": float(model.compute_mean_observations_per_reg_image()),
+        "mean_reprojection_error": float(model.compute_mean_reprojection_error()),
+    }
+
+
+@contextmanager
+def colmap_log_level(level: str) -> Iterator[None]:
+    """COLMAP's log (glog, process-wide) at ``level`` (``"INFO"``, ``"WARNING"``, ``"ERROR"``) inside the block; the
+    previous level after it. For a command that owns its process; a library call leaves the log as it is."""
+    previous = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = int(getattr(pycolmap.logging, level.upper()))
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = previous

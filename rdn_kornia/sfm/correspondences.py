@@ -1,0 +1,194 @@
+"""An image set's correspondences for a mapper: one keypoint set per image and the matches of each pair indexing them.
+
+Two ways to make them, one per kind of matcher:
+
+- :func:`dense_correspondences`, for a pair matcher that makes its own points per pair
+  (:class:`~rdn_kornia.RDNMatcher`): every pair is matched from its images, then each image's points of all pairs
+  are merged into one keypoint set (:func:`~rdn_kornia.sfm.tracks.merge_keypoints`), so that tracks chain.
+  Extraction happens inside each pair's matching, so its ``matches`` time includes it and its ``features`` time is
+  the merge.
+- :func:`sparse_correspondences`, for a kornia ``LocalFeatureMatcher`` (a detector-descriptor such as XFeat and a
+  ``DescriptorMatcher``): each image's features are extracted once (``features``), and each pair's descriptors
+  matched (``matches``); keypoints are shared by construction.
+
+Keypoints are in kornia's convention (the centre of the top-left pixel is ``(0, 0)``) in pixels of the image file
+(images are shrunk to ``max_size`` for the network and the points mapped back with hloc's rule).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from kornia.feature import LocalFeatureMatcher, get_laf_center, laf_is_filled
+from tqdm import tqdm
+
+from ..geometry import scale_points
+from ..image import image_size, read_image
+from ..matcher import RDNMatcher
+from .tracks import merge_matches
+
+__all__ = ["Correspondences", "dense_correspondences", "sparse_correspondences"]
+
+Pair = tuple[int, int]
+#: images kept decoded while matching: exhaustive pairs come in rows (0, 1), (0, 2), ..., so image 0 stays
+_DECODED_IMAGES = 8
+
+
+@dataclass
+class Correspondences:
+    """Keypoints and matches of an image set.
+
+    Attributes:
+        keypoints: per image, :math:`(N_i, 2)` float64 in pixels of its file, kornia's pixel-centre convention.
+        matches: per pair ``(i, j)`` of image indices, :math:`(M, 2)` int64 indices into ``keypoints[i]`` and
+            ``keypoints[j]``, each keypoint in at most one match of the pair.
+        seconds: the time of the ``features`` and ``matches`` stages.
+    """
+
+    keypoints: list[np.ndarray]
+    matches: dict[Pair, np.ndarray]
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def _device(module: torch.nn.Module) -> torch.device:
+    return next(iter(module.parameters()), torch.empty(0)).device
+
+
+def _reader(paths: Sequence[Path], max_size: int | None, device: torch.device):
+    """The image of an index, :math:`(1, 3, H, W)` on ``device``, and the scale ``(W, H)`` of file over it."""
+
+    @lru_cache(maxsize=_DECODED_IMAGES)
+    def read(index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        image = read_image(paths[index], max_size)
+        scale = torch.tensor(image_size(paths[index]), dtype=torch.float64) / torch.tensor(image.shape[:1:-1])
+        return image.to(device), scale
+
+    return read
+
+
+class _Grid(NamedTuple):
+    """One image's grid points :math:`(R, C, 2)` and their descriptors :math:`(R, C, D)`."""
+
+    points: torch.Tensor
+    descriptors: torch.Tensor
+
+
+def _describe_grid(matcher: RDNMatcher, image: torch.Tensor) -> _Grid:
+    """The first half of :meth:`RDNMatcher.match_pair` for one image: its grid, described."""
+    descriptor = matcher.feature.descriptor
+    points = matcher.grid(image)
+    descriptors = descriptor.describe(descriptor.encode(image), points.reshape(1, -1, 2))
+    return _Grid(points, descriptors.reshape(*points.shape[:2], -1))
+
+
+def _needs_pixels(matcher: RDNMatcher, grid: _Grid) -> bool:
+    """Whether refining into this image-1 grid needs FEN at every pixel of its image (a pixel window)."""
+    return matcher.refiner is not None and matcher.refiner.window_radius(grid.points) > 0
+
+
+def _match_grids(matcher: RDNMatcher, grid0: _Grid, grid1: _Grid) -> tuple[torch.Tensor, ...]:
+    """The second half of :meth:`RDNMatcher.match_pair` on two described grids, for a refinement without pixel
+    windows (:func:`_needs_pixels` false, so image 1's maps are never read): keypoints :math:`(M, 2)` of both
+    images and confidences :math:`(M,)`, equal to ``match_pair``'s (a test holds them equal)."""
+    (points0, descriptors0), (points1, descriptors1) = grid0, grid1
+    index0, index1, similarity = matcher.match_grids(descriptors0, points0, descriptors1, points1)
+    if matcher.config.max_distance is not None:
+        kept = similarity >= 1 - matcher.config.max_distance**2 / 2
+        index0, index1, similarity = index0[kept], index1[kept], similarity[kept]
+    keypoints0, keypoints1 = points0.reshape(-1, 2)[index0], points1.reshape(-1, 2)[index1]
+    if matcher.refiner is not None and len(index0):
+        flat0 = descriptors0.flatten(0, 1)
+        descriptor = matcher.feature.descriptor
+        keypoints1 = matcher.refiner(descriptor, None, flat0, index0, similarity, descriptors1, points1, index1)
+        if matcher.check is not None:
+            kept = matcher.check(points0, index0, points1, keypoints1)
+            keypoints0, keypoints1, similarity = keypoints0[kept], keypoints1[kept], similarity[kept]
+    return keypoints0, keypoints1, 1 - (2 - 2 * similarity).clamp(min=0).sqrt()
+
+
+def dense_correspondences(
+    matcher: RDNMatcher,
+    paths: Sequence[Path],
+    pairs: Sequence[Pair],
+    max_size: int | None = 1024,
+    cell: float = 1.0,
+    progress: bool = True,
+) -> Correspondences:
+    """Match each pair with ``matcher`` and merge each image's points into one keypoint set.
+
+    Each image is described once and its grid descriptors kept (grid points x 256 floats per image) for all its
+    pairs, then each pair's grids are matched; where the refinement needs a pixel window
+    (``MatcherConfig.refine_radius``, by default on grids wider than stride 4) that needs FEN at every pixel of
+    image 1, so such pairs are matched from their images by ``matcher`` itself. Both give ``matcher``'s matches.
+
+    Args:
+        matcher: the pair matcher, on the device to match on.
+        paths: the image files.
+        pairs: index pairs into ``paths``; image ``i`` of ``(i, j)`` is the matcher's ``image0``.
+        max_size: shrink images whose long side exceeds this before matching; ``None`` keeps their size.
+        cell: the merge cell's side in pixels of the shrunk images, which the matcher's precision is in
+            (:func:`~rdn_kornia.sfm.tracks.merge_keypoints`).
+        progress: show a progress bar.
+    """
+    start = time.perf_counter()
+    read = _reader(paths, max_size, _device(matcher))
+    scales = [torch.ones(2, dtype=torch.float64) for _ in paths]
+    grids: dict[int, _Grid] = {}
+    found: dict[Pair, tuple[np.ndarray, ...]] = {}
+    with torch.inference_mode():
+        for pair in tqdm(pairs, desc="match pairs", unit="pair", disable=not progress):
+            for index in pair:
+                if index not in grids:
+                    image, scales[index] = read(index)
+                    grids[index] = _describe_grid(matcher, image)
+            if _needs_pixels(matcher, grids[pair[1]]):
+                matched = matcher.match_pair(read(pair[0])[0], read(pair[1])[0])
+            else:
+                matched = _match_grids(matcher, grids[pair[0]], grids[pair[1]])
+            found[pair] = tuple(part.double().cpu().numpy() for part in matched)
+    matched_at = time.perf_counter()
+    keypoints, matches = merge_matches(found, len(paths), cell)
+    keypoints = [scale_points(torch.from_numpy(points), scale).numpy() for points, scale in zip(keypoints, scales)]
+    seconds = {"features": time.perf_counter() - matched_at, "matches": matched_at - start}
+    return Correspondences(keypoints, matches, seconds)
+
+
+def sparse_correspondences(
+    matcher: LocalFeatureMatcher,
+    paths: Sequence[Path],
+    pairs: Sequence[Pair],
+    max_size: int | None = 1024,
+    progress: bool = True,
+) -> Correspondences:
+    """Extract ``matcher.local_feature`` once per image and match each pair's descriptors with ``matcher.matcher``.
+
+    Args:
+        matcher: a detector-descriptor (``lafs, responses, descriptors = local_feature(image)``, e.g.
+            :class:`~rdn_kornia.evaluation.xfeat.XFeatFeature`) and a ``DescriptorMatcher``, on one device.
+        paths, pairs, max_size, progress: as :func:`dense_correspondences`.
+    """
+    start = time.perf_counter()
+    read = _reader(paths, max_size, _device(matcher))
+    keypoints, descriptors = [], []
+    with torch.inference_mode():
+        for index in tqdm(range(len(paths)), desc="extract", unit="image", disable=not progress):
+            image, scale = read(index)
+            lafs, _, features = matcher.local_feature(image)
+            filled = laf_is_filled(lafs)[0]
+            centres = get_laf_center(lafs)[0][filled].double().cpu()
+            keypoints.append(scale_points(centres, scale).numpy())
+            descriptors.append(features[0][filled])
+        extracted = time.perf_counter()
+        matches = {}
+        for i, j in tqdm(pairs, desc="match pairs", unit="pair", disable=not progress):
+            _, indices = matcher.matcher(descriptors[i], descriptors[j])
+            matches[(i, j)] = indices.long().cpu().numpy().reshape(-1, 2)
+    seconds = {"features": extracted - start, "matches": time.perf_counter() - extracted}
+    return Correspondences(keypoints, matches, seconds)

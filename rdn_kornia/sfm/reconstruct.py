@@ -1,0 +1,199 @@
+"""An image folder in, a COLMAP reconstruction out: correspondences, database, verification, mapping, summary."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from kornia.feature import LocalFeatureMatcher
+
+from ..files import atomic_folder
+from ..image import image_size, list_images
+from .colmap import incremental_mapping, model_statistics, verify_matches, write_database
+from .correspondences import Correspondences, dense_correspondences, sparse_correspondences
+
+__all__ = ["DEFAULT_MAX_EXHAUSTIVE", "STAGES", "exhaustive_pairs", "read_pairs", "reconstruct"]
+
+#: without a pairs file, image sets up to this size are matched exhaustively (all N (N - 1) / 2 pairs)
+DEFAULT_MAX_EXHAUSTIVE = 50
+#: the timed stages, in the order they run (``seconds`` of the summary; ``total`` is the whole run)
+STAGES: tuple[str, ...] = ("features", "matches", "import", "verification", "mapping")
+
+
+def exhaustive_pairs(count: int) -> list[tuple[int, int]]:
+    """All pairs ``(i, j)``, ``i < j < count``, in rows: ``(0, 1), (0, 2), ..., (1, 2), ...``."""
+    return [(i, j) for i in range(count) for j in range(i + 1, count)]
+
+
+def read_pairs(path: Path, names: Sequence[str]) -> list[tuple[int, int]]:
+    """The pairs of a text file of ``name0 name1`` lines (hloc's format, names relative to the image folder) as
+    index pairs into ``names``; a pair named twice, in either order, is kept once, as first named."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"pairs file not found: {path}")
+    index = {name: i for i, name in enumerate(names)}
+    pairs: dict[frozenset[int], tuple[int, int]] = {}
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        fields = line.split()
+        if len(fields) != 2:
+            raise ValueError(f"{path}:{number}: a pair is two image names, got {line!r}")
+        unknown = [name for name in fields if name not in index]
+        if unknown:
+            raise ValueError(f"{path}:{number}: {unknown[0]!r} is not an image of the image folder")
+        if fields[0] == fields[1]:
+            raise ValueError(f"{path}:{number}: an image paired with itself, {fields[0]!r}")
+        pair = (index[fields[0]], index[fields[1]])
+        pairs.setdefault(frozenset(pair), pair)
+    if not pairs:
+        raise ValueError(f"{path} holds no pairs")
+    return list(pairs.values())
+
+
+def _new_output(output: Path) -> Path:
+    if output.exists() and (not output.is_dir() or any(output.iterdir())):
+        raise FileExistsError(f"{output} exists and is not an empty folder: choose a new output folder")
+    return output
+
+
+def _correspondences(matcher: torch.nn.Module, paths, pairs, max_size, merge_cell, progress) -> Correspondences:
+    if isinstance(matcher, LocalFeatureMatcher):
+        return sparse_correspondences(matcher, paths, pairs, max_size, progress)
+    return dense_correspondences(matcher, paths, pairs, max_size, merge_cell, progress)
+
+
+def reconstruct(
+    image_dir: str | Path,
+    output: str | Path,
+    matcher: torch.nn.Module,
+    *,
+    pairs: str | Path | None = None,
+    max_exhaustive: int = DEFAULT_MAX_EXHAUSTIVE,
+    max_size: int | None = 1024,
+    merge_cell: float = 1.0,
+    camera_mode: str = "auto",
+    num_threads: int = -1,
+    seed: int = 0,
+    settings: dict[str, Any] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Reconstruct the images of ``image_dir`` with COLMAP's incremental mapper on ``matcher``'s correspondences.
+
+    Writes a new folder ``output``: ``database.db`` (cameras, images, keypoints, raw matches, two-view geometries),
+    ``sparse/0``, ``sparse/1``, ... (COLMAP binary models, the most registered images first) and ``summary.json``
+    (what is returned). The folder appears only when the run finishes; an existing non-empty ``output`` is refused.
+
+    Args:
+        image_dir: images, searched recursively (:func:`~rdn_kornia.image.list_images`); names in the database
+            are relative to it.
+        output: the new output folder.
+        matcher: a pair matcher that makes its own points per pair (:class:`~rdn_kornia.RDNMatcher`: the points
+            are merged into tracks, :func:`~rdn_kornia.sfm.dense_correspondences`), or a kornia
+            ``LocalFeatureMatcher`` (features once per image, :func:`~rdn_kornia.sfm.sparse_correspondences`).
+        pairs: a file of ``name0 name1`` lines; ``None`` matches all pairs of up to ``max_exhaustive`` images.
+        max_exhaustive: the most images matched exhaustively without ``pairs``.
+        max_size: shrink images whose long side exceeds this before extraction; ``None`` keeps their size.
+        merge_cell: the dense path's merge cell in pixels of the shrunk images
+            (:func:`~rdn_kornia.sfm.merge_keypoints`).
+        camera_mode: ``auto``, ``single`` or ``per-image`` (:func:`~rdn_kornia.sfm.write_database`).
+        num_threads: COLMAP's threads (-1: all cores).
+        seed: the seed of COLMAP's RANSAC and mapper.
+        settings: recorded in the summary as they are (the command puts its feature options there).
+        progress: show progress bars.
+
+    Returns:
+        The summary: ``images``, ``pairs``, ``keypoints_per_image``, ``matches_per_pair``, ``verified_pairs``,
+        ``models``, ``model`` (:func:`~rdn_kornia.sfm.model_statistics` of ``sparse/0``, ``None`` without a model),
+        ``seconds`` (each of :data:`STAGES` and ``total``) and ``settings``.
+
+    Raises:
+        FileNotFoundError, NotADirectoryError: ``image_dir`` or ``pairs`` is missing.
+        FileExistsError: ``output`` exists and is not an empty folder.
+        ValueError: fewer than 2 images, an unreadable image, a bad pairs file, too many images without one.
+    """
+    start = time.perf_counter()
+    image_dir, output = Path(image_dir), _new_output(Path(output))
+    paths = list_images(image_dir)
+    if len(paths) < 2:
+        raise ValueError(f"{image_dir} holds {len(paths)} image: structure from motion needs at least 2")
+    names = [path.relative_to(image_dir).as_posix() for path in paths]
+    sizes = [image_size(path) for path in paths]  # refuses an unreadable image before any work
+    if pairs is not None:
+        pair_list = read_pairs(Path(pairs), names)
+    elif len(paths) > max_exhaustive:
+        raise ValueError(
+            f"{image_dir} holds {len(paths)} images, more than {max_exhaustive} to match exhaustively: give a pairs "
+            "file or raise the limit"
+        )
+    else:
+        pair_list = exhaustive_pairs(len(paths))
+    print(f"{len(paths)} images, {len(pair_list)} pairs")
+    with atomic_folder(output) as staging:
+        found = _correspondences(matcher, paths, pair_list, max_size, merge_cell, progress)
+        seconds = dict(found.seconds)
+        keypoints = float(np.mean([len(points) for points in found.keypoints]))
+        matches = float(np.mean([len(pair) for pair in found.matches.values()]))
+        print(f"features: {keypoints:.0f} keypoints per image ({seconds['features']:.1f} s)")
+        print(f"matches: {matches:.0f} per pair ({seconds['matches']:.1f} s)")
+        tick = time.perf_counter()
+        database = staging / "database.db"
+        write_database(database, names, paths, sizes, found.keypoints, found.matches, camera_mode)
+        seconds["import"] = time.perf_counter() - tick
+        print("verifying pairs (COLMAP two-view geometry) ...")
+        tick = time.perf_counter()
+        verified = verify_matches(database, num_threads, seed)
+        seconds["verification"] = time.perf_counter() - tick
+        print(f"verification: {verified} of {len(pair_list)} pairs verified ({seconds['verification']:.1f} s)")
+        print("mapping (COLMAP incremental mapper) ...")
+        tick = time.perf_counter()
+        models = incremental_mapping(database, image_dir, staging / "mapper", num_threads, seed)
+        shutil.rmtree(staging / "mapper")
+        for index, model in enumerate(models):
+            (staging / "sparse" / str(index)).mkdir(parents=True)
+            model.write(staging / "sparse" / str(index))
+        seconds["mapping"] = time.perf_counter() - tick
+        seconds["total"] = time.perf_counter() - start
+        summary = {
+            "image_dir": str(image_dir),
+            "images": len(paths),
+            "pairs": len(pair_list),
+            "keypoints_per_image": keypoints,
+            "matches_per_pair": matches,
+            "verified_pairs": verified,
+            "models": len(models),
+            "model": model_statistics(models[0]) if models else None,
+            "seconds": {stage: round(seconds[stage], 3) for stage in (*STAGES, "total")},
+            "settings": {
+                "max_size": max_size,
+                "merge_cell": merge_cell,
+                "camera_mode": camera_mode,
+                "seed": seed,
+                **(settings or {}),
+            },
+        }
+        (staging / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    for line in summary_lines(summary):
+        print(line)
+    return summary
+
+
+def summary_lines(summary: dict[str, Any]) -> list[str]:
+    """The summary as printed lines: the model's numbers and each stage's time."""
+    model = summary["model"]
+    if model is None:
+        lines = [f"no model: COLMAP registered no image pair of the {summary['images']} images"]
+    else:
+        lines = [
+            f"model sparse/0 of {summary['models']}: {model['registered_images']} of {summary['images']} images "
+            f"registered, {model['points3D']} 3D points, mean track length {model['mean_track_length']:.2f}, "
+            f"mean reprojection error {model['mean_reprojection_error']:.3f} px"
+        ]
+    times = ", ".join(f"{stage} {summary['seconds'][stage]:.1f} s" for stage in (*STAGES, "total"))
+    return [*lines, f"time: {times}"]
