@@ -66,7 +66,7 @@ def demo(
     image0, image1 = image0[None], image1[None]
     lines, examples = [], []
     for label, matcher in matchers.items():
-        _check_grid(matcher, image1, f"the {crop_size} x {crop_size} crop of {photo!r}")
+        _check_grid(matcher, image1, f"the crop of {photo!r}")
         matches = match_pair(matcher, image0, image1)
         errors = (transform_points(H_0to1[None], matches.points0[None])[0] - matches.points1).norm(dim=-1)
         correct = errors <= CORRECT_THRESHOLD
