@@ -1,4 +1,4 @@
-# The "realphoto" weights (from_pretrained("realphoto"), the default of stops 14-15): the mchan-1 "realphoto_m1" weights
+# The "realphoto" weights (from_pretrained("realphoto"), the start of the default): the mchan-1 "realphoto_m1" weights
 # (conf/rdn_realphoto_m1.yaml) with FEN widened to mchan 2 (twice the channels of every hidden layer; widen_fen
 # starts it at the same function, so training begins where the narrow model is), fine-tuned with the same warps on
 # the real-photo corpus's train-split photographs. Build the corpus first (rdn-kornia corpus data/corpus, about
@@ -6,9 +6,9 @@
 #   rdn-kornia fit --config conf/rdn_realphoto.yaml
 #   rdn-kornia fit --config conf/rdn_realphoto.yaml --model.init_weights <best .ckpt of the first> \
 #       --optimizer.init_args.lr 2.5e-4 --trainer.max_time 00:01:36:00 --trainer.default_root_dir runs/rdn_realphoto_long
-# The first stage's best checkpoint (1,200 steps, 1 h 7 min on one thread beside another run) was the default of
-# stop 13; the second starts from its weights (a fresh optimizer) at half the learning rate, where StepLR would have
-# taken the first at epoch 15. A stage stopped early resumes with
+# The second stage starts from the first stage's best checkpoint (1,200 steps, 1 h 7 min on one thread beside another
+# run) with a fresh optimizer at half the learning rate, where StepLR would have taken the first at epoch 15.
+# A stage stopped early resumes with
 #   rdn-kornia fit --config conf/rdn_realphoto.yaml --ckpt_path <run>/checkpoints/last.ckpt
 # (the Timer resumes with the checkpoint, so max_time is the total).
 trainer:

@@ -1,11 +1,11 @@
-# The mchan-1 real-photo weights (from_pretrained("realphoto_m1"); the shipped default until stop 14, now the
-# faster option and the start of conf/rdn_realphoto.yaml): a lattice model (HFFM pools FEN's stride-4 grid,
+# The mchan-1 real-photo weights (from_pretrained("realphoto_m1"); the faster option, and the start of
+# conf/rdn_realphoto.yaml): a lattice model (HFFM pools FEN's stride-4 grid,
 # so inference runs FEN on that grid only) fine-tuned from the "builtin" weights on the real-photo corpus's
 # train-split photographs (never its test photos, never the reserved evaluation sets). Build the corpus first
 # (rdn-kornia corpus data/corpus, about 7 minutes), then
 #   rdn-kornia fit --config conf/rdn_realphoto_m1.yaml
 # One hour on 2 CPU cores (the shipped weights: 1,800 steps, 50 min). The warps are those of conf/rdn_builtin.yaml
-# (30 degrees, scale 0.7-1.4); conf/rdn_realphoto_wide.yaml is a wider experiment that did worse.
+# (30 degrees, scale 0.7-1.4); conf/rdn_realphoto_wide_m2.yaml trains on the real-photo benchmark's wider range.
 trainer:
   default_root_dir: runs/rdn_realphoto_m1
   devices: 1

@@ -1,8 +1,8 @@
-# The shipped default, "realphoto_wide_m2" (from_pretrained()): the "realphoto" weights (the default of stops 14-15)
+# The shipped default, "realphoto_wide_m2" (from_pretrained()): the "realphoto" weights (conf/rdn_realphoto.yaml)
 # fine-tuned on the real-photo benchmark's range of warps (its seeds differ): rotation to 45 degrees, scale 0.5-2,
 # perspective 0.5, translation to 0.15, with the default's photometric changes. The best of 5,800 steps by val/precision
 # (5,796) is ahead of "realphoto" on the real-photo benchmark's viewpoint pairs and on both splits together at every
-# MMA and homography-accuracy threshold, a little behind on its illumination pairs (benchmarks/RESULTS.md, stop 16).
+# MMA and homography-accuracy threshold, a little behind on its illumination pairs (docs/results.md).
 #   rdn-kornia corpus data/corpus && rdn-kornia fit --config conf/rdn_realphoto_wide_m2.yaml
 # A run stopped early resumes with --ckpt_path <run>/checkpoints/last.ckpt (the Timer counts the total); the shipped
 # run was stopped at 1,600 and 3,300 steps and resumed.

@@ -15,12 +15,10 @@ from kornia.feature import LocalFeatureMatcher
 from kornia.geometry import transform_points
 from kornia.geometry.ransac import RANSAC
 
-from .data import builtin_images, sample_homography_pair, seeded_generator
-from .evaluation.plots import plot_matches
-from .evaluation.protocol import CORRECT_THRESHOLD, MatchExample
 from .files import refuse_existing
 from .image import image_size, read_image
 from .matching import match_pair
+from .viz import MatchExample, draw_matches
 
 __all__ = ["FALLBACK_MEMORY", "available_memory", "demo", "match_files", "match_memory"]
 
@@ -58,6 +56,9 @@ def demo(
     Returns:
         one line per matcher: keypoints, matches, correct matches.
     """
+    from .data import builtin_images, sample_homography_pair, seeded_generator  # the built-in photos: scikit-image
+    from .evaluation.protocol import CORRECT_THRESHOLD
+
     output = refuse_existing(output, overwrite)
     photos = dict(builtin_images("val"))
     if photo not in photos:
@@ -77,7 +78,7 @@ def demo(
         )
         name = f"{label}: {photo}, homography seed {seed}"
         examples.append(MatchExample(name, image0, image1, matches.points0, matches.points1, correct))
-    plot_matches(examples, output)
+    draw_matches(examples, output)
     return lines
 
 
@@ -115,7 +116,9 @@ def match_files(
     if len(matches.points0) >= 8:
         _, inliers = RANSAC("fundamental", inl_th=1.0, seed=0)(matches.points0.double(), matches.points1.double())
     name = f"{Path(path0).name} - {Path(path1).name}"
-    plot_matches([MatchExample(name, image0, image1, matches.points0, matches.points1, inliers)], output)
+    example = MatchExample(name, image0, image1, matches.points0, matches.points1, inliers)
+    title = "green: consistent with RANSAC's fundamental matrix (1 px), red: rejected"
+    draw_matches([example], output, title=title, verdict="RANSAC inliers")
     return (
         f"{matches.num_keypoints0} / {matches.num_keypoints1} keypoints, {len(inliers)} matches, "
         f"{int(inliers.sum())} RANSAC inliers (green; rejected red)"

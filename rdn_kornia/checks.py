@@ -13,8 +13,9 @@ RANGE_TOLERANCE = 1.0 / 255.0
 def check_image(image: torch.Tensor, name: str = "image") -> None:
     """Refuse anything but a finite float image batch :math:`(B, 1, H, W)` or :math:`(B, 3, H, W)` in [0, 1].
 
-    kornia's contract is [0, 1]: an image in 0..255, [-1, 1] or ImageNet-normalised would run but match about half as
-    well, so values beyond :data:`RANGE_TOLERANCE` outside it are refused.
+    kornia's contract is [0, 1]: an image in 0..255, [-1, 1] or ImageNet-normalised would run on the wrong scale (the
+    network normalises [0, 1] input with ImageNet's statistics), so values beyond :data:`RANGE_TOLERANCE` outside it
+    are refused.
 
     Example:
         >>> check_image(torch.full((1, 3, 8, 8), 255.0))

@@ -2,7 +2,7 @@
 
 By default glibc serves every allocation above 32 MB with a fresh ``mmap`` and returns it to the kernel when the
 tensor is freed, so each full-resolution activation of FEN is paged in (one fault and one zeroed 4-kB page at a
-time) on every call (the cost is measured in ``benchmarks/RESULTS.md``). Keeping freed memory in the heap, as
+time) on every call (``benchmarks/extraction.py`` times both settings). Keeping freed memory in the heap, as
 inference runtimes keep an arena (ONNX Runtime's CPU arena, jemalloc / tcmalloc as PyTorch's tuning guide
 recommends), lets the next extraction reuse it.
 

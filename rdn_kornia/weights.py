@@ -28,7 +28,7 @@ PRETRAINED: dict[str, Path] = {
     "builtin": _PRETRAINED_DIR / "rdn_builtin.pt",  # from scratch on the built-in photos: conf/rdn_builtin.yaml
     # a lattice model fine-tuned from "builtin" on real photographs: conf/rdn_realphoto_m1.yaml (the faster option)
     "realphoto_m1": _PRETRAINED_DIR / "rdn_realphoto_m1.pt",
-    # "realphoto_m1" widened to mchan 2 (the default of stops 14-15): conf/rdn_realphoto.yaml
+    # "realphoto_m1" widened to mchan 2, the start of the default: conf/rdn_realphoto.yaml
     "realphoto": _PRETRAINED_DIR / "rdn_realphoto.pt",
     # "realphoto" fine-tuned on the real-photo benchmark's range of warps (the default): conf/rdn_realphoto_wide_m2.yaml
     "realphoto_wide_m2": _PRETRAINED_DIR / "rdn_realphoto_wide_m2.pt",
@@ -135,7 +135,7 @@ def load_rdn(weights: str | Path = DEFAULT_WEIGHTS) -> RDN:
     rdn = RDN(
         mchan=int(config.get("mchan", 4)),
         pool_sizes=tuple(config.get("pool_sizes", (64, 32, 16, 8))),
-        lattice=bool(config.get("lattice", False)),  # files from before the option pool every pixel
+        lattice=bool(config.get("lattice", False)),  # files without the key pool every pixel
     )
     try:
         result = rdn.load_state_dict(state, strict=False)

@@ -127,7 +127,7 @@ def _augment(image: torch.Tensor, augment: nn.Module, generator: torch.Generator
 def _change_view(image: torch.Tensor, generator: torch.Generator | None, illumination: float) -> torch.Tensor:
     """One view's photometric change: :func:`illumination_change` with probability ``illumination``, else the mild one.
 
-    Nothing extra is drawn when ``illumination`` is 0, so pairs seeded before the option existed stay the same.
+    Nothing extra is drawn when ``illumination`` is 0, so a seed's pairs are the same as without the option.
     """
     if illumination > 0 and float(torch.rand((), generator=generator, dtype=torch.float64)) < illumination:
         effect = ILLUMINATION_EFFECTS[int(torch.randint(len(ILLUMINATION_EFFECTS), (), generator=generator))]

@@ -18,11 +18,10 @@ from .datasets import (
 )
 from .methods import METHODS, DenseSIFTLAFDescriptor, GreyPerImage, build_feature
 from .metrics import MatchingPrecision
-from .plots import plot_curve_panels, plot_curves, plot_matches
+from .plots import plot_curve_panels, plot_curves
 from .protocol import (
     EvaluationResult,
     HomographyPairScores,
-    MatchExample,
     PosePairScores,
     estimate_homography,
     estimate_relative_pose,
@@ -44,7 +43,6 @@ __all__ = [
     "HPatchesSequences",
     "HomographyPair",
     "HomographyPairScores",
-    "MatchExample",
     "MatchingPrecision",
     "MegaDepth1500",
     "PosePair",
@@ -61,7 +59,6 @@ __all__ = [
     "output_folders",
     "plot_curve_panels",
     "plot_curves",
-    "plot_matches",
     "score_homography_pair",
     "score_relative_pose_pair",
     "summarise_homography",

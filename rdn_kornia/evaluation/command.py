@@ -19,8 +19,9 @@ from kornia.feature import LocalFeatureMatcher
 
 from ..files import atomic_output, refuse_existing
 from ..matching import Refiner
+from ..viz import draw_matches
 from .datasets import HomographyPair, PosePair
-from .plots import Curves, plot_curve_panels, plot_curves, plot_matches
+from .plots import Curves, plot_curve_panels, plot_curves
 from .protocol import EvaluationResult, evaluate_homography, evaluate_relative_pose
 
 __all__ = [
@@ -110,7 +111,7 @@ def _write_method(result: EvaluationResult, run: Mapping[str, object], protocol:
     name, xlabel, ylabel = _CURVE_FILES[protocol]
     title = f"{run['method']} on {run['dataset']}" if "dataset" in run else str(run["method"])
     plot_curves(result.curves, folder / name, xlabel, ylabel, title)
-    plot_matches(result.examples, folder / "matches.png")
+    draw_matches(result.examples, folder / "matches.png")
     return summary
 
 

@@ -30,6 +30,7 @@ from tqdm import tqdm
 from ..data.builtin import builtin_images
 from ..data.homography import sample_homography_pair, seeded_generator
 from ..matching import Matches, Refiner, match_pair
+from ..viz import MatchExample
 from .datasets import HomographyPair, PosePair
 from .metrics import (
     HOMOGRAPHY_THRESHOLDS,
@@ -48,7 +49,6 @@ from .metrics import (
 __all__ = [
     "CORRECT_THRESHOLD",
     "EPIPOLAR_THRESHOLD",
-    "MatchExample",
     "HomographyPairScores",
     "PosePairScores",
     "EvaluationResult",
@@ -67,27 +67,6 @@ CORRECT_THRESHOLD = 3.0
 """Pixels within which a homography match counts as correct (correct, flat-region, coverage, visualisation)."""
 EPIPOLAR_THRESHOLD = 1e-4
 """Squared symmetric epipolar distance in normalised coordinates below which a pose match is correct (LoFTR)."""
-
-
-@dataclass(frozen=True)
-class MatchExample:
-    """A pair kept for the match visualisation.
-
-    Attributes:
-        name: the title of the pair.
-        image0: :math:`(1, 3, H_0, W_0)` in [0, 1].
-        image1: :math:`(1, 3, H_1, W_1)` in [0, 1].
-        points0: image-0 keypoints of the matches :math:`(M, 2)`.
-        points1: image-1 keypoints of the matches :math:`(M, 2)`.
-        correct: which matches are correct :math:`(M,)`.
-    """
-
-    name: str
-    image0: torch.Tensor
-    image1: torch.Tensor
-    points0: torch.Tensor
-    points1: torch.Tensor
-    correct: torch.Tensor
 
 
 def _finite(value: float) -> float | None:

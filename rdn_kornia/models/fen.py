@@ -237,7 +237,7 @@ class ConvReLU(nn.Conv2d):
         fused = fused and not tracing
         dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else features.dtype
         if not fused or dtype not in (torch.float32, torch.bfloat16):
-            # in place, as nn.ReLU(inplace=True) was (the ONNX exporter's shape solver fails on an out-of-place one)
+            # in place, as the nn.ReLU(inplace=True) it replaces (ONNX's shape solver fails on an out-of-place one)
             return F.conv2d(features, self.weight, self.bias, stride, padding, dilation, self.groups).relu_()
         bias = None if self.bias is None else self.bias.to(dtype)
         pairs = [list(value) if isinstance(value, tuple) else [value, value] for value in (padding, stride, dilation)]

@@ -70,7 +70,7 @@ def optimize_for_inference(module: nn.Module, compile: bool = False) -> nn.Modul
     """An eval-mode copy of ``module`` with BatchNorm folded, each ReLU fused with its convolution (eager only) and
     channels-last weights (faster oneDNN convolutions).
 
-    Measured with ``benchmarks/fen_efficiency.py``; the descriptors stay equal to float tolerance (a test).
+    The descriptors stay equal to the plain module's to float tolerance (a test).
 
     Args:
         module: a network holding :class:`FEN` modules (or one itself), e.g. :class:`~rdn_kornia.models.RDN`.

@@ -114,7 +114,7 @@ class RDN(nn.Module):
     With ``lattice`` HFFM pools FEN's output at the stride-4 grid points only (``grid_points(H, W, 4)``, pixels
     ``4 i + 2``; :func:`~rdn_kornia.models.hffm.lattice_cell_means`), in every path. Then :meth:`encode` in eval mode
     runs FEN only on that grid (:meth:`FEN.lattice`), and :meth:`describe` runs FEN in the window around any points
-    off the grid; in training mode (or with ``dense=True``) FEN runs at every pixel as before.
+    off the grid; in training mode (or with ``dense=True``) FEN runs at every pixel, as in a dense model.
 
     Args:
         mchan: FEN width multiplier (4 = R2D2 and the paper).

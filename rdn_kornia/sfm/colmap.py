@@ -3,8 +3,8 @@
 - **Cameras** (:func:`write_database`): ``SIMPLE_RADIAL`` (COLMAP's default model) with the focal length that
   COLMAP infers from the file (EXIF, else ``1.2 * max(W, H)``), one per image (``per-image``), one for all
   (``single``, images of one size), or, with ``auto``, one per group of images of one size and one inferred camera
-  (COLMAP's own ``AUTO`` rule, which reads the same EXIF). Each camera gets a trivial rig and each image a trivial
-  frame, as pycolmap's own importer makes them.
+  (close to COLMAP's ``AUTO``, which groups by EXIF camera and size). Each camera gets a trivial rig and each image
+  a trivial frame, as pycolmap's own importer makes them.
 - **Keypoints** go in with COLMAP's pixel convention (the top-left pixel's corner at ``(0, 0)``: kornia's ``+ 0.5``),
   without descriptors; **matches** as the raw matches of each pair.
 - **Verification** is COLMAP's (:func:`pycolmap.geometric_verification` on the matched pairs: RANSAC of
@@ -47,8 +47,11 @@ def _cameras(paths: Sequence[Path], sizes: Sequence[tuple[int, int]], mode: str)
     groups: dict[object, pycolmap.Camera] = {}
     cameras = []
     for index, (path, size) in enumerate(zip(paths, sizes)):
-        camera = pycolmap.infer_camera_from_image(path, options)
-        if (camera.width, camera.height) != size:  # COLMAP's reader and ours disagree: trust the size we matched in
+        try:
+            camera = pycolmap.infer_camera_from_image(path, options)
+        except ValueError:  # a file PIL reads and COLMAP's reader does not: COLMAP's guess without EXIF
+            camera = None
+        if camera is None or (camera.width, camera.height) != size:  # trust the size we matched in
             camera = pycolmap.Camera.create_from_model_name(0, _CAMERA_MODEL, 1.2 * max(size), *size)
         inferred = (size, tuple(camera.params.tolist()), camera.has_prior_focal_length)
         key = {"single": 0, "per-image": index, "auto": inferred}[mode]

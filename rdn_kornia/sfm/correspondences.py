@@ -2,11 +2,10 @@
 
 Two ways to make them, one per kind of matcher:
 
-- :func:`dense_correspondences`, for a pair matcher that makes its own points per pair
-  (:class:`~rdn_kornia.RDNMatcher`): every pair is matched from its images, then each image's points of all pairs
-  are merged into one keypoint set (:func:`~rdn_kornia.sfm.tracks.merge_keypoints`), so that tracks chain.
-  Extraction happens inside each pair's matching, so its ``matches`` time includes it and its ``features`` time is
-  the merge.
+- :func:`dense_correspondences`, for :class:`~rdn_kornia.RDNMatcher`, which makes its own points per pair: each
+  image's grid is described once (``features``), each pair's grids matched, refined and checked as the matcher
+  does, and each image's points of all pairs merged into one keypoint set
+  (:func:`~rdn_kornia.sfm.tracks.merge_matches`), so that tracks chain (``matches``).
 - :func:`sparse_correspondences`, for a kornia ``LocalFeatureMatcher`` (a detector-descriptor such as XFeat and a
   ``DescriptorMatcher``): each image's features are extracted once (``features``), and each pair's descriptors
   matched (``matches``); keypoints are shared by construction.
@@ -88,9 +87,10 @@ def _describe_grid(matcher: RDNMatcher, image: torch.Tensor) -> _Grid:
     return _Grid(points, descriptors.reshape(*points.shape[:2], -1))
 
 
-def _needs_pixels(matcher: RDNMatcher, grid: _Grid) -> bool:
-    """Whether refining into this image-1 grid needs FEN at every pixel of its image (a pixel window)."""
-    return matcher.refiner is not None and matcher.refiner.window_radius(grid.points) > 0
+def _needs_pixels(matcher: RDNMatcher, points: torch.Tensor) -> bool:
+    """Whether refining into the image-1 grid ``points`` :math:`(R, C, 2)` needs FEN at every pixel of its image (a
+    pixel window)."""
+    return matcher.refiner is not None and matcher.refiner.window_radius(points) > 0
 
 
 def _match_grids(matcher: RDNMatcher, grid0: _Grid, grid1: _Grid) -> tuple[torch.Tensor, ...]:
@@ -123,10 +123,11 @@ def dense_correspondences(
 ) -> Correspondences:
     """Match each pair with ``matcher`` and merge each image's points into one keypoint set.
 
-    Each image is described once and its grid descriptors kept (grid points x 256 floats per image) for all its
-    pairs, then each pair's grids are matched; where the refinement needs a pixel window
-    (``MatcherConfig.refine_radius``, by default on grids wider than stride 4) that needs FEN at every pixel of
-    image 1, so such pairs are matched from their images by ``matcher`` itself. Both give ``matcher``'s matches.
+    Each image is described once and its grid descriptors kept for all its pairs (grid points x 256 floats per
+    image in memory), and each pair's grids are matched from them. A refinement with a pixel window
+    (``MatcherConfig.refine_radius``; by default on grids wider than stride 4) needs FEN at every pixel of image 1,
+    so the pairs into such an image are matched from their images by ``matcher`` itself. Both give ``matcher``'s
+    matches.
 
     Args:
         matcher: the pair matcher, on the device to match on.
@@ -135,28 +136,33 @@ def dense_correspondences(
         max_size: shrink images whose long side exceeds this before matching; ``None`` keeps their size.
         cell: the merge cell's side in pixels of the shrunk images, which the matcher's precision is in
             (:func:`~rdn_kornia.sfm.tracks.merge_keypoints`).
-        progress: show a progress bar.
+        progress: show progress bars.
     """
     start = time.perf_counter()
     read = _reader(paths, max_size, _device(matcher))
-    scales = [torch.ones(2, dtype=torch.float64) for _ in paths]
+    used = sorted({index for pair in pairs for index in pair})
+    scales = {index: torch.ones(2, dtype=torch.float64) for index in range(len(paths))}
     grids: dict[int, _Grid] = {}
-    found: dict[Pair, tuple[np.ndarray, ...]] = {}
     with torch.inference_mode():
+        pixels = {index: _needs_pixels(matcher, matcher.grid(read(index)[0])) for index in used}
+        described = {index for pair in pairs if not pixels[pair[1]] for index in pair}
+        for index in tqdm(used, desc="describe", unit="image", disable=not progress):
+            image, scales[index] = read(index)
+            if index in described:
+                grids[index] = _describe_grid(matcher, image)
+        extracted = time.perf_counter()
+        found: dict[Pair, tuple[np.ndarray, ...]] = {}
         for pair in tqdm(pairs, desc="match pairs", unit="pair", disable=not progress):
-            for index in pair:
-                if index not in grids:
-                    image, scales[index] = read(index)
-                    grids[index] = _describe_grid(matcher, image)
-            if _needs_pixels(matcher, grids[pair[1]]):
+            if pixels[pair[1]]:
                 matched = matcher.match_pair(read(pair[0])[0], read(pair[1])[0])
             else:
                 matched = _match_grids(matcher, grids[pair[0]], grids[pair[1]])
             found[pair] = tuple(part.double().cpu().numpy() for part in matched)
-    matched_at = time.perf_counter()
     keypoints, matches = merge_matches(found, len(paths), cell)
-    keypoints = [scale_points(torch.from_numpy(points), scale).numpy() for points, scale in zip(keypoints, scales)]
-    seconds = {"features": time.perf_counter() - matched_at, "matches": matched_at - start}
+    keypoints = [
+        scale_points(torch.from_numpy(points), scales[index]).numpy() for index, points in enumerate(keypoints)
+    ]
+    seconds = {"features": extracted - start, "matches": time.perf_counter() - extracted}
     return Correspondences(keypoints, matches, seconds)
 
 

@@ -34,7 +34,7 @@ def merge_keypoints(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.nda
         >>> points = np.array([[2.0, 2.0], [10.0, 6.0], [2.3, 1.8], [2.0, 2.0], [9.4, 6.0]])
         >>> keypoints, index = merge_keypoints(points, 1.0)
         >>> keypoints.round(2).tolist(), index.tolist()
-        ([[2.1, 1.95], [10.0, 6.0], [9.4, 6.0]], [0, 1, 0, 0, 2])
+        ([[2.1, 1.93], [10.0, 6.0], [9.4, 6.0]], [0, 1, 0, 0, 2])
     """
     if not cell > 0:
         raise ValueError(f"the merge cell must be a positive number of pixels, got {cell}")

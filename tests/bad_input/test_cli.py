@@ -189,14 +189,22 @@ def test_extract_and_match_pairs_refuse_what_they_cannot_use(tmp_path, capsys):
     assert "features.h5" in _error(capsys)
 
 
-def test_a_missing_extra_names_it(tmp_path, pair, capsys, monkeypatch):
-    for module in [name for name in sys.modules if name == "matplotlib" or name.startswith("matplotlib.")]:
+def _block(monkeypatch, package: str) -> None:
+    """Make ``package`` unimportable, as where its extra is not installed; modules that imported it are reloaded."""
+    for module in [name for name in sys.modules if name == package or name.startswith(package + ".")]:
         monkeypatch.delitem(sys.modules, module)
-    monkeypatch.setitem(sys.modules, "matplotlib", None)
-    monkeypatch.delitem(sys.modules, "rdn_kornia.evaluation.plots", raising=False)
-    monkeypatch.delitem(sys.modules, "rdn_kornia.apps", raising=False)
-    assert main(["match", *pair, "--output", str(tmp_path / "m.png")]) == 2
+    monkeypatch.setitem(sys.modules, package, None)
+    for module in ("rdn_kornia.apps", "rdn_kornia.data", "rdn_kornia.data.builtin", "rdn_kornia.evaluation"):
+        monkeypatch.delitem(sys.modules, module, raising=False)
+
+
+def test_a_missing_extra_names_it_and_match_needs_none(tmp_path, pair, capsys, monkeypatch):
+    _block(monkeypatch, "matplotlib")
+    assert main(["match", *pair, "--output", str(tmp_path / "m.png")]) == 0  # drawn with Pillow, a core dependency
+    _block(monkeypatch, "skimage")
+    assert main(["demo", "--random-init", "1", "--output", str(tmp_path / "d.png")]) == 2  # its photos: scikit-image
     assert "pip install 'rdn-kornia[eval]'" in _error(capsys)
+    assert not (tmp_path / "d.png").exists()
 
 
 def test_a_config_file_runs_no_code(tmp_path, monkeypatch):

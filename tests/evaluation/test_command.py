@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -13,8 +14,6 @@ from kornia.geometry.transform import warp_perspective
 from rdn_kornia.evaluation.command import comparison_markdown, evaluate_methods, headline
 from rdn_kornia.evaluation.datasets import HomographyPair, PosePair
 from rdn_kornia.evaluation.methods import DenseSIFTLAFDescriptor
-from rdn_kornia.evaluation.plots import plot_matches
-from rdn_kornia.evaluation.protocol import MatchExample
 from rdn_kornia.feature import DenseGridDetector
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -86,19 +85,66 @@ def test_evaluate_methods_refuses_an_existing_summary_unless_overwrite(tmp_path:
     assert not (tmp_path / "x").exists()
 
 
-def test_evaluate_methods_on_relative_pose_pairs(tmp_path: Path) -> None:
-    K = torch.tensor([[60.0, 0.0, 40.0], [0.0, 60.0, 32.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+def _two_plane_views(seed: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two views (1, 3, 64, 96) of a textured strip at depth 1.5 before a textured wall at depth 3, rendered exactly.
+
+    Camera 1 is camera 0 moved 0.4 along x (focal 60 px), so the strip moves 16 px and the wall 8 px: whole steps
+    of the 8-pixel grid, which the grid method then matches exactly, and two depths make the essential matrix
+    unique. Columns 32..63 of image 0 see the strip; in image 1 it hides part of the wall.
+    """
+    height, width, near, far = 64, 96, 16, 8
+    generator = torch.Generator().manual_seed(seed)
+    strip, wall = gaussian_blur2d(torch.rand(2, 3, height, width + near, generator=generator), (5, 5), (1, 1)).split(1)
+    columns = torch.arange(width)
+
+    def view(strip_at: int, wall_at: int) -> torch.Tensor:
+        on_strip = (columns + strip_at >= 32) & (columns + strip_at < 64)
+        return torch.where(on_strip, strip[..., strip_at : strip_at + width], wall[..., wall_at : wall_at + width])
+
+    return view(0, 0), view(near, far)
+
+
+def _camera_moved(direction: tuple[float, float, float]) -> torch.Tensor:
+    """``T_0to1`` of a camera moved along ``direction`` without turning: ``X_1 = X_0 - direction``."""
     T = torch.eye(4, dtype=torch.float64)
-    T[0, 3] = 1.0
-    image = gaussian_blur2d(torch.rand(1, 3, 64, 80, generator=torch.Generator().manual_seed(3)), (5, 5), (1, 1))
-    pairs = [PosePair(f"scene/{k}", "scene", image, image.flip(-1), K, K, T) for k in range(2)]
+    T[:3, 3] = -torch.tensor(direction, dtype=torch.float64)
+    return T
+
+
+def test_evaluate_methods_on_relative_pose_pairs(tmp_path: Path) -> None:
+    K = torch.tensor([[60.0, 0.0, 48.0], [0.0, 60.0, 32.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    image0, image1 = _two_plane_views()
+    off = math.radians(3.0)
+    true, off_3, off_90 = (0.4, 0.0, 0.0), (0.4 * math.cos(off), 0.0, 0.4 * math.sin(off)), (0.0, 0.4, 0.0)
+    pairs = [
+        PosePair("scene/exact", "scene", image0, image1, K, K, _camera_moved(true)),
+        # the same views under a truth 3 degrees off, and one 90 degrees off: known pose errors of 3 and 90
+        PosePair("scene/3deg", "scene", image0, image1, K, K, _camera_moved(off_3)),
+        PosePair("scene/90deg", "scene", image0, image1, K, K, _camera_moved(off_90)),
+        # 16 x 16 crops hold 4 grid points: too few matches for an essential matrix, a failure
+        PosePair("scene/tiny", "scene", image0[..., :16, :16], image1[..., :16, :16], K, K, _camera_moved(true)),
+    ]
     methods = dict(list(_methods().items())[:1])
     summaries = evaluate_methods(pairs, methods, tmp_path, {"dataset": "md"}, protocol="relative_pose", progress=False)
     summary = summaries["grid8"]
-    assert summary["protocol"] == "relative_pose" and list(summary["auc"]) == ["5", "10", "20"]
-    assert summary["pairs"] == 2 and 0 <= summary["failures"] <= 2
+    with (tmp_path / "pairs.csv").open() as file:
+        rows = {row["pair"]: row for row in csv.DictReader(file)}
+    errors = {name: float(row["pose_error"]) for name, row in rows.items() if row["pose_error"]}
+    assert list(rows) == [pair.name for pair in pairs] and list(errors) == ["scene/exact", "scene/3deg", "scene/90deg"]
+    assert errors["scene/exact"] < 0.01 and abs(errors["scene/3deg"] - 3.0) < 0.01
+    assert abs(errors["scene/90deg"] - 90.0) < 0.01 and float(rows["scene/exact"]["rotation_error"]) < 0.01
+    precision = {name: float(row["epipolar_precision"]) for name, row in rows.items()}
+    assert precision["scene/exact"] == 1.0 and precision["scene/90deg"] == 0.0  # every match off the wrong lines
+    assert summary["protocol"] == "relative_pose" and summary["pairs"] == 4 and summary["failures"] == 1
+    # LoFTR's AUC by hand: the recall rises linearly to 1/4 at the exact pair's error, to 2/4 at the 3-degree
+    # pair's, and stays there up to any threshold (the other two lie beyond 20 degrees)
+    exact, three = errors["scene/exact"], errors["scene/3deg"]
+    expected = {t: (exact / 8 + 3 * (three - exact) / 8 + (t - three) / 2) / t for t in (5, 10, 20)}
+    assert list(summary["auc"]) == ["5", "10", "20"]
+    assert [summary["auc"][f"{t}"] for t in expected] == pytest.approx(list(expected.values()), abs=1e-6)
+    assert summary["auc"]["5"] == pytest.approx(0.5 - 3.0 / 40, abs=1e-3)  # 0.425: not the fraction below 5 degrees
     assert (tmp_path / "pose_accuracy.png").read_bytes()[:8] == PNG and (tmp_path / "matches.png").is_file()
-    assert headline("grid8", summary).startswith("grid8: pose AUC @5 ")
+    assert headline("grid8", summary).startswith("grid8: pose AUC @5 0.425, @10 0.46")  # 0.4625 rounds either way
 
 
 def _split(mma1: float, pairs: int) -> dict:
@@ -126,11 +172,3 @@ def test_comparison_markdown_has_one_row_per_method_in_each_split_table() -> Non
     assert sections["viewpoint (v), 3 pairs"].count(row) == 2
     assert "| a | 0.125 " in sections["viewpoint (v), 3 pairs"] and "| a |" not in sections["illumination (i), 2 pairs"]
     assert "| mma/v/1 | 0.1250 | 0.5000 |" in sections["every metric"]
-
-
-def test_plot_matches_refuses_unbatched_images_naming_the_example(tmp_path: Path) -> None:
-    points = torch.zeros(1, 2)
-    example = MatchExample("brick/1_2", torch.rand(3, 8, 8), torch.rand(3, 8, 8), points, points, torch.ones(1).bool())
-    with pytest.raises(ValueError, match=r"brick/1_2.*\(1, 3, H, W\)"):
-        plot_matches([example], tmp_path / "matches.png")
-    assert not (tmp_path / "matches.png").exists()

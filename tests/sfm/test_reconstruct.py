@@ -94,6 +94,12 @@ def test_database_keypoints_are_in_colmap_pixels(tmp_path):
         np.testing.assert_allclose(db.read_keypoints(1)[:, :2], keypoints[0] + 0.5)  # top-left corner at (0, 0)
         assert db.read_matches(1, 2).tolist() == [[1, 0]]
         assert db.num_cameras() == 1  # "auto": one size, one inferred camera
+    args = (["a.png", "b.png"], [path, path], [(40, 30)] * 2, keypoints, {})
+    write_database(tmp_path / "per-image.db", *args, camera_mode="per-image")
+    with pycolmap.Database.open(tmp_path / "per-image.db") as db:
+        assert db.num_cameras() == 2 and db.num_matched_image_pairs() == 0
+    with pytest.raises(ValueError, match="'single' needs images of one size"):
+        write_database(tmp_path / "single.db", *args[:2], [(40, 30), (30, 40)], *args[3:], camera_mode="single")
 
 
 def test_refuses_a_missing_folder_and_a_single_image(tmp_path, capsys):

@@ -10,7 +10,7 @@ import torch
 from PIL import Image
 from skimage import data
 
-from rdn_kornia import RDNMatcher
+from rdn_kornia import RDNFeature, RDNMatcher
 from rdn_kornia.feature import build_rdn_feature
 from rdn_kornia.image import read_image
 from rdn_kornia.sfm import dense_correspondences, merge_keypoints, merge_matches, unique_matches
@@ -74,21 +74,28 @@ def views(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     return paths
 
 
+@pytest.fixture(scope="module")
+def feature() -> RDNFeature:
+    return build_rdn_feature(random_init=1)
+
+
 @pytest.mark.parametrize("options", [{}, {"max_distance": 0.9}, {"max_residual": None}, {"refine": False}])
-def test_grid_matching_of_described_images_equals_match_pair(views: list[Path], options: dict):
-    matcher = RDNMatcher(build_rdn_feature(random_init=1), **options)
+def test_grid_matching_of_described_images_equals_match_pair(views: list[Path], feature: RDNFeature, options: dict):
+    matcher = RDNMatcher(feature, **options)
     images = [read_image(path) for path in views]
     with torch.inference_mode():
         grids = [_describe_grid(matcher, image) for image in images]
-        assert not _needs_pixels(matcher, grids[1])  # stride 4: the grid parabola only
+        assert not _needs_pixels(matcher, grids[1].points)  # stride 4: the grid parabola only
         expected = matcher.match_pair(*images)
         for got, want in zip(_match_grids(matcher, *grids), expected):
             torch.testing.assert_close(got, want, rtol=0, atol=0)
     assert len(expected[0]) > 0
+    assert _needs_pixels(RDNMatcher(feature, refine_radius=1), grids[1].points)  # these pairs go through match_pair
 
 
-def test_dense_correspondences_are_in_file_pixels(views: list[Path]):
-    matcher = RDNMatcher(build_rdn_feature(random_init=1), max_residual=None)
+@pytest.mark.parametrize("refine_radius", [0, 1])  # 1: pixel windows, the pairs matched by match_pair
+def test_dense_correspondences_are_in_file_pixels(views: list[Path], feature: RDNFeature, refine_radius: int):
+    matcher = RDNMatcher(feature, max_residual=None, refine_radius=refine_radius)
     found = dense_correspondences(matcher, views, [(0, 1)], max_size=64, progress=False)  # images read at half size
     assert set(found.seconds) == {"features", "matches"} and len(found.matches[(0, 1)]) > 0
     grid = (matcher.grid(torch.zeros(1, 3, 48, 64)).reshape(-1, 2).double() + 0.5) * 2 - 0.5  # in file pixels
