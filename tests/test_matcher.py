@@ -324,3 +324,30 @@ def test_the_pixel_window_and_wider_check_are_the_defaults_on_grids_wider_than_s
     # and the neighbours' check's bound grows with the stride beyond 4
     assert default.check.residual_limit(grid(4)) == 1.0 and default.check.residual_limit(grid(12)) == 3.0
     assert RDNMatcher(random_feature, max_residual=0.5).check.residual_limit(grid(8)) == 1.0
+
+
+@pytest.mark.parametrize("options", [{}, {"max_distance": 0.9}, {"max_residual": None}, {"refine": False}])
+def test_matching_described_images_equals_match_pair(photo, random_feature, options):
+    """Images described once and matched later (as for many pairs) give exactly the pair's matches."""
+    matcher = RDNMatcher(random_feature, **options)
+    image0, image1 = photo[..., 100:196, 100:228].contiguous(), photo[..., 104:200, 108:236].contiguous()
+    with torch.inference_mode():
+        expected = matcher.match_pair(image0, image1)
+        grids = matcher.describe(image0), matcher.describe(image1)._replace(maps=None)
+        assert not matcher.needs_pixels(grids[1].points)  # stride 4: the grid parabola reads no maps
+        for got, want in zip(matcher.match_described(*grids), expected):
+            assert torch.equal(got, want)
+    assert len(expected[0]) > 0
+
+
+def test_pixel_windows_need_the_maps_of_image_1(photo, random_feature):
+    matcher = RDNMatcher(random_feature, refine_radius=1)
+    image = photo[..., 100:196, 100:228].contiguous()
+    with torch.inference_mode():
+        grid = matcher.describe(image)
+        assert matcher.needs_pixels(grid.points)
+        expected = matcher.match_pair(image, image)
+        for got, want in zip(matcher.match_described(grid, grid), expected):  # maps kept, not dense: the same
+            assert torch.equal(got, want)
+        with pytest.raises(ValueError, match="pixel windows read image 1's maps"):
+            matcher.match_described(grid, grid._replace(maps=None))

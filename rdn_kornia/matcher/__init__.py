@@ -5,7 +5,7 @@ from .check import MIN_SUPPORT, SUPPORT_GATE, NeighbourCheck, affine_residuals
 from .coarse import CoarseMatcher
 from .config import MatcherConfig
 from .guided import GUIDANCE, MAX_ZOOM, GuidedMatcher
-from .pipeline import RDNMatcher
+from .pipeline import GridDescription, RDNMatcher
 from .subpixel import SubpixelRefiner
 
 __all__ = [
@@ -14,6 +14,7 @@ __all__ = [
     "MIN_SUPPORT",
     "SUPPORT_GATE",
     "CoarseMatcher",
+    "GridDescription",
     "GuidedMatcher",
     "MatcherConfig",
     "NeighbourCheck",

@@ -15,6 +15,7 @@ four stages, each a module of its own under one :class:`~rdn_kornia.matcher.Matc
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -22,13 +23,29 @@ from torch import nn
 from ..checks import check_image_layout
 from ..feature import RDNFeature
 from ..geometry import coordinate_dtype
+from ..models import RDNMaps
 from .check import NeighbourCheck
 from .coarse import CoarseMatcher
 from .config import MatcherConfig
 from .guided import GUIDANCE, GuidedMatcher
 from .subpixel import SubpixelRefiner
 
-__all__ = ["RDNMatcher"]
+__all__ = ["GridDescription", "RDNMatcher"]
+
+
+class GridDescription(NamedTuple):
+    """One image described on its grid by :meth:`RDNMatcher.describe`.
+
+    Attributes:
+        points: the grid :math:`(R, C, 2)`.
+        descriptors: its unit descriptors :math:`(R, C, D)`.
+        maps: the image's :meth:`~rdn_kornia.RDNDescriptor.encode` maps (for the refinement's pixel windows), or
+            ``None`` where they are not kept.
+    """
+
+    points: torch.Tensor
+    descriptors: torch.Tensor
+    maps: RDNMaps | None
 
 
 class RDNMatcher(nn.Module):
@@ -107,27 +124,42 @@ class RDNMatcher(nn.Module):
 
     def match_pair(self, image0: torch.Tensor, image1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Keypoints :math:`(M, 2)` in both images and confidences :math:`(M,)` of one pair :math:`(1, C, H, W)`."""
-        descriptor = self.feature.descriptor
-        points0, points1 = (self.grid(image) for image in (image0, image1))
-        maps0 = descriptor.encode(image0, name="image0")
-        dense = self.refiner is not None and self.refiner.window_radius(points1) > 0  # windows lie off the grid
-        maps1 = descriptor.encode(image1, dense=dense, name="image1")
-        descriptors0 = descriptor.describe(maps0, points0.reshape(1, -1, 2)).reshape(*points0.shape[:2], -1)
-        descriptors1 = descriptor.describe(maps1, points1.reshape(1, -1, 2)).reshape(*points1.shape[:2], -1)
+        dense = self.needs_pixels(self.grid(image1))  # the refinement windows lie off the grid
+        matched = self.match_described(self.describe(image0, "image0"), self.describe(image1, "image1", dense))
+        return tuple(part.to(coordinate_dtype(image0.dtype)) for part in matched)
+
+    def describe(self, image: torch.Tensor, name: str = "image", dense: bool = False) -> GridDescription:
+        """One image :math:`(1, C, H, W)` described on its grid, to match with others by :meth:`match_described`
+        (``dense``: FEN at every pixel, faster for the pixel windows of :meth:`needs_pixels`)."""
+        points = self.grid(image)
+        maps = self.feature.descriptor.encode(image, dense=dense, name=name)
+        descriptors = self.feature.descriptor.describe(maps, points.reshape(1, -1, 2)).reshape(*points.shape[:2], -1)
+        return GridDescription(points, descriptors, maps)
+
+    def needs_pixels(self, points1: torch.Tensor) -> bool:
+        """Whether refining matches into an image-1 grid :math:`(R, C, 2)` reads its image's maps off the grid."""
+        return self.refiner is not None and self.refiner.window_radius(points1) > 0
+
+    def match_described(
+        self, grid0: GridDescription, grid1: GridDescription
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`match_pair` of two images from :meth:`describe`: keypoints :math:`(M, 2)` and confidences
+        :math:`(M,)` in the grids' float32. ``grid1.maps`` may be ``None`` where :meth:`needs_pixels` is false."""
+        (points0, descriptors0, _), (points1, descriptors1, maps1) = grid0, grid1
+        if maps1 is None and self.needs_pixels(points1):
+            raise ValueError("the refinement's pixel windows read image 1's maps: describe it with its maps kept")
         index0, index1, similarity = self.match_grids(descriptors0, points0, descriptors1, points1)
         if self.config.max_distance is not None:
             kept = similarity >= 1 - self.config.max_distance**2 / 2  # distance <= max_distance
             index0, index1, similarity = index0[kept], index1[kept], similarity[kept]
         keypoints0, keypoints1 = points0.reshape(-1, 2)[index0], points1.reshape(-1, 2)[index1]
         if self.refiner is not None and len(index0):
-            flat0 = descriptors0.flatten(0, 1)
+            flat0, descriptor = descriptors0.flatten(0, 1), self.feature.descriptor
             keypoints1 = self.refiner(descriptor, maps1, flat0, index0, similarity, descriptors1, points1, index1)
             if self.check is not None:
                 kept = self.check(points0, index0, points1, keypoints1)
                 keypoints0, keypoints1, similarity = keypoints0[kept], keypoints1[kept], similarity[kept]
-        confidence = 1 - (2 - 2 * similarity).clamp(min=0).sqrt()
-        dtype = coordinate_dtype(image0.dtype)
-        return keypoints0.to(dtype), keypoints1.to(dtype), confidence.to(dtype)
+        return keypoints0, keypoints1, 1 - (2 - 2 * similarity).clamp(min=0).sqrt()
 
     def match_grids(
         self, descriptors0: torch.Tensor, points0: torch.Tensor, descriptors1: torch.Tensor, points1: torch.Tensor

@@ -21,7 +21,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -30,7 +29,7 @@ from tqdm import tqdm
 
 from ..geometry import scale_points
 from ..image import image_size, read_image
-from ..matcher import RDNMatcher
+from ..matcher import GridDescription, RDNMatcher
 from .tracks import merge_matches
 
 __all__ = ["Correspondences", "dense_correspondences", "sparse_correspondences"]
@@ -72,47 +71,6 @@ def _reader(paths: Sequence[Path], max_size: int | None, device: torch.device):
     return read
 
 
-class _Grid(NamedTuple):
-    """One image's grid points :math:`(R, C, 2)` and their descriptors :math:`(R, C, D)`."""
-
-    points: torch.Tensor
-    descriptors: torch.Tensor
-
-
-def _describe_grid(matcher: RDNMatcher, image: torch.Tensor) -> _Grid:
-    """The first half of :meth:`RDNMatcher.match_pair` for one image: its grid, described."""
-    descriptor = matcher.feature.descriptor
-    points = matcher.grid(image)
-    descriptors = descriptor.describe(descriptor.encode(image), points.reshape(1, -1, 2))
-    return _Grid(points, descriptors.reshape(*points.shape[:2], -1))
-
-
-def _needs_pixels(matcher: RDNMatcher, points: torch.Tensor) -> bool:
-    """Whether refining into the image-1 grid ``points`` :math:`(R, C, 2)` needs FEN at every pixel of its image (a
-    pixel window)."""
-    return matcher.refiner is not None and matcher.refiner.window_radius(points) > 0
-
-
-def _match_grids(matcher: RDNMatcher, grid0: _Grid, grid1: _Grid) -> tuple[torch.Tensor, ...]:
-    """The second half of :meth:`RDNMatcher.match_pair` on two described grids, for a refinement without pixel
-    windows (:func:`_needs_pixels` false, so image 1's maps are never read): keypoints :math:`(M, 2)` of both
-    images and confidences :math:`(M,)`, equal to ``match_pair``'s (a test holds them equal)."""
-    (points0, descriptors0), (points1, descriptors1) = grid0, grid1
-    index0, index1, similarity = matcher.match_grids(descriptors0, points0, descriptors1, points1)
-    if matcher.config.max_distance is not None:
-        kept = similarity >= 1 - matcher.config.max_distance**2 / 2
-        index0, index1, similarity = index0[kept], index1[kept], similarity[kept]
-    keypoints0, keypoints1 = points0.reshape(-1, 2)[index0], points1.reshape(-1, 2)[index1]
-    if matcher.refiner is not None and len(index0):
-        flat0 = descriptors0.flatten(0, 1)
-        descriptor = matcher.feature.descriptor
-        keypoints1 = matcher.refiner(descriptor, None, flat0, index0, similarity, descriptors1, points1, index1)
-        if matcher.check is not None:
-            kept = matcher.check(points0, index0, points1, keypoints1)
-            keypoints0, keypoints1, similarity = keypoints0[kept], keypoints1[kept], similarity[kept]
-    return keypoints0, keypoints1, 1 - (2 - 2 * similarity).clamp(min=0).sqrt()
-
-
 def dense_correspondences(
     matcher: RDNMatcher,
     paths: Sequence[Path],
@@ -142,21 +100,21 @@ def dense_correspondences(
     read = _reader(paths, max_size, _device(matcher))
     used = sorted({index for pair in pairs for index in pair})
     scales = {index: torch.ones(2, dtype=torch.float64) for index in range(len(paths))}
-    grids: dict[int, _Grid] = {}
+    grids: dict[int, GridDescription] = {}
     with torch.inference_mode():
-        pixels = {index: _needs_pixels(matcher, matcher.grid(read(index)[0])) for index in used}
+        pixels = {index: matcher.needs_pixels(matcher.grid(read(index)[0])) for index in used}
         described = {index for pair in pairs if not pixels[pair[1]] for index in pair}
         for index in tqdm(used, desc="describe", unit="image", disable=not progress):
             image, scales[index] = read(index)
             if index in described:
-                grids[index] = _describe_grid(matcher, image)
+                grids[index] = matcher.describe(image)._replace(maps=None)  # the grids alone: small
         extracted = time.perf_counter()
         found: dict[Pair, tuple[np.ndarray, ...]] = {}
         for pair in tqdm(pairs, desc="match pairs", unit="pair", disable=not progress):
             if pixels[pair[1]]:
                 matched = matcher.match_pair(read(pair[0])[0], read(pair[1])[0])
             else:
-                matched = _match_grids(matcher, grids[pair[0]], grids[pair[1]])
+                matched = matcher.match_described(grids[pair[0]], grids[pair[1]])
             found[pair] = tuple(part.double().cpu().numpy() for part in matched)
     keypoints, matches = merge_matches(found, len(paths), cell)
     keypoints = [

@@ -12,9 +12,7 @@ from skimage import data
 
 from rdn_kornia import RDNFeature, RDNMatcher
 from rdn_kornia.feature import build_rdn_feature
-from rdn_kornia.image import read_image
 from rdn_kornia.sfm import dense_correspondences, merge_keypoints, merge_matches, unique_matches
-from rdn_kornia.sfm.correspondences import _describe_grid, _match_grids, _needs_pixels
 
 
 def test_merge_gives_one_index_to_the_points_of_a_cell_across_pairs():
@@ -77,20 +75,6 @@ def views(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
 @pytest.fixture(scope="module")
 def feature() -> RDNFeature:
     return build_rdn_feature(random_init=1)
-
-
-@pytest.mark.parametrize("options", [{}, {"max_distance": 0.9}, {"max_residual": None}, {"refine": False}])
-def test_grid_matching_of_described_images_equals_match_pair(views: list[Path], feature: RDNFeature, options: dict):
-    matcher = RDNMatcher(feature, **options)
-    images = [read_image(path) for path in views]
-    with torch.inference_mode():
-        grids = [_describe_grid(matcher, image) for image in images]
-        assert not _needs_pixels(matcher, grids[1].points)  # stride 4: the grid parabola only
-        expected = matcher.match_pair(*images)
-        for got, want in zip(_match_grids(matcher, *grids), expected):
-            torch.testing.assert_close(got, want, rtol=0, atol=0)
-    assert len(expected[0]) > 0
-    assert _needs_pixels(RDNMatcher(feature, refine_radius=1), grids[1].points)  # these pairs go through match_pair
 
 
 @pytest.mark.parametrize("refine_radius", [0, 1])  # 1: pixel windows, the pairs matched by match_pair
