@@ -1,6 +1,14 @@
 """``rdn-kornia demo`` and ``match`` (the LightningCLI subcommands are tested in tests/test_training_cli.py)."""
 
+import re
+
+import torch
+
 from rdn_kornia.cli import main
+from rdn_kornia.feature import RDNFeature
+from rdn_kornia.image import read_image
+from rdn_kornia.matcher import MatcherConfig, RDNMatcher
+from rdn_kornia.matching import match_pair
 
 
 def test_demo_writes_a_picture_and_never_overwrites(tmp_path, capsys):
@@ -15,16 +23,27 @@ def test_demo_writes_a_picture_and_never_overwrites(tmp_path, capsys):
 def test_match_two_files(tmp_path, photo, capsys):
     from PIL import Image
 
+    # b.png is a.png moved by (-16, -8): a match is right when its image-1 point is its image-0 point minus that
     for name, crop in (("a.png", photo[0, :, 100:260, 100:300]), ("b.png", photo[0, :, 108:268, 116:316])):
         Image.fromarray((crop.permute(1, 2, 0).numpy() * 255).astype("uint8")).save(tmp_path / name)
-    output = tmp_path / "m.png"
-    assert main(["match", str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--output", str(output)]) == 0
-    assert output.is_file()
-    for value in ("none", "0.5"):  # the neighbours' check's bound, or no check
-        checked = tmp_path / f"m_{value}.png"
-        command = ["match", str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--output", str(checked)]
-        assert main([*command, "--max-residual", value]) == 0 and checked.is_file()
-    capsys.readouterr()
+    pair = [str(tmp_path / "a.png"), str(tmp_path / "b.png")]
+    counts = {}
+    for value in (None, "none", "2", "1", "0.5", "0.1"):  # None: the default bound
+        output = tmp_path / f"m_{value}.png"
+        assert main(["match", *pair, "--output", str(output), *(["--max-residual", value] if value else [])]) == 0
+        assert output.is_file()
+        counts[value] = int(re.search(r"keypoints, (\d+) matches", capsys.readouterr().out)[1])
+    assert MatcherConfig().max_residual == 1.0 and counts[None] == counts["1"]
+    assert counts["none"] > counts["2"] > counts["1"] > counts["0.5"] > counts["0.1"] > 0  # each bound keeps fewer
+    # the command's matches are RDNMatcher's with that bound; the ones the check drops are mostly wrong
+    feature, images = RDNFeature.from_pretrained(), [read_image(path) for path in pair]
+    accuracy = {}
+    for value, bound in (("none", None), ("0.5", 0.5)):
+        matches = match_pair(RDNMatcher(feature, max_residual=bound), *images)
+        assert len(matches.points0) == counts[value]
+        errors = (matches.points1 - matches.points0 + torch.tensor([16.0, 8.0])).norm(dim=-1)
+        accuracy[value] = float((errors <= 1.0).double().mean())
+    assert accuracy["0.5"] > accuracy["none"] + 0.03
     command = ["match", str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--output", str(tmp_path / "zero.png")]
     assert main([*command, "--max-residual", "0"]) == 2 and "max_residual" in capsys.readouterr().err
     missing = tmp_path / "missing.png"

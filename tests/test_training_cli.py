@@ -2,7 +2,9 @@
 no-overwrite rule and crash-safe checkpoints (small sizes throughout)."""
 
 import csv
+import importlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -14,8 +16,11 @@ import pytest
 import torch
 import yaml
 
+from rdn_kornia import training
 from rdn_kornia.cli import main
+from rdn_kornia.geometry import grid_points
 from rdn_kornia.training import ADAM, STEP_LR, AtomicCheckpointIO, RDNLightningCLI
+from rdn_kornia.weights import load_rdn
 from tests.data.conftest import write_plane_scene
 
 CONF = Path(__file__).parents[1] / "conf"
@@ -99,10 +104,81 @@ def test_configs_share_the_cli_defaults_and_change_only_what_differs(tmp_path):
     assert isinstance(quick.trainer.strategy.checkpoint_io, AtomicCheckpointIO)
 
 
+def recorded_runs(monkeypatch) -> list[RDNLightningCLI]:
+    """The CLI objects that ``main`` builds from now on, so a test can look at what a run instantiated."""
+    runs = []
+
+    class Recorded(RDNLightningCLI):
+        def __init__(self, *args, **kwargs) -> None:
+            runs.append(self)
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(training, "RDNLightningCLI", Recorded)
+    return runs
+
+
+def settings_of(config: Path, args: list[str]) -> dict:
+    """``config``'s YAML with the ``--group.key=value`` options of ``args`` written in (values read as YAML)."""
+    settings = yaml.safe_load(config.read_text())
+    for arg in args:
+        if arg.startswith("--") and "=" in arg:
+            *groups, key = arg[2:].split("=", 1)[0].split(".")
+            target = settings
+            for group in groups:
+                target = target.setdefault(group, {})
+            target[key] = yaml.safe_load(arg.split("=", 1)[1])
+    return settings
+
+
+def check_settings_land(cli: RDNLightningCLI, settings: dict, name: str) -> None:
+    """Every ``model``, ``data``, ``optimizer`` and ``lr_scheduler`` setting, and the trainer's epochs and logging
+    interval, reach the objects that ``cli`` built: the hyperparameters, the network and the data module."""
+    model, data = settings.get("model", {}), settings["data"]
+    for key, value in model.items():
+        assert cli.model.hparams[key] == value, f"{name}: model.{key}"
+    network = {"mchan": model.get("mchan", 4), "pool_sizes": list(model.get("pool_sizes", (64, 32, 16, 8)))}
+    assert cli.model.rdn.config == {**network, "lattice": model.get("lattice", False)}, name
+    frozen = [not p.requires_grad for p in cli.model.rdn.fen.parameters()]
+    assert all(frozen) if model.get("freeze_fen") else not any(frozen), f"{name}: model.freeze_fen"
+    module, data_class = data["class_path"].rsplit(".", 1)
+    assert type(cli.datamodule) is getattr(importlib.import_module(module), data_class), name
+    for key, value in data["init_args"].items():
+        assert cli.datamodule.hparams[key] == value, f"{name}: data.init_args.{key}"
+    cli.datamodule.setup("fit")
+    crop = data["init_args"]["crop_size"]
+    assert cli.datamodule.val_set[0]["image0"].shape == (3, crop, crop), f"{name}: data.init_args.crop_size"
+    for group in ("optimizer", "lr_scheduler"):
+        for key, value in settings.get(group, {}).get("init_args", {}).items():
+            assert cli.model.hparams[group]["init_args"][key] == value, f"{name}: {group}.{key}"
+    if not settings["trainer"].get("fast_dev_run"):  # which sets its own epochs and logging
+        for key in ("max_epochs", "log_every_n_steps"):
+            if key in settings["trainer"]:
+                assert getattr(cli.trainer, key) == settings["trainer"][key], f"{name}: trainer.{key}"
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("config", CONFIGS, ids=lambda path: path.stem)
-def test_every_config_runs_fast_dev_run(config, tmp_path):
-    assert main(["fit", *config_args(config, tmp_path), "--trainer.fast_dev_run=true"]) == 0
+def test_every_config_runs_fast_dev_run(config, tmp_path, monkeypatch):
+    """The config's settings land in the model, the network, the data module and the trainer, at its own sizes and
+    in the tiny run (there with the tiny sizes and the fixture data); that run trains and validates one batch each,
+    with finite losses."""
+    args = [*config_args(config, tmp_path), "--trainer.fast_dev_run=true"]
+    at_its_sizes = [arg for arg in args if arg not in TINY and "fast_dev_run" not in arg]  # fixture data only
+    settings = settings_of(config, at_its_sizes)
+    untrained = RDNLightningCLI(args=at_its_sizes, run=False)
+    check_settings_land(untrained, settings, config.name)
+    if settings["model"].get("init_weights"):  # HFFM starts from the weights (FEN too, or widened from them)
+        start, state = load_rdn(settings["model"]["init_weights"]).state_dict(), untrained.model.rdn.state_dict()
+        hffm = [key for key in start if not key.startswith("fen.")]
+        assert hffm and all(torch.equal(state[key], start[key]) for key in hffm), config.name
+    runs = recorded_runs(monkeypatch)
+    assert main(["fit", *args]) == 0
+    (run,) = runs
+    check_settings_land(run, settings_of(config, args), config.name)
+    assert run.trainer.global_step == 1
+    logged = run.trainer.callback_metrics
+    assert {"train/loss", "val/loss", "val/precision"} <= set(logged), sorted(logged)
+    assert all(math.isfinite(float(logged[name])) and float(logged[name]) > 0 for name in ("train/loss", "val/loss"))
 
 
 @pytest.mark.slow
@@ -111,16 +187,46 @@ def test_other_lightning_commands_run_from_a_config(command, tmp_path):
     assert main([command, *quickstart(tmp_path)[1:], "--trainer.fast_dev_run=true"]) == 0
 
 
+def validation_precision(cli: RDNLightningCLI, checkpoint: Path, threshold: float) -> float:
+    """``val/precision`` recomputed by hand from ``checkpoint``'s weights: the dense descriptors read at the anchors
+    and at image 1's loss grid, mutual nearest neighbours over all anchors, then per pair the fraction of the
+    matches of anchors with a ground truth within ``threshold`` pixels of it (0 without any), averaged."""
+    model, data = cli.model, cli.datamodule
+    model.load_state_dict(torch.load(checkpoint, weights_only=True)["state_dict"])
+    model.eval()
+    data.setup("validate")
+    precisions = []
+    with torch.no_grad():
+        for batch in data.val_dataloader():
+            dense = model(torch.cat([batch["image0"], batch["image1"]])).chunk(2)
+            grid = grid_points(*batch["image1"].shape[-2:], model.hparams.loss_stride)
+            for b, (points0, points1, valid) in enumerate(zip(batch["points0"], batch["points1"], batch["valid"])):
+                anchors = dense[0][b][:, points0[:, 1].long(), points0[:, 0].long()].T
+                similarity = anchors @ dense[1][b][:, grid[:, 1].long(), grid[:, 0].long()]
+                nearest, back = similarity.argmax(1), similarity.argmax(0)
+                kept = (back[nearest] == torch.arange(len(anchors))) & valid
+                errors = (grid[nearest[kept]] - points1[kept]).norm(dim=-1)
+                precisions.append(float((errors <= threshold).double().mean()) if kept.any() else 0.0)
+    return sum(precisions) / len(precisions)
+
+
 @pytest.mark.slow
 def test_fit_with_another_threshold_and_schedule_from_the_command_line(tmp_path):
-    """The best checkpoint follows ``val/precision`` at any threshold; the learning rate follows ``lr_scheduler``."""
+    """``val/precision`` is the matching precision at the threshold asked for, the best checkpoint follows it, and
+    the learning rate follows ``lr_scheduler``."""
     main(quickstart(tmp_path, "--trainer.max_epochs=2", "--model.precision_threshold=5", "--lr_scheduler.gamma=0.1"))
     rows = metrics(tmp_path)
     assert [float(r["lr-Adam"]) for r in rows if r.get("lr-Adam")] == pytest.approx([1e-3, 1e-4])
-    assert all(0.0 <= float(r["val/precision"]) <= 1.0 for r in rows if r.get("val/precision"))
-    names = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
-    assert "last.ckpt" in names and any(name.startswith("epoch=") for name in names)
-    assert torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", weights_only=True)["hyper_parameters"][
+    logged = [float(r["val/precision"]) for r in rows if r.get("val/precision")]
+    checkpoints = tmp_path / "run" / "checkpoints"
+    cli = RDNLightningCLI(args=quickstart(tmp_path / "again")[1:], run=False)
+    at_5, at_3 = (validation_precision(cli, checkpoints / "last.ckpt", threshold) for threshold in (5.0, 3.0))
+    assert len(logged) == 2 and logged[-1] == pytest.approx(at_5, abs=1e-9)  # last.ckpt holds the last epoch's weights
+    assert at_5 > at_3 + 0.01  # so the default threshold would have logged another number
+    best = logged.index(max(logged))  # 2 steps an epoch; the first of equal scores stays the best
+    names = sorted(p.name for p in checkpoints.iterdir())
+    assert names == sorted(["last.ckpt", f"epoch={best}-step={2 * best + 2}.ckpt"])
+    assert torch.load(checkpoints / "last.ckpt", weights_only=True)["hyper_parameters"][
         "precision_threshold"
     ] == pytest.approx(5.0)
 
