@@ -2,11 +2,12 @@
 
 Both take ready-made kornia matchers and write one PNG; the ``rdn-kornia`` command builds the matchers from its
 options. ``match`` refuses, from the files' headers and before decoding them, a pair whose matching would need more
-memory than the system has available (:func:`match_memory`, :func:`available_memory`).
+memory than the system has available (:func:`match_memory`, :func:`~rdn_kornia.memory.available_memory`).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -16,20 +17,16 @@ from kornia.geometry import transform_points
 from kornia.geometry.ransac import RANSAC
 
 from .files import refuse_existing
-from .image import image_size, read_image
+from .image import image_size, max_side_size, read_image
 from .matching import match_pair
+from .memory import available_memory
 from .viz import MatchExample, draw_matches
 
-__all__ = ["FALLBACK_MEMORY", "available_memory", "demo", "match_files", "match_memory"]
+__all__ = ["demo", "match_files", "match_memory"]
 
-#: the memory :func:`available_memory` assumes where the system does not report it (no ``/proc/meminfo``)
-FALLBACK_MEMORY = 8 * 2**30
-#: bytes per pixel of the grid matcher's largest maps on the CPU: FEN's 128 float32 channels at every pixel of image 1
-#: (the refinement windows lie off the grid), and at the stride-4 grid points of image 0
-_DENSE_MAP_BYTES, _LATTICE_MAP_BYTES = 128 * 4, 128 * 4 // 16
 #: bytes per pixel of an image as PIL decodes it (4-byte pixels) plus the array read from it, and as a float32 RGB batch
 _DECODED_BYTES, _BATCH_BYTES = 4 + 4, 3 * 4
-#: the heap grows to about twice the live maps: freed tile activations and temporaries stay in it beside them
+#: the heap grows to about twice the live images: the command keeps freed memory for reuse
 _HEAP_MARGIN = 2
 
 
@@ -78,7 +75,8 @@ def demo(
         )
         name = f"{label}: {photo}, homography seed {seed}"
         examples.append(MatchExample(name, image0, image1, matches.points0, matches.points1, correct))
-    draw_matches(examples, output)
+    title = f"{photo!r} and a random warp of it: green within {CORRECT_THRESHOLD:g} px of the true homography, red not"
+    draw_matches(examples, output, title=title)
     return lines
 
 
@@ -102,9 +100,10 @@ def match_files(
         one line: keypoints, matches, RANSAC inliers.
 
     Raises:
-        ValueError: :func:`match_memory` of the pair exceeds :func:`available_memory` (checked from the headers,
-            before decoding; the message names the images, their sizes and a ``--max-size`` that fits), the
-            matcher's grid has no point on an image (a ``--stride`` wider than the image), or an image cannot be read.
+        ValueError: :func:`match_memory` of the pair exceeds :func:`~rdn_kornia.memory.available_memory` (checked
+            from the headers, before decoding; the message names the images, their sizes and a ``--max-size`` that
+            fits), the matcher's grid has no point on an image (a ``--stride`` wider than the image), or an image
+            cannot be read.
     """
     output = refuse_existing(output, overwrite)
     _refuse_unaffordable(matcher, Path(path0), Path(path1), max_size)
@@ -125,57 +124,45 @@ def match_files(
     )
 
 
-def match_memory(size0: tuple[int, int], size1: tuple[int, int], max_size: int | None, network: bool = True) -> int:
+def match_memory(
+    size0: tuple[int, int], size1: tuple[int, int], max_size: int | None, matcher: torch.nn.Module | None = None
+) -> int:
     """About the most memory in bytes that :func:`match_files` holds for two image files of ``(W, H)`` ``size0`` and
-    ``size1`` shrunk to ``max_size`` (``None``: whole), with the command's grid matcher on the CPU.
+    ``size1`` shrunk to ``max_size`` (``None``: whole), matching them with ``matcher``.
 
-    It counts what grows with the pixels: each file decoded at full size (PIL's 4-byte pixels and the array read
-    from them) and as the float32 RGB batch it is matched as; with ``network`` (the matcher runs on the CPU), FEN's
-    128-channel float32 map of image 1 at every pixel (the refinement windows read pixels off the grid) and of
-    image 0 at the stride-4 grid points. All of it twice over: the freed tile activations and temporaries stay in
-    the heap beside the live maps (the command keeps freed memory for reuse,
-    :func:`~rdn_kornia.memory.keep_freed_memory`). The weights and one tile's activations do not grow with the
-    image and are left out.
+    It counts each file decoded at full size (PIL's 4-byte pixels and the array read from them) and as the float32
+    RGB batch it is matched as, twice over (the command keeps freed memory for reuse,
+    :func:`~rdn_kornia.memory.keep_freed_memory`), and where ``matcher`` runs on the CPU and estimates its own, its
+    :meth:`~rdn_kornia.matcher.RDNMatcher.peak_memory` of the pair as matched (on a GPU that lies in the GPU's
+    memory).
 
     Example:
-        >>> match_memory((640, 480), (640, 480), None) < 2**30
+        >>> from rdn_kornia import RDNFeature, RDNMatcher
+        >>> matcher = RDNMatcher(RDNFeature(mchan=1).eval())
+        >>> match_memory((640, 480), (640, 480), None, matcher) < 2**30
         True
-        >>> match_memory((4000, 3000), (4000, 3000), None) > 10 * match_memory((4000, 3000), (4000, 3000), 1024)
+        >>> whole = match_memory((4000, 3000), (4000, 3000), None, matcher)
+        >>> whole > 10 * match_memory((4000, 3000), (4000, 3000), 1024, matcher)
         True
     """
-    total = 0
-    for index, (width, height) in enumerate((size0, size1)):
-        scale = 1.0 if max_size is None else min(1.0, max_size / max(width, height))
-        matched = width * height * scale * scale
-        total += _DECODED_BYTES * width * height + _BATCH_BYTES * matched
-        if network:
-            total += (_DENSE_MAP_BYTES if index == 1 else _LATTICE_MAP_BYTES) * matched
-    return int(_HEAP_MARGIN * total)
-
-
-def available_memory() -> int:
-    """The memory in bytes that can be allocated without swapping: ``MemAvailable`` of ``/proc/meminfo``, or
-    :data:`FALLBACK_MEMORY` where the system does not report it."""
-    try:
-        with open("/proc/meminfo") as meminfo:
-            for line in meminfo:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024  # in kB
-    except (OSError, ValueError, IndexError):
-        pass
-    return FALLBACK_MEMORY
+    files, matched = 0, []
+    for width, height in (size0, size1):
+        matched.append(max_side_size(height, width, max_size))  # (H, W) as matched
+        files += _DECODED_BYTES * width * height + _BATCH_BYTES * math.prod(matched[-1])
+    estimate = getattr(matcher, "peak_memory", None)
+    on_cpu = matcher is not None and all(parameter.device.type == "cpu" for parameter in matcher.parameters())
+    return _HEAP_MARGIN * files + (estimate(*matched) if estimate is not None and on_cpu else 0)
 
 
 def _refuse_unaffordable(matcher: torch.nn.Module, path0: Path, path1: Path, max_size: int | None) -> None:
-    """Raise ``ValueError`` when :func:`match_memory` of the files exceeds :func:`available_memory`, naming the
-    images, their sizes and the largest power-of-two ``--max-size`` that fits (from the headers only)."""
+    """Raise ``ValueError`` when :func:`match_memory` of the files exceeds
+    :func:`~rdn_kornia.memory.available_memory`, naming the images, their sizes and the largest power-of-two
+    ``--max-size`` that fits (from the headers only)."""
     sizes = image_size(path0), image_size(path1)
-    parameter = next(matcher.parameters(), None)
-    network = parameter is None or parameter.device.type == "cpu"
-    needed, available = match_memory(*sizes, max_size, network), available_memory()
+    needed, available = match_memory(*sizes, max_size, matcher), available_memory()
     if needed <= available:
         return
-    fitting = [2**k for k in range(14, 7, -1) if match_memory(*sizes, 2**k, network) <= available]
+    fitting = [2**k for k in range(14, 7, -1) if match_memory(*sizes, 2**k, matcher) <= available]
     advice = f"pass --max-size {fitting[0]} or less" if fitting else "not even --max-size 256 fits: free some memory"
     images = " and ".join(f"{path} ({width} x {height} px)" for path, (width, height) in zip((path0, path1), sizes))
     raise ValueError(

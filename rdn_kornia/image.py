@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-__all__ = ["list_images", "IMAGE_SUFFIXES", "image_size", "read_image", "resize_max_side", "to_tensor"]
+__all__ = ["list_images", "IMAGE_SUFFIXES", "image_size", "max_side_size", "read_image", "resize_max_side", "to_tensor"]
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
 
@@ -39,7 +39,7 @@ _FLOAT_TOLERANCE = 1e-3  # float images may overshoot [0, 1] by rounding; beyond
 _TIFF_BITS_PER_SAMPLE, _TIFF_SAMPLE_FORMAT = 258, 339
 
 
-def _max_side_size(height: int, width: int, max_size: int | None) -> tuple[int, int]:
+def max_side_size(height: int, width: int, max_size: int | None) -> tuple[int, int]:
     """``(H', W')`` after shrinking the longer side to at most ``max_size`` with hloc's rule; never larger."""
     if max_size is not None and max_size < 1:
         raise ValueError(f"max_size must be >= 1 or None, got {max_size}")
@@ -69,7 +69,7 @@ def resize_max_side(image: torch.Tensor, max_size: int | None) -> tuple[torch.Te
     if image.ndim != 4:
         raise ValueError(f"image must be (B, C, H, W), got shape {tuple(image.shape)}")
     height, width = image.shape[-2:]
-    size = _max_side_size(height, width, max_size)
+    size = max_side_size(height, width, max_size)
     if size != (height, width):
         image = F.interpolate(image, size=size, mode="area")
     return image, torch.tensor([size[1] / width, size[0] / height])
@@ -165,7 +165,7 @@ def _integer_white(image: Image.Image) -> float:
 def _decode(image: Image.Image, max_size: int | None) -> tuple[Image.Image, float, tuple[int, int]]:
     """Decode ``image``, shrunk while decoding where ``max_size`` allows it; also the final ``(H', W')``."""
     width, height = image.size
-    size = _max_side_size(height, width, max_size)
+    size = max_side_size(height, width, max_size)
     if image.format == "JPEG" and min(width // size[1], height // size[0]) >= 2:
         image.draft(None, (size[1], size[0]))  # DCT scaling by 1/2, 1/4 or 1/8, never below the requested size
     image, white = _canonical(image)

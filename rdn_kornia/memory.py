@@ -1,4 +1,5 @@
-"""Host-memory reuse for CPU inference, an explicit opt-in: glibc's ``malloc`` keeps what freed tensors give back.
+"""Host and device memory: how much a computation may allocate (:func:`available_memory`, and the error of one
+refused before it allocates), and host-memory reuse for CPU inference, an explicit opt-in.
 
 By default glibc serves every allocation above 32 MB with a fresh ``mmap`` and returns it to the kernel when the
 tensor is freed, so each full-resolution activation of FEN is paged in (one fault and one zeroed 4-kB page at a
@@ -6,7 +7,7 @@ time) on every call (``benchmarks/extraction.py`` times both settings). Keeping 
 inference runtimes keep an arena (ONNX Runtime's CPU arena, jemalloc / tcmalloc as PyTorch's tuning guide
 recommends), lets the next extraction reuse it.
 
-The setting is process-wide and glibc-only (Linux); elsewhere these functions do nothing and say so. No library
+That setting is process-wide and glibc-only (Linux); elsewhere these functions do nothing and say so. No library
 call of rdn_kornia changes it: an application that owns its process opts in (the ``rdn-kornia`` command does).
 """
 
@@ -14,15 +15,65 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import os
 import platform
 
-__all__ = ["MAX_KEPT_BYTES", "keep_freed_memory", "release_freed_memory"]
+import torch
+
+__all__ = [
+    "FALLBACK_MEMORY",
+    "MAX_KEPT_BYTES",
+    "InsufficientMemoryError",
+    "available_memory",
+    "keep_freed_memory",
+    "release_freed_memory",
+]
+
+#: the host memory :func:`available_memory` assumes where the system reports neither the available nor the physical
+#: memory
+FALLBACK_MEMORY = 8 * 2**30
+_MEMINFO = "/proc/meminfo"
 
 # mallopt parameters, from glibc's <malloc.h>
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4
 #: the most free memory at the top of the heap that :func:`keep_freed_memory` keeps (mallopt takes a C int)
 MAX_KEPT_BYTES = 2**31 - 1
+
+
+class InsufficientMemoryError(MemoryError, ValueError):
+    """A computation refused before it allocates, because its estimated peak exceeds :func:`available_memory`; the
+    message names the sizes, the estimate, the memory available and what to change.
+
+    Both a ``MemoryError`` (what it is) and a ``ValueError`` (an input too large for this machine, which the
+    ``rdn-kornia`` command reports in one line, as its other bad input).
+    """
+
+
+def available_memory(device: torch.device | str = "cpu") -> int | None:
+    """The memory in bytes that tensors on ``device`` may take without swapping or running out.
+
+    On the CPU ``MemAvailable`` of ``/proc/meminfo``, where the system has none the physical memory, else
+    :data:`FALLBACK_MEMORY`; on a CUDA device its free memory plus what PyTorch's caching allocator holds unused;
+    ``None`` (unknown) on other devices.
+    """
+    device = torch.device(device)
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        return free + torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device)
+    if device.type != "cpu":
+        return None
+    try:
+        with open(_MEMINFO) as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024  # in kB
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, OSError, ValueError):  # no sysconf (Windows), or no such name
+        return FALLBACK_MEMORY
 
 
 @functools.cache

@@ -160,8 +160,10 @@ def test_refined_positions_on_a_known_subpixel_shift(photo, shipped_feature):
     # window (refine_radius=1) has a median under half a pixel and 80 % within one pixel (0.38 px, 89 % measured)
     for refine_radius, median, within_1px in ((0, 0.8, 0.6), (1, 0.5, 0.8)):
         refined = RDNMatcher(shipped_feature, refine_radius=refine_radius, max_residual=None)(pair)
-        assert torch.equal(grid["keypoints0"], refined["keypoints0"])
-        errors = (refined["keypoints1"] - refined["keypoints0"] - SUBPIXEL_SHIFT).norm(dim=-1)[near]
+        # the grid's matches, refined: under bf16 the pixel window's dense FEN may flip a borderline one
+        same = (refined["keypoints0"][:, None] == grid["keypoints0"][None]).all(-1)  # (M refined, M grid)
+        assert same.any(1).float().mean() > 0.995 and same.any(0).float().mean() > 0.995
+        errors = (refined["keypoints1"] - refined["keypoints0"] - SUBPIXEL_SHIFT).norm(dim=-1)[(same & near).any(1)]
         assert errors.median() < min(median, 0.5 * grid_errors[near].median())
         assert (errors < 1.0).float().mean() > within_1px
 
@@ -317,9 +319,10 @@ def test_the_pixel_window_and_wider_check_are_the_defaults_on_grids_wider_than_s
         return grid_points(96, 144, stride).reshape(96 // stride, 144 // stride, 2)
 
     default = RDNMatcher(random_feature)
-    assert default.refiner.window_radius(grid(4)) == 0 and default.refiner.window_radius(grid(12)) == 1
-    assert RDNMatcher(random_feature, refine_radius=0).refiner.window_radius(grid(12)) == 0
-    assert RDNMatcher(random_feature, refine_radius=2).refiner.window_radius(grid(4)) == 2
+    assert default.refiner.window_radius(4) == 0 and default.refiner.window_radius(12) == 1
+    assert not default.needs_pixels(grid(4)) and default.needs_pixels(grid(12))
+    assert RDNMatcher(random_feature, refine_radius=0).refiner.window_radius(12) == 0
+    assert RDNMatcher(random_feature, refine_radius=2).refiner.window_radius(4) == 2
     assert RDNMatcher(random_feature, refine=False).refiner is None
     # and the neighbours' check's bound grows with the stride beyond 4
     assert default.check.residual_limit(grid(4)) == 1.0 and default.check.residual_limit(grid(12)) == 3.0

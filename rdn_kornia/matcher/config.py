@@ -54,6 +54,13 @@ class MatcherConfig:
         "grid, more on wider ones; none: keep all)",
     )
     consistency_radius: int = _option(3, "the half-side, in grid points, of the neighbourhood of that affine fit")
+    # the confidence: blank and near-blank images carry no evidence, however alike their descriptors
+    full_contrast: float | None = _option(
+        0.25,
+        "the image contrast (its largest channel range, max - min of [0, 1] values) from which a pair's matches keep "
+        "confidence 1 - distance; below it, confidence times the lower contrast / this, and no matches where an image "
+        "is uniform (none: 1 - distance at any contrast)",
+    )
     chunk_size: int = _option(256, "blocks matched, and matches refined, at once (bounds the memory)", stored=False)
 
     def __post_init__(self) -> None:
@@ -68,6 +75,8 @@ class MatcherConfig:
             raise ValueError(f"RDNMatcher max_distance must be in (0, 2] (unit descriptors) or None, got {distance}")
         if self.max_residual is not None and not self.max_residual > 0:
             raise ValueError(f"RDNMatcher max_residual must be > 0 pixels or None: {self.max_residual}")
+        if self.full_contrast is not None and not 0 < self.full_contrast <= 1:
+            raise ValueError(f"RDNMatcher full_contrast must be in (0, 1] or None, got {self.full_contrast}")
 
     def settings(self) -> dict[str, Any]:
         """The options that change the matches, JSON-ready (what an export stores to refuse mixing runs)."""

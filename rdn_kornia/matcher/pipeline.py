@@ -10,11 +10,17 @@ four stages, each a module of its own under one :class:`~rdn_kornia.matcher.Matc
    descriptor similarity;
 4. checked (:class:`~rdn_kornia.matcher.NeighbourCheck`): a refined match kept where the affine fit to its
    neighbours' matches agrees with it.
+
+A match's confidence is ``1 -`` its descriptor distance, scaled down where either image is of low contrast
+(:attr:`MatcherConfig.full_contrast <rdn_kornia.matcher.MatcherConfig.full_contrast>`): as the contrast falls, FEN's
+descriptors of any two places grow alike, so their distance says ever less. A pair whose estimated peak memory
+(:meth:`RDNMatcher.peak_memory`) exceeds what its device has available is refused before anything is allocated.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import torch
@@ -22,15 +28,26 @@ from torch import nn
 
 from ..checks import check_image_layout
 from ..feature import RDNFeature
-from ..geometry import coordinate_dtype
-from ..models import RDNMaps
+from ..geometry import coordinate_dtype, grid_shape
+from ..image import max_side_size
+from ..memory import InsufficientMemoryError, available_memory
+from ..models import RDN, RDNMaps
+from ..models.fen import LATTICE_STRIDE
 from .check import NeighbourCheck
 from .coarse import CoarseMatcher
 from .config import MatcherConfig
+from .grids import grid_stride
 from .guided import GUIDANCE, GuidedMatcher
 from .subpixel import SubpixelRefiner
 
 __all__ = ["GridDescription", "RDNMatcher"]
+
+#: the channels of FEN's map, the largest tensor of a pair: at every pixel, or at the stride-4 lattice points only
+_FEN_CHANNELS = 128
+#: bytes per grid point of its float32 descriptor, and per pair of blocks of the coarse stage's distances
+_DESCRIPTOR_BYTES, _DISTANCE_BYTES = RDN.descriptor_dim * 4, 4
+#: the peak is about twice the live tensors: the freed tile activations and temporaries lie beside them
+_PEAK_MARGIN = 2
 
 
 class GridDescription(NamedTuple):
@@ -41,11 +58,14 @@ class GridDescription(NamedTuple):
         descriptors: its unit descriptors :math:`(R, C, D)`.
         maps: the image's :meth:`~rdn_kornia.RDNDescriptor.encode` maps (for the refinement's pixel windows), or
             ``None`` where they are not kept.
+        contrast: the image's contrast (:func:`~rdn_kornia.checks.check_image`), which its matches' confidence
+            reads.
     """
 
     points: torch.Tensor
     descriptors: torch.Tensor
     maps: RDNMaps | None
+    contrast: float
 
 
 class RDNMatcher(nn.Module):
@@ -62,7 +82,13 @@ class RDNMatcher(nn.Module):
         - Input: ``image0`` :math:`(B, C, H_0, W_0)`, ``image1`` :math:`(B, C, H_1, W_1)` in [0, 1]; optional
           ``mask0`` :math:`(B, 1, H_0, W_0)`, ``mask1`` :math:`(B, 1, H_1, W_1)`.
         - Output: ``keypoints0`` / ``keypoints1`` :math:`(M, 2)`, ``lafs0`` / ``lafs1`` :math:`(1, M, 2, 3)`,
-          ``confidence`` :math:`(M,)` (``1 -`` descriptor distance, as kornia's), ``batch_indexes`` :math:`(M,)`.
+          ``confidence`` :math:`(M,)` (``1 -`` descriptor distance, as kornia's, times the pair's contrast factor:
+          see :attr:`MatcherConfig.full_contrast <rdn_kornia.matcher.MatcherConfig.full_contrast>`),
+          ``batch_indexes`` :math:`(M,)`.
+
+    Raises:
+        InsufficientMemoryError: a pair's :meth:`peak_memory` exceeds the memory available on its device
+            (:func:`~rdn_kornia.memory.available_memory`), before anything is allocated; also a ``ValueError``.
 
     Example:
         >>> matcher = RDNMatcher(RDNFeature(mchan=1).eval(), max_residual=None)
@@ -123,31 +149,111 @@ class RDNMatcher(nn.Module):
         }
 
     def match_pair(self, image0: torch.Tensor, image1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Keypoints :math:`(M, 2)` in both images and confidences :math:`(M,)` of one pair :math:`(1, C, H, W)`."""
+        """Keypoints :math:`(M, 2)` in both images and confidences :math:`(M,)` of one pair :math:`(1, C, H, W)`
+        (refused with :class:`~rdn_kornia.memory.InsufficientMemoryError` where its :meth:`peak_memory` exceeds the
+        memory available)."""
+        self._refuse_unaffordable((tuple(image0.shape[-2:]), tuple(image1.shape[-2:])), image0.device)
         dense = self.needs_pixels(self.grid(image1))  # the refinement windows lie off the grid
-        matched = self.match_described(self.describe(image0, "image0"), self.describe(image1, "image1", dense))
+        matched = self.match_described(self._describe(image0, "image0"), self._describe(image1, "image1", dense))
         return tuple(part.to(coordinate_dtype(image0.dtype)) for part in matched)
 
     def describe(self, image: torch.Tensor, name: str = "image", dense: bool = False) -> GridDescription:
         """One image :math:`(1, C, H, W)` described on its grid, to match with others by :meth:`match_described`
-        (``dense``: FEN at every pixel, faster for the pixel windows of :meth:`needs_pixels`)."""
+        (``dense``: FEN at every pixel, faster for the pixel windows of :meth:`needs_pixels`); refused like
+        :meth:`match_pair` where its :meth:`peak_memory` exceeds the memory available."""
+        self._refuse_unaffordable((tuple(image.shape[-2:]),), image.device, dense)
+        return self._describe(image, name, dense)
+
+    def _describe(self, image: torch.Tensor, name: str, dense: bool = False) -> GridDescription:
         points = self.grid(image)
         maps = self.feature.descriptor.encode(image, dense=dense, name=name)
         descriptors = self.feature.descriptor.describe(maps, points.reshape(1, -1, 2)).reshape(*points.shape[:2], -1)
-        return GridDescription(points, descriptors, maps)
+        return GridDescription(points, descriptors, maps, float(maps.contrast[0]))
+
+    def peak_memory(self, size0: tuple[int, int], size1: tuple[int, int] | None = None, dense: bool = False) -> int:
+        """About the most memory in bytes, on the images' device, of :meth:`match_pair` of two images of ``(H, W)``
+        ``size0`` and ``size1``, or with ``size1`` ``None`` of :meth:`describe` of one of ``size0`` (``dense``).
+
+        It counts what grows with the pixels: FEN's 128-channel map of each image (float32, bfloat16 under the
+        descriptor's ``bf16``), at every pixel where the network is not a lattice one or where FEN must run off the
+        grid (image 1 where :meth:`needs_pixels`; the described image with ``dense``), else at its stride-4 lattice
+        only; the grid descriptors; and the coarse stage's distances between all pairs of blocks. All of it twice
+        over, for the freed tile activations and temporaries beside it. The weights, the images given and one tile's
+        activations do not grow with the images and are left out.
+
+        Example:
+            >>> matcher = RDNMatcher(RDNFeature(mchan=1).eval())
+            >>> matcher.peak_memory((480, 640), (480, 640)) < 2**30
+            True
+            >>> matcher.peak_memory((3000, 4000), (3000, 4000)) > 30 * matcher.peak_memory((480, 640), (480, 640))
+            True
+        """
+        sizes = (size0,) if size1 is None else (size0, size1)
+        dense_maps = (dense,) if size1 is None else (False, self._reads_pixels(size1))
+        detector, descriptor = self.feature.detector, self.feature.descriptor
+        pixel_bytes = _FEN_CHANNELS * (2 if descriptor.bf16 else 4)
+        total, blocks = 0, []
+        for (height, width), dense_map in zip(sizes, dense_maps):
+            stride = detector.effective_stride(height, width)
+            rows, cols = grid_shape(height, width, stride, detector.offset(stride))
+            on_lattice = descriptor.config["lattice"] and not dense_map  # FEN at the lattice points only
+            pixels = height * width / (LATTICE_STRIDE**2 if on_lattice else 1)
+            total += int(pixel_bytes * pixels) + _DESCRIPTOR_BYTES * rows * cols
+            blocks.append(math.ceil(rows / self.config.cell) * math.ceil(cols / self.config.cell))
+        if size1 is not None:
+            total += _DISTANCE_BYTES * blocks[0] * blocks[1]
+        return _PEAK_MARGIN * total
+
+    def _reads_pixels(self, size1: tuple[int, int]) -> bool:
+        """:meth:`needs_pixels` of the grid of an image 1 of ``(H, W)`` ``size1``, from its size alone."""
+        stride = self.feature.detector.effective_stride(*size1)
+        return self.refiner is not None and self.refiner.window_radius(stride) > 0
+
+    def _refuse_unaffordable(
+        self, sizes: tuple[tuple[int, int], ...], device: torch.device, dense: bool = False
+    ) -> None:
+        """Raise :class:`~rdn_kornia.memory.InsufficientMemoryError` where the :meth:`peak_memory` of a pair (or of
+        one image, ``dense``) of ``(H, W)`` ``sizes`` exceeds the memory available on ``device``, naming the sizes,
+        both amounts and what would fit."""
+        needed, available = self.peak_memory(*sizes, dense=dense), available_memory(device)
+        if available is None or needed <= available:
+            return
+
+        def fits(long_side: int) -> bool:
+            shrunk = (max_side_size(*size, long_side) for size in sizes)
+            return self.peak_memory(*shrunk, dense=dense) <= available
+
+        fitting = next((2**k for k in range(14, 7, -1) if fits(2**k)), None)
+        advice = [
+            "free some memory: not even a long side of 256 px fits"
+            if fitting is None
+            else f"shrink the images to a long side of {fitting} px (rdn_kornia.image.resize_max_side)"
+        ]
+        if len(sizes) == 2 and self._reads_pixels(sizes[1]):
+            advice.append("refine_radius=0 (no pixel windows: FEN on the grid of image 1 only)")
+        if self.feature.detector.max_keypoints is None:
+            advice.append("an RDNFeature max_keypoints (fewer grid points)")
+        images = " and ".join(f"{width} x {height} px" for height, width in sizes)
+        raise InsufficientMemoryError(
+            f"{'matching' if len(sizes) == 2 else 'describing'} {images} needs about {needed / 2**30:.1f} GiB, more "
+            f"than the {available / 2**30:.1f} GiB available on {device}: {', or '.join(advice)}"
+        )
 
     def needs_pixels(self, points1: torch.Tensor) -> bool:
         """Whether refining matches into an image-1 grid :math:`(R, C, 2)` reads its image's maps off the grid."""
-        return self.refiner is not None and self.refiner.window_radius(points1) > 0
+        return self.refiner is not None and self.refiner.window_radius(float(grid_stride(points1).max())) > 0
 
     def match_described(
         self, grid0: GridDescription, grid1: GridDescription
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """:meth:`match_pair` of two images from :meth:`describe`: keypoints :math:`(M, 2)` and confidences
         :math:`(M,)` in the grids' float32. ``grid1.maps`` may be ``None`` where :meth:`needs_pixels` is false."""
-        (points0, descriptors0, _), (points1, descriptors1, maps1) = grid0, grid1
+        (points0, descriptors0, _, contrast0), (points1, descriptors1, maps1, contrast1) = grid0, grid1
         if maps1 is None and self.needs_pixels(points1):
             raise ValueError("the refinement's pixel windows read image 1's maps: describe it with its maps kept")
+        evidence = self.contrast_factor(min(contrast0, contrast1))
+        if evidence == 0:  # a uniform image: nothing to match
+            return points0.new_zeros(0, 2), points1.new_zeros(0, 2), descriptors0.new_zeros(0)
         index0, index1, similarity = self.match_grids(descriptors0, points0, descriptors1, points1)
         if self.config.max_distance is not None:
             kept = similarity >= 1 - self.config.max_distance**2 / 2  # distance <= max_distance
@@ -159,7 +265,13 @@ class RDNMatcher(nn.Module):
             if self.check is not None:
                 kept = self.check(points0, index0, points1, keypoints1)
                 keypoints0, keypoints1, similarity = keypoints0[kept], keypoints1[kept], similarity[kept]
-        return keypoints0, keypoints1, 1 - (2 - 2 * similarity).clamp(min=0).sqrt()
+        return keypoints0, keypoints1, evidence * (1 - (2 - 2 * similarity).clamp(min=0).sqrt())
+
+    def contrast_factor(self, contrast: float) -> float:
+        """What the confidences of a pair whose lower image contrast is ``contrast`` are scaled by: ``contrast /``
+        :attr:`~MatcherConfig.full_contrast` up to 1 (1 at any contrast where that is ``None``)."""
+        full = self.config.full_contrast
+        return 1.0 if full is None else min(1.0, contrast / full)
 
     def match_grids(
         self, descriptors0: torch.Tensor, points0: torch.Tensor, descriptors1: torch.Tensor, points1: torch.Tensor

@@ -37,10 +37,10 @@ class SubpixelRefiner(nn.Module):
         super().__init__()
         self.refine_radius, self.chunk_size = refine_radius, chunk_size
 
-    def window_radius(self, points1: torch.Tensor) -> int:
-        """The pixel window's half-side for an image-1 grid :math:`(R, C, 2)` (0: none)."""
+    def window_radius(self, stride: float) -> int:
+        """The pixel window's half-side for an image-1 grid of spacing ``stride`` pixels, its wider one (0: none)."""
         if self.refine_radius is None:
-            return 0 if float(grid_stride(points1).max()) <= GRID_STRIDE else 1
+            return 0 if stride <= GRID_STRIDE else 1
         return self.refine_radius
 
     def forward(
@@ -65,7 +65,7 @@ class SubpixelRefiner(nn.Module):
             before, after = (dots(flat0, index0, flat1, index1 + sign * step * inner) for sign in (-1, 1))
             shift.append(torch.where(inner, parabola_offset(before, similarity, after), 0.0))
         keypoints1 = keypoints1 + torch.stack(shift, -1) * stride
-        radius = self.window_radius(points1)
+        radius = self.window_radius(float(stride.max()))
         if radius == 0:
             return keypoints1
         return window_peaks(descriptor, maps1, flat0[index0], keypoints1, radius, self.chunk_size)

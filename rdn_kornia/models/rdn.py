@@ -88,12 +88,15 @@ class RDNMaps(NamedTuple):
             ``None``.
         image: the image :math:`(B, C, H, W)` as given (grey or RGB) when ``d_low`` is ``None``, to run FEN around
             points off the grid.
+        contrast: each image's contrast :math:`(B,)` (:func:`~rdn_kornia.checks.check_image`), from
+            :meth:`RDN.encode`'s input check; ``None`` in maps built otherwise.
     """
 
     d_low: torch.Tensor | None
     pooled: tuple[torch.Tensor, ...]
     lattice: torch.Tensor | None = None
     image: torch.Tensor | None = None
+    contrast: torch.Tensor | None = None
 
     @property
     def size(self) -> tuple[int, int]:
@@ -184,20 +187,23 @@ class RDN(nn.Module):
             dense: with ``lattice``, run FEN at every pixel even in eval mode (for many points off the grid, e.g.
                 refinement windows); without ``lattice`` FEN always does.
         """
-        self._check_image(image, name)
+        contrast = self._check_image(image, name)
         if not self.lattice or dense or self.training:
             d_low = self.fen(image)
-            return RDNMaps(d_low, _float32(self.hffm.pool(d_low)))
+            return RDNMaps(d_low, _float32(self.hffm.pool(d_low)), contrast=contrast)
         lattice = self.fen.lattice(image)
-        return RDNMaps(None, _float32(self.hffm.pool_lattice(lattice, *image.shape[-2:])), lattice, image)
+        pooled = _float32(self.hffm.pool_lattice(lattice, *image.shape[-2:]))
+        return RDNMaps(None, pooled, lattice, image, contrast)
 
-    def _check_image(self, image: torch.Tensor, name: str = "image") -> None:
-        check_image(image, name)
+    def _check_image(self, image: torch.Tensor, name: str = "image") -> torch.Tensor:
+        """:func:`~rdn_kornia.checks.check_image` and the lattice's smallest side; each image's contrast."""
+        contrast = check_image(image, name)
         if self.lattice and min(image.shape[-2:]) < 3:
             raise ValueError(
                 f"RDN(lattice=True) pools FEN at the stride-4 grid points (pixels 4 i + 2), and an image side under "
                 f"3 px has none: got {tuple(image.shape[-2:])}"
             )
+        return contrast
 
     def at_points(self, image: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         """Descriptors at sub-pixel points, without the dense map: ``describe(encode(image), points)``.

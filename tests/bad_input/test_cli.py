@@ -12,9 +12,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from rdn_kornia import apps
-from rdn_kornia.apps import available_memory, match_memory
+from rdn_kornia import RDNFeature, RDNMatcher, apps
+from rdn_kornia.apps import match_memory
 from rdn_kornia.cli import main
+from rdn_kornia.memory import available_memory
+
+#: the matcher that ``rdn-kornia match`` builds by default, whose memory the command estimates
+_COMMAND_MATCHER = RDNMatcher(RDNFeature.from_pretrained())
 
 
 @pytest.fixture
@@ -62,12 +66,15 @@ def test_a_stride_wider_than_the_image_names_the_stride_and_the_size(tmp_path, p
 
 
 def test_the_memory_estimate_counts_the_dense_map_and_shrinks_with_max_size():
-    side = 10_000
-    whole = match_memory((side, side), (side, side), None)
+    side, matcher = 10_000, RDNMatcher(RDNFeature.from_pretrained(bf16=False))
+    whole = match_memory((side, side), (side, side), None, matcher)
     assert whole >= 128 * 4 * side * side  # at least FEN's dense float32 map of image 1, the largest tensor
-    assert match_memory((side, side), (side, side), 1024) < whole / 20
-    assert match_memory((side, side), (side, side), None, network=False) < whole / 10  # the maps live on the GPU
-    assert match_memory((2 * side, side), (side, side), None) > whole
+    assert match_memory((side, side), (side, side), 1024, matcher) < whole / 20
+    assert match_memory((side, side), (side, side), None) < whole / 10  # no matcher on the CPU: the files alone
+    assert match_memory((2 * side, side), (side, side), None, matcher) > whole
+    # the matcher's own estimate, the one it refuses pairs by, is the part that is not the files'
+    files = match_memory((side, side), (side, side), None)
+    assert whole - files == matcher.peak_memory((side, side), (side, side))
     assert 2**20 <= available_memory()
 
 
@@ -76,7 +83,7 @@ def test_an_image_too_large_for_memory_is_refused_from_its_header(tmp_path, pair
     big = tmp_path / "big.png"
     Image.new("L", (20_000, 20_000)).save(big, compress_level=1)
     monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", None)  # a trusted file: PIL's own bomb check does not stop it
-    if match_memory((20_000, 20_000), (128, 96), None) <= available_memory():
+    if match_memory((20_000, 20_000), (128, 96), None, _COMMAND_MATCHER) <= available_memory():
         pytest.skip("this machine has the memory to match a 20000 x 20000 image")
 
     def decode(*args, **kwargs):
@@ -87,8 +94,8 @@ def test_an_image_too_large_for_memory_is_refused_from_its_header(tmp_path, pair
     line = _error(capsys)
     assert str(big) in line and "20000 x 20000 px" in line and "--max-size 0" in line and "GiB available" in line
     fitting = int(re.search(r"pass --max-size (\d+)", line).group(1))  # the advice holds
-    assert match_memory((20_000, 20_000), (128, 96), fitting) <= available_memory()
-    assert match_memory((20_000, 20_000), (128, 96), 2 * fitting) > available_memory()
+    assert match_memory((20_000, 20_000), (128, 96), fitting, _COMMAND_MATCHER) <= available_memory()
+    assert match_memory((20_000, 20_000), (128, 96), 2 * fitting, _COMMAND_MATCHER) > available_memory()
     assert not (tmp_path / "m.png").exists()
 
 
