@@ -87,8 +87,8 @@ def metrics(tmp_path: Path, version: int = 0) -> list[dict[str, str]]:
 
 
 def test_configs_share_the_cli_defaults_and_change_only_what_differs(tmp_path):
-    """Without an optimizer in the YAML the model gets Adam at 1e-3 and StepLR(10, 0.5); quickstart's one-line
-    ``lr_scheduler`` block changes the step only; checkpoints keep ``last.ckpt`` and the best ``val/precision``."""
+    """Without an optimizer or scheduler in the YAML the model gets Adam at 1e-3 and StepLR(10, 0.5), and an option
+    on the command line changes only what it names; checkpoints keep ``last.ckpt`` and the best ``val/precision``."""
     builtin = RDNLightningCLI(args=config_args(CONF / "rdn_builtin.yaml", tmp_path), run=False)
     assert builtin.model.hparams.optimizer["class_path"] == ADAM["class_path"]
     assert builtin.model.hparams.optimizer["init_args"]["lr"] == ADAM["init_args"]["lr"]
@@ -97,7 +97,10 @@ def test_configs_share_the_cli_defaults_and_change_only_what_differs(tmp_path):
     assert {key: schedule["init_args"][key] for key in STEP_LR["init_args"]} == STEP_LR["init_args"]
     quick = RDNLightningCLI(args=quickstart(tmp_path, "--optimizer=SGD", "--optimizer.lr=0.1")[1:], run=False)
     assert quick.model.hparams.optimizer["class_path"] == "torch.optim.SGD"
-    assert quick.model.hparams.lr_scheduler["init_args"]["step_size"] == 1
+    assert quick.model.hparams.optimizer["init_args"]["lr"] == 0.1
+    assert {key: quick.model.hparams.lr_scheduler["init_args"][key] for key in STEP_LR["init_args"]} == STEP_LR[
+        "init_args"
+    ]
     assert quick.model.hparams.loss_stride == quick.datamodule.hparams.loss_stride
     checkpoint = quick.trainer.checkpoint_callback
     assert checkpoint.save_last is True and checkpoint.monitor == "val/precision" and checkpoint.mode == "max"

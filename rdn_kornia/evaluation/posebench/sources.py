@@ -78,7 +78,7 @@ def scene_split(sources: dict, scene: str) -> str:
 
 
 def git_blob_id(data: bytes) -> str:
-    """Git's id of a file's content (SHA-1 of ``blob <size>\\0`` and the bytes), as ``git hash-object`` gives it.
+    r"""Git's id of a file's content (SHA-1 of ``blob <size>\0`` and the bytes), as ``git hash-object`` gives it.
 
     Example:
         >>> git_blob_id(b"hello\n")
