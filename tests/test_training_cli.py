@@ -217,7 +217,15 @@ def validation_precision(cli: RDNLightningCLI, checkpoint: Path, threshold: floa
 def test_fit_with_another_threshold_and_schedule_from_the_command_line(tmp_path):
     """``val/precision`` is the matching precision at the threshold asked for, the best checkpoint follows it, and
     the learning rate follows ``lr_scheduler``."""
-    main(quickstart(tmp_path, "--trainer.max_epochs=2", "--model.precision_threshold=5", "--lr_scheduler.gamma=0.1"))
+    main(
+        quickstart(
+            tmp_path,
+            "--trainer.max_epochs=2",
+            "--model.precision_threshold=5",
+            "--lr_scheduler.step_size=1",
+            "--lr_scheduler.gamma=0.1",
+        )
+    )
     rows = metrics(tmp_path)
     assert [float(r["lr-Adam"]) for r in rows if r.get("lr-Adam")] == pytest.approx([1e-3, 1e-4])
     logged = [float(r["val/precision"]) for r in rows if r.get("val/precision")]
