@@ -77,6 +77,7 @@ from bench_common import (
 from kornia.color import rgb_to_grayscale
 
 from rdn_kornia import FEN, DenseGridDetector, RDNFeature, sample_descriptors
+from rdn_kornia.cpu import compile_supported
 from rdn_kornia.feature import GRID_STRIDE, MAX_KEYPOINTS
 from rdn_kornia.memory import keep_freed_memory
 from rdn_kornia.weights import DEFAULT_WEIGHTS
@@ -284,13 +285,16 @@ def report_extraction(size: tuple[int, int], args: argparse.Namespace, missing: 
     shipped = [Case("rdn-shipped", height, width, weights=name) for name in args.weights]
     shipped += [Case("rdn-shipped", height, width, bf16=False)]
     shipped += [Case("rdn-shipped", height, width, keep_freed_memory=True)]
-    shipped += [Case("rdn-shipped", height, width, huge_pages=True), Case("rdn-shipped-compiled", height, width)]
+    shipped += [Case("rdn-shipped", height, width, huge_pages=True)]
+    shipped += [Case("rdn-shipped-compiled", height, width)] if compile_supported() else []
     rdn = [Case(method, height, width, mchan) for mchan in args.mchan for method in ("rdn-dense", "rdn-points")]
     xfeat = [] if missing["xfeat"] else [Case("xfeat", height, width, top_k=top_k) for top_k in args.xfeat_top_k]
     chosen = [method for method in args.baselines if method != "opencv-sift" or not missing["cv2"]]
     baselines = [Case(method, height, width) for method in chosen]
     rows = [measure(case, args.threads, args.repeats) for case in shipped + rdn + xfeat + baselines]
-    skipped = [(label, why) for label, why in (("XFeat", missing["xfeat"]), ("OpenCV SIFT", missing["cv2"])) if why]
+    refused = None if compile_supported() else "refused under this ATEN_CPU_CAPABILITY (rdn_kornia.cpu)"
+    pairs = (("RDN shipped, compile=True", refused), ("XFeat", missing["xfeat"]), ("OpenCV SIFT", missing["cv2"]))
+    skipped = [(label, why) for label, why in pairs if why]
     stride = DEFAULT_GRID.effective_stride(height, width)
     print(f"\n### Extraction at {height}x{width} ({grid_size(height, width)} grid keypoints, stride {stride})\n")
     print("\n".join(extraction_table(rows, rows[0], skipped)))

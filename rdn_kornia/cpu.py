@@ -12,7 +12,17 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["Bf16Unsupported", "bf16_kernels", "cpu_report", "native_bf16", "onednn_isa", "require_bf16_kernels"]
+__all__ = [
+    "Bf16Unsupported",
+    "CompileUnsupported",
+    "bf16_kernels",
+    "compile_supported",
+    "cpu_report",
+    "native_bf16",
+    "onednn_isa",
+    "require_bf16_kernels",
+    "require_compile_support",
+]
 
 #: the environment variables that restrict torch's CPU kernels to a lower instruction set
 RESTRICTIONS = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA")
@@ -20,6 +30,10 @@ RESTRICTIONS = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA")
 
 class Bf16Unsupported(ValueError):
     """``bf16=True`` on a CPU without oneDNN's bfloat16 convolutions."""
+
+
+class CompileUnsupported(ValueError):
+    """``compile=True`` where inductor's compiled FEN gives wrong descriptors (:func:`compile_supported`)."""
 
 
 def _restriction_allows_bf16() -> bool:
@@ -63,6 +77,26 @@ def require_bf16_kernels() -> None:
             "bf16=True (--bf16) needs a CPU with bfloat16 convolutions (AMX, AVX-512 BW/VL/DQ or AVX-NE-CONVERT), "
             f"and this one has {torch.backends.cpu.get_cpu_capability()}: leave bf16 unset (bfloat16 only where the "
             "CPU has it natively) or pass bf16=False (--no-bf16) for float32"
+        )
+
+
+def compile_supported() -> bool:
+    """Whether inductor's compiled FEN (``compile=True``) computes correct descriptors here: not where
+    ``ATEN_CPU_CAPABILITY`` restricts ATen below an AVX-512 CPU's AVX-512, where torch 2.13's compiled FEN returns
+    zeros (a test)."""
+    return not (_hardware_isa() in ("AMX", "AVX-512") and torch.backends.cpu.get_cpu_capability() != "AVX512")
+
+
+def require_compile_support() -> None:
+    """Refuse ``compile=True`` where :func:`compile_supported` is false.
+
+    Raises:
+        CompileUnsupported: names the restriction and what runs instead.
+    """
+    if not compile_supported():
+        raise CompileUnsupported(
+            f"compile=True under ATEN_CPU_CAPABILITY={os.environ.get('ATEN_CPU_CAPABILITY', '')} on this AVX-512 CPU "
+            "gives wrong descriptors with torch's inductor: unset ATEN_CPU_CAPABILITY, or leave compile=False (eager)"
         )
 
 

@@ -7,7 +7,8 @@ import rdn_kornia.cpu
 import rdn_kornia.feature
 from rdn_kornia import RDNFeature
 from rdn_kornia.cli import main
-from rdn_kornia.cpu import Bf16Unsupported, bf16_kernels, cpu_report, onednn_isa
+from rdn_kornia.cpu import Bf16Unsupported, CompileUnsupported, bf16_kernels, compile_supported, cpu_report, onednn_isa
+from rdn_kornia.models import RDN, optimize_for_inference
 
 
 @pytest.fixture
@@ -53,6 +54,26 @@ def test_the_command_line_refuses_bf16_in_one_line(monkeypatch, tmp_path, capsys
 def test_on_this_cpu_without_bf16_kernels_bf16_true_is_refused_for_real(image):
     with pytest.raises(Bf16Unsupported, match=torch.backends.cpu.get_cpu_capability()):
         RDNFeature.from_pretrained(bf16=True)(image)
+
+
+def test_compile_is_refused_where_aten_is_restricted_below_the_cpu_s_avx512(monkeypatch):
+    monkeypatch.setattr(rdn_kornia.cpu, "_hardware_isa", lambda: "AVX-512")
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX2")
+    monkeypatch.setenv("ATEN_CPU_CAPABILITY", "avx2")
+    with pytest.raises(CompileUnsupported, match=r"ATEN_CPU_CAPABILITY=avx2 .*compile=False"):
+        optimize_for_inference(RDN(mchan=1), compile=True)
+    optimize_for_inference(RDN(mchan=1))  # eager runs
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
+    assert compile_supported()
+    monkeypatch.setattr(rdn_kornia.cpu, "_hardware_isa", lambda: "AVX2")
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX2")
+    assert compile_supported()  # an AVX2 CPU compiles at its own capability
+
+
+@pytest.mark.skipif(compile_supported(), reason="inductor compiles here: the refusal is faked above")
+def test_under_a_real_restriction_compile_is_refused():
+    with pytest.raises(CompileUnsupported):
+        RDNFeature.from_pretrained(compile=True)
 
 
 def test_the_cpu_report_names_the_kernels_in_use():

@@ -8,6 +8,7 @@ import copy
 import torch
 from torch import nn
 
+from ..cpu import require_compile_support
 from .fen import FEN, ConvReLU
 
 __all__ = ["fold_batch_norm", "fuse_conv_relu", "optimize_for_inference"]
@@ -77,8 +78,13 @@ def optimize_for_inference(module: nn.Module, compile: bool = False) -> nn.Modul
         compile: also compile every FEN with ``torch.compile`` and inductor's weight freezing (fused
             convolution epilogues, prepacked weights). Each new image size compiles once (seconds; a C++ compiler
             is needed); worth it when many images of few sizes follow. Takes effect under ``torch.no_grad()`` or
-            ``torch.inference_mode()``.
+            ``torch.inference_mode()``. Refused where :func:`~rdn_kornia.cpu.compile_supported` is false.
+
+    Raises:
+        CompileUnsupported: ``compile=True`` where inductor's compiled FEN gives wrong descriptors.
     """
+    if compile:
+        require_compile_support()
     optimized = fold_batch_norm(copy.deepcopy(module).eval()).to(memory_format=torch.channels_last)
     if compile:  # inductor fuses each convolution and its ReLU itself, from plain convolutions
         for fen in [m for m in optimized.modules() if isinstance(m, FEN)]:

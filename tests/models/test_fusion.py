@@ -9,7 +9,7 @@ from torch._dynamo.utils import counters
 from rdn_kornia.geometry import grid_points
 from rdn_kornia.models import RDN, ConvReLU, fold_batch_norm, fuse_conv_relu, optimize_for_inference
 
-from ..markers import needs_bf16
+from ..markers import needs_bf16, needs_compile
 
 #: the dtypes the fused convolutions compute in: float32 everywhere, bfloat16 where the CPU has its kernels
 DTYPES = [torch.float32, pytest.param(torch.bfloat16, marks=needs_bf16)]
@@ -53,6 +53,7 @@ def test_fold_batch_norm_changes_the_output_if_statistics_are_ignored():
     assert not torch.allclose(folded, reference, atol=1e-3)
 
 
+@needs_compile
 @pytest.mark.parametrize("lattice", [False, True])
 def test_compiled_network_gives_the_same_descriptors(lattice):
     rdn = trained_like(RDN(mchan=1, lattice=lattice))
@@ -86,6 +87,11 @@ def test_each_relu_is_fused_with_its_convolution_and_the_parameters_stay():
     assert len(fused) == 6 + 4 + 1  # FEN's ReLU layers, HFFM's four branches and its fusion's first layer
     assert not any(isinstance(m, torch.nn.ReLU) for m in optimized.modules())
     assert optimized.state_dict().keys() == fold_batch_norm(copy.deepcopy(rdn)).state_dict().keys()
+
+
+@needs_compile
+def test_a_compiled_network_leaves_the_fusion_to_inductor():
+    rdn = trained_like(RDN(mchan=1))
     assert not any(isinstance(m, ConvReLU) for m in optimize_for_inference(rdn, compile=True).modules())
 
 
