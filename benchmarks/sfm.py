@@ -24,9 +24,10 @@ from bench_common import cpu_name, write_json
 FIELDS = ("registered_images", "points3D", "mean_track_length", "mean_reprojection_error")
 
 
-def run_once(images: Path, output: Path, features: str) -> dict:
-    """One ``rdn-kornia sfm`` run; its ``summary.json``."""
+def run_once(images: Path, output: Path, features: str, options: list[str]) -> dict:
+    """One ``rdn-kornia sfm`` run (with ``options``); its ``summary.json``."""
     command = ["rdn-kornia", "sfm", "--image-dir", str(images), "--output", str(output), "--features", features]
+    command += options
     result = subprocess.run([*command, "--no-progress"], capture_output=True, text=True)
     if not (output / "summary.json").is_file():
         raise RuntimeError(f"{' '.join(command)} failed ({result.returncode}):\n{result.stderr[-2000:]}")
@@ -51,6 +52,7 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=3, help="runs per scene and features (default 3)")
     parser.add_argument("--output", type=Path, default=Path("out/sfm"), help="runs go to OUTPUT/<scene>/<features>-N")
     parser.add_argument("--json", type=Path, help="also write every run's summary here")
+    parser.add_argument("--merge-cell", type=float, nargs="+", default=[None], help="rdn: these --merge-cell values")
     args = parser.parse_args()
     names = args.names or sorted(
         folder.name
@@ -65,15 +67,25 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     record = {"cpu": cpu_name(), "runs": {}}
     for name in names:
-        for features in args.features:
+        variants = [
+            (features, cell)
+            for features in args.features
+            for cell in (args.merge_cell if features == "rdn" else [None])
+        ]
+        for features, cell in variants:
+            label = features if cell is None else f"{features}, --merge-cell {cell:g}"
+            options = [] if cell is None else ["--merge-cell", str(cell)]
+            folder = features if cell is None else f"{features}-cell{cell:g}"
             summaries = [
-                run_once(args.scenes / name / "sfm" / "images", args.output / name / f"{features}-{run}", features)
+                run_once(
+                    args.scenes / name / "sfm" / "images", args.output / name / f"{folder}-{run}", features, options
+                )
                 for run in range(args.runs)
             ]
-            record["runs"][f"{name}/{features}"] = summaries
+            record["runs"][f"{name}/{label}"] = summaries
             medians = row(summaries)
             print(
-                f"| {name} | {features} | {medians['registered_images']:.0f}/{medians['images']} | "
+                f"| {name} | {label} | {medians['registered_images']:.0f}/{medians['images']} | "
                 f"{medians['points3D']:,.0f} | {medians['mean_track_length']:.2f} | "
                 f"{medians['mean_reprojection_error']:.2f} | {medians['seconds']:.1f} |",
                 flush=True,

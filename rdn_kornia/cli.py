@@ -470,7 +470,7 @@ def _corpus(args: argparse.Namespace) -> int:
 
 
 def _sfm_arguments(parser: argparse.ArgumentParser) -> None:
-    from .sfm import CAMERA_MODES, DEFAULT_MAX_EXHAUSTIVE
+    from .sfm import CAMERA_MODES, DEFAULT_MAX_EXHAUSTIVE, DEFAULT_MERGE_CELL
 
     parser.add_argument("--image-dir", type=Path, required=True, help="image folder, searched recursively")
     parser.add_argument("--output", type=Path, required=True, help="a new folder (a non-empty one is refused)")
@@ -491,9 +491,9 @@ def _sfm_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--merge-cell",
         type=float,
-        default=1.0,
+        default=DEFAULT_MERGE_CELL,
         help="rdn: merge an image's matched points within one cell of this side, in pixels of the resized image "
-        "(default 1.0)",
+        f"(default {DEFAULT_MERGE_CELL:g})",
     )
     parser.add_argument("--camera-mode", choices=CAMERA_MODES, default="auto", help="cameras shared (default auto)")
     FeatureOptions.add_arguments(parser, max_size=1024)

@@ -27,12 +27,21 @@ from .colmap import (
     write_database,
 )
 from .correspondences import Correspondences, dense_correspondences, sparse_correspondences
-from .reconstruct import DEFAULT_MAX_EXHAUSTIVE, STAGES, exhaustive_pairs, read_pairs, reconstruct, summary_lines
+from .reconstruct import (
+    DEFAULT_MAX_EXHAUSTIVE,
+    DEFAULT_MERGE_CELL,
+    STAGES,
+    exhaustive_pairs,
+    read_pairs,
+    reconstruct,
+    summary_lines,
+)
 from .tracks import merge_keypoints, merge_matches, unique_matches
 
 __all__ = [
     "CAMERA_MODES",
     "DEFAULT_MAX_EXHAUSTIVE",
+    "DEFAULT_MERGE_CELL",
     "STAGES",
     "Correspondences",
     "colmap_log_level",

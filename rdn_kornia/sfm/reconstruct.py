@@ -22,6 +22,9 @@ __all__ = ["DEFAULT_MAX_EXHAUSTIVE", "STAGES", "exhaustive_pairs", "read_pairs",
 
 #: without a pairs file, image sets up to this size are matched exhaustively (all N (N - 1) / 2 pairs)
 DEFAULT_MAX_EXHAUSTIVE = 50
+#: RDN's matched points of an image within one cell of this side (pixels of the resized image) become one keypoint,
+#: so that tracks chain (chosen on the pose benchmark's validation scenes: docs/posebench.md)
+DEFAULT_MERGE_CELL = 2.0
 #: the timed stages, in the order they run (``seconds`` of the summary; ``total`` is the whole run)
 STAGES: tuple[str, ...] = ("features", "matches", "import", "verification", "mapping")
 
@@ -77,7 +80,7 @@ def reconstruct(
     pairs: str | Path | None = None,
     max_exhaustive: int = DEFAULT_MAX_EXHAUSTIVE,
     max_size: int | None = 1024,
-    merge_cell: float = 1.0,
+    merge_cell: float = DEFAULT_MERGE_CELL,
     camera_mode: str = "auto",
     num_threads: int = -1,
     seed: int = 0,

@@ -56,6 +56,8 @@ SIFT = "sift"
 _SETTINGS = "posebench.json"
 _LISTING = "megadepth_test_1500.txt"
 _JPEG_QUALITY = 95
+#: RDN's merge cell in the ground truth's pool (pixels), as it was built
+_MERGE_CELL = 1.0
 
 
 def _objects(items: Sequence[Any]) -> np.ndarray:
@@ -93,7 +95,7 @@ def _member_correspondences(
     paths = [image_dir / name for name in names]
     if isinstance(matcher, LocalFeatureMatcher):
         return sparse_correspondences(matcher, paths, pairs, max_size, progress)
-    return dense_correspondences(matcher, paths, pairs, max_size, 1.0, progress)
+    return dense_correspondences(matcher, paths, pairs, max_size, _MERGE_CELL, progress)
 
 
 def _observations_by_member(model: pycolmap.Reconstruction, offsets: list[np.ndarray], pool: Sequence[str]) -> dict:
