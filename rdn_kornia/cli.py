@@ -507,19 +507,25 @@ def _sfm_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
-def _sfm(args: argparse.Namespace) -> int:
+def _sfm_matcher(features: str, options: FeatureOptions, args: argparse.Namespace) -> tuple[torch.nn.Module, dict]:
+    """The matcher of ``features`` as the SfM commands run it, and its settings: ``"rdn"``, RDNMatcher; ``"xfeat"``,
+    XFeat's features matched by ``--matcher`` / ``--threshold``."""
     from kornia.feature import LocalFeatureMatcher
 
+    if features == "rdn":
+        matcher = _pair_matcher(options.build(), args)
+        return matcher, {"weights": options.weights_label, **matcher.settings}
+    matcher = LocalFeatureMatcher(options.build("xfeat"), descriptor_matcher(args.matcher, args.threshold))
+    coarse = {"mode": args.matcher, "threshold": matcher.matcher.th}
+    return matcher, {"max_keypoints": options.max_keypoints, "matcher": coarse}
+
+
+def _sfm(args: argparse.Namespace) -> int:
     from .sfm import colmap_log_level, reconstruct
 
     options = FeatureOptions.from_args(args)
-    if args.features == "rdn":
-        matcher = _pair_matcher(options.build(), args)
-        settings = {"features": "rdn", "weights": options.weights_label, **matcher.settings}
-    else:
-        matcher = LocalFeatureMatcher(options.build("xfeat"), descriptor_matcher(args.matcher, args.threshold))
-        coarse = {"mode": args.matcher, "threshold": matcher.matcher.th}
-        settings = {"features": "xfeat", "max_keypoints": options.max_keypoints, "matcher": coarse}
+    matcher, settings = _sfm_matcher(args.features, options, args)
+    settings = {"features": args.features, **settings}
     with colmap_log_level("INFO" if args.colmap_log else "WARNING"):
         summary = reconstruct(
             args.image_dir,
@@ -577,23 +583,13 @@ def _posebench_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _posebench(args: argparse.Namespace) -> int:
-    from kornia.feature import LocalFeatureMatcher
-
     from .evaluation.posebench import SIFT, build_posebench
     from .sfm import colmap_log_level
 
     options = FeatureOptions.from_args(args)
     members, settings = {SIFT: None}, {SIFT: "COLMAP's SIFT, exhaustive matching"}
-    if "xfeat" in {*args.pool, *args.check}:
-        members["xfeat"] = LocalFeatureMatcher(options.build("xfeat"), descriptor_matcher(args.matcher, args.threshold))
-        settings["xfeat"] = {
-            "max_keypoints": options.max_keypoints,
-            "matcher": args.matcher,
-            "threshold": args.threshold,
-        }
-    if "rdn" in {*args.pool, *args.check}:
-        members["rdn"] = _pair_matcher(options.build(), args)
-        settings["rdn"] = {"weights": options.weights_label, **members["rdn"].settings}
+    for features in dict.fromkeys(name for name in (*args.pool, *args.check) if name != SIFT):
+        members[features], settings[features] = _sfm_matcher(features, options, args)
     with colmap_log_level("WARNING"):
         report = build_posebench(
             args.output,
