@@ -56,7 +56,27 @@ def corpus_fixture(root: Path) -> list[str]:
     return [f"--data.init_args.image_dir={root}"]
 
 
+def mixed_fixture(config: Path, tmp_path: Path) -> Path:
+    """``config`` (a mix of rendered scenes and homographies) written again with its sources at the fixtures: the
+    mix's sources are one option, which the command line cannot change in part."""
+    settings = yaml.safe_load(config.read_text())
+    for source in settings["data"]["init_args"]["sources"]:
+        if source["class_path"].endswith("MegaDepthDataModule"):
+            megadepth = dict(arg.lstrip("-").split("=", 1) for arg in megadepth_fixture(tmp_path / "megadepth"))
+            source["init_args"].update({key.split(".")[-1]: yaml.safe_load(value) for key, value in megadepth.items()})
+        else:
+            source["init_args"]["image_dir"] = corpus_fixture(tmp_path / "corpus")[0].split("=", 1)[1]
+    path = tmp_path / config.name
+    path.write_text(yaml.safe_dump(settings))
+    return path
+
+
 def config_args(config: Path, tmp_path: Path) -> list[str]:
+    """The arguments that run ``config`` on the fixture data (the first two are ``--config`` and its path)."""
+    if "sources" in yaml.safe_load(config.read_text())["data"]["init_args"]:
+        tiny = [arg for arg in TINY if not arg.startswith("--data.")]  # the crop size is the sources' own
+        return ["--config", str(mixed_fixture(config, tmp_path)), f"--trainer.default_root_dir={tmp_path / 'run'}",
+                *tiny, f"--model.mchan={yaml.safe_load(config.read_text())['model']['mchan']}"]  # fmt: skip
     args = ["--config", str(config), f"--trainer.default_root_dir={tmp_path / 'run'}", *TINY]
     model = yaml.safe_load(config.read_text()).get("model", {})
     if model.get("init_weights"):  # the width of the weights it starts from (or a multiple), not the tiny one
@@ -148,8 +168,12 @@ def check_settings_land(cli: RDNLightningCLI, settings: dict, name: str) -> None
     for key, value in data["init_args"].items():
         assert cli.datamodule.hparams[key] == value, f"{name}: data.init_args.{key}"
     cli.datamodule.setup("fit")
-    crop = data["init_args"]["crop_size"]
+    sources = data["init_args"].get("sources", [data])
+    crop = sources[0]["init_args"]["crop_size"]
     assert cli.datamodule.val_set[0]["image0"].shape == (3, crop, crop), f"{name}: data.init_args.crop_size"
+    for source, dataset in zip(sources, getattr(cli.datamodule.val_set, "datasets", [cli.datamodule.val_set])):
+        kind = source["class_path"].rsplit(".", 1)[-1].replace("DataModule", "PairDataset")
+        assert type(dataset).__name__ == kind, f"{name}: {kind}"
     for group in ("optimizer", "lr_scheduler"):
         for key, value in settings.get(group, {}).get("init_args", {}).items():
             assert cli.model.hparams[group]["init_args"][key] == value, f"{name}: {group}.{key}"
@@ -167,6 +191,7 @@ def test_every_config_runs_fast_dev_run(config, tmp_path, monkeypatch):
     with finite losses."""
     args = [*config_args(config, tmp_path), "--trainer.fast_dev_run=true"]
     at_its_sizes = [arg for arg in args if arg not in TINY and "fast_dev_run" not in arg]  # fixture data only
+    config = Path(args[1])
     settings = settings_of(config, at_its_sizes)
     untrained = RDNLightningCLI(args=at_its_sizes, run=False)
     check_settings_land(untrained, settings, config.name)

@@ -23,6 +23,7 @@ __all__ = [
     "HomographyPairDataset",
     "MegaDepthDataModule",
     "MegaDepthPairDataset",
+    "MixedDataModule",
     "builtin_images",
     "depth_correspondences",
     "homography_correspondences",
@@ -38,7 +39,7 @@ __all__ = [
 ]
 
 # the data modules need Lightning (the "train" extra): imported on first use, so evaluation and the demo do not
-_LIGHTNING = {"EpochSampler", "HomographyDataModule", "MegaDepthDataModule"}
+_LIGHTNING = {"EpochSampler", "HomographyDataModule", "MegaDepthDataModule", "MixedDataModule"}
 
 
 def __getattr__(name: str) -> object:

@@ -1,4 +1,5 @@
-"""Lightning data modules for the two training sources: homography pairs from photos, and MegaDepth.
+"""Lightning data modules for the training sources: homography pairs from photos, MegaDepth (or scenes rendered in
+its layout, :mod:`rdn_kornia.data.parallax`), and a mix of several.
 
 Redrawing training pairs every epoch: both datasets draw all randomness from ``(seed, epoch, index)``, and the
 training loader's sampler is an :class:`EpochSampler`, whose ``set_epoch`` (which Lightning calls on the train
@@ -12,21 +13,24 @@ every validation.
 
 from __future__ import annotations
 
+import inspect
 import math
 from pathlib import Path
 
 import lightning
-import numpy as np
 import torch.distributed
-from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSampler
 
 from ..image import image_size
 from .builtin import builtin_images
 from .corpus import corpus_images, is_corpus
-from .homography import HomographyPairDataset, list_images
+from .homography import HomographyPairDataset, list_images, split_evenly
 from .megadepth import MegaDepthPairDataset
 
-__all__ = ["EpochSampler", "HomographyDataModule", "MegaDepthDataModule"]
+__all__ = ["EpochSampler", "HomographyDataModule", "MegaDepthDataModule", "MixedDataModule"]
+
+#: what the training step reads from a sample; a mix keeps only these, so that its sources batch together
+PAIR_KEYS = ("image0", "image1", "points0", "points1", "valid")
 
 
 class EpochSampler(DistributedSampler):
@@ -55,23 +59,6 @@ class EpochSampler(DistributedSampler):
     def set_epoch(self, epoch: int) -> None:
         super().set_epoch(epoch)
         self.dataset.set_epoch(epoch)
-
-
-def _split_evenly(paths: list, val_fraction: float, folder: str) -> tuple[list, list]:
-    """Disjoint (train, val) lists: ``val_fraction`` of ``paths``, evenly spaced over the sorted list, validate.
-
-    The split depends only on the file list, not on any seed, so runs with different seeds never validate on an
-    image that another run trained on; even spacing spreads validation over the subfolders.
-    """
-    if len(paths) < 2:
-        raise ValueError(
-            f"{folder} holds {len(paths)} image: need at least 2 images to split into train and validation"
-        )
-    count = min(len(paths) - 1, max(1, round(val_fraction * len(paths))))
-    val_index = set(np.linspace(0, len(paths) - 1, count).round().astype(int).tolist())
-    train = [path for index, path in enumerate(paths) if index not in val_index]
-    val = [path for index, path in enumerate(paths) if index in val_index]
-    return train, val
 
 
 def _check_at_least(**options: tuple[float, float]) -> None:
@@ -197,7 +184,7 @@ class HomographyDataModule(_PairDataModule):
         else:
             paths = corpus_images(hp.image_dir) if is_corpus(hp.image_dir) else list_images(hp.image_dir)
             _check_images(paths)
-            train_images, val_images = _split_evenly(paths, hp.val_fraction, hp.image_dir)
+            train_images, val_images = split_evenly(paths, hp.val_fraction, hp.image_dir)
 
         def dataset(images: list, pairs: int) -> HomographyPairDataset:
             return HomographyPairDataset(
@@ -285,3 +272,86 @@ class MegaDepthDataModule(_PairDataModule):
             )
 
         return dataset(hp.train_scenes, hp.pairs_per_scene), dataset(hp.val_scenes, hp.val_pairs_per_scene)
+
+
+class _ConcatPairs(ConcatDataset):
+    """Datasets one after the other, every sample cut to :data:`PAIR_KEYS`, ``set_epoch`` passed to each."""
+
+    def set_epoch(self, epoch: int) -> None:
+        for dataset in self.datasets:
+            dataset.set_epoch(epoch)
+
+    def __getitem__(self, index: int) -> dict:
+        sample = super().__getitem__(index)
+        return {key: sample[key] for key in PAIR_KEYS}
+
+
+class MixedDataModule(_PairDataModule):
+    """The pairs of several data modules in one stream, for example rendered 3D scenes and homographies of photos.
+
+    Each source keeps its own pairs per epoch (the mix is their ratio) and its own validation pairs; batches are
+    drawn across all of them. The sources' own ``batch_size`` and ``num_workers`` are not used.
+
+    The sources are given as ``{"class_path": ..., "init_args": {...}}`` and built at :meth:`setup`, not by the
+    training CLI: a data module built while LightningCLI builds the mix would record the mix's hyperparameters as
+    its own.
+
+    Args:
+        sources: the data modules' classes and arguments (:class:`HomographyDataModule`,
+            :class:`MegaDepthDataModule`), all with the same ``crop_size``, and with ``loss_stride``, so that their
+            samples stack.
+        loss_stride: the spacing of the anchor grid (the training CLI links it to the model's).
+        batch_size: pairs per batch.
+        num_workers: data loader worker processes.
+        seed: the seed of the training order.
+
+    Raises:
+        ValueError: no sources, a source that is not one of this module's data modules, sources whose crop sizes
+            differ, or one whose anchor stride is not ``loss_stride``.
+    """
+
+    def __init__(
+        self,
+        sources: list[dict],
+        loss_stride: int = 8,
+        batch_size: int = 1,
+        num_workers: int = 0,
+        seed: int = 0,
+    ) -> None:
+        if not sources:
+            raise ValueError("MixedDataModule needs at least one source")
+        arguments = [_source_arguments(source, index) for index, source in enumerate(sources)]
+        crops = sorted({bound["crop_size"] for _, bound in arguments})
+        if len(crops) > 1:
+            raise ValueError(f"the sources' crop_size differ: {crops}; their samples must be the same size")
+        strides = [bound["loss_stride"] for _, bound in arguments]
+        if any(stride != loss_stride for stride in strides):
+            raise ValueError(
+                f"the sources' loss_stride {strides} must all be the mix's (and the model's) {loss_stride}"
+            )
+        super().__init__(crops[0], loss_stride, batch_size, num_workers, seed)
+        self.save_hyperparameters()
+        self._arguments = arguments
+
+    def datasets(self) -> tuple[Dataset, Dataset]:
+        pairs = [data_class(**bound).datasets() for data_class, bound in self._arguments]
+        return _ConcatPairs([train for train, _ in pairs]), _ConcatPairs([val for _, val in pairs])
+
+
+_SOURCES = {"HomographyDataModule": HomographyDataModule, "MegaDepthDataModule": MegaDepthDataModule}
+
+
+def _source_arguments(source: dict, index: int) -> tuple[type, dict]:
+    """The data module class that ``{"class_path": ..., "init_args": {...}}`` names and all its arguments, the
+    defaults filled in; errors name ``sources[index]``."""
+    if not isinstance(source, dict) or not isinstance(source.get("class_path"), str):
+        raise ValueError(f"sources[{index}] must be {{'class_path': ..., 'init_args': {{...}}}}, got {source!r}")
+    name = source["class_path"].rsplit(".", 1)[-1]
+    if name not in _SOURCES or source["class_path"] not in (name, f"rdn_kornia.data.{name}", f"{__name__}.{name}"):
+        raise ValueError(f"sources[{index}]: {source['class_path']} is not one of {sorted(_SOURCES)}")
+    try:
+        bound = inspect.signature(_SOURCES[name]).bind(**source.get("init_args", {}))
+    except TypeError as error:
+        raise ValueError(f"sources[{index}] ({name}): {error}") from error
+    bound.apply_defaults()
+    return _SOURCES[name], dict(bound.arguments)

@@ -33,6 +33,7 @@ __all__ = [
     "random_homography",
     "sample_homography_pair",
     "seeded_generator",
+    "split_evenly",
 ]
 
 
@@ -333,3 +334,20 @@ class HomographyPairDataset(Dataset):
             "valid": valid,
             "H_0to1": H_0to1,
         }
+
+
+def split_evenly(paths: list, val_fraction: float, folder: str) -> tuple[list, list]:
+    """Disjoint (train, val) lists: ``val_fraction`` of ``paths``, evenly spaced over the sorted list, validate.
+
+    The split depends only on the file list, not on any seed, so runs with different seeds never validate on an
+    image that another run trained on; even spacing spreads validation over the subfolders.
+    """
+    if len(paths) < 2:
+        raise ValueError(
+            f"{folder} holds {len(paths)} image: need at least 2 images to split into train and validation"
+        )
+    count = min(len(paths) - 1, max(1, round(val_fraction * len(paths))))
+    val_index = set(np.linspace(0, len(paths) - 1, count).round().astype(int).tolist())
+    train = [path for index, path in enumerate(paths) if index not in val_index]
+    val = [path for index, path in enumerate(paths) if index in val_index]
+    return train, val

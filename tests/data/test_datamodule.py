@@ -6,8 +6,9 @@ import lightning
 import pytest
 import torch
 
-from rdn_kornia.data.datamodule import EpochSampler, HomographyDataModule, MegaDepthDataModule
-from rdn_kornia.data.homography import list_images
+from rdn_kornia.data.datamodule import EpochSampler, HomographyDataModule, MegaDepthDataModule, MixedDataModule
+from rdn_kornia.data.homography import HomographyPairDataset, list_images
+from rdn_kornia.data.megadepth import MegaDepthPairDataset
 
 CROP, STRIDE, BATCH = 64, 8, 2
 ANCHORS = (CROP // STRIDE) ** 2
@@ -122,3 +123,46 @@ def test_megadepth_batches(plane_scene, tmp_path) -> None:
     sampler = datamodule.train_dataloader().sampler
     sampler.set_epoch(3)
     assert datamodule.train_set.epoch == 3
+
+
+def mixed_sources(plane_scene, crop: int = CROP, stride: int = STRIDE) -> list[dict]:
+    megadepth = {"root": str(plane_scene.root), "train_scenes": [plane_scene.name], "val_scenes": [plane_scene.name],
+                 "crop_size": crop, "loss_stride": stride, "pairs_per_scene": 3, "val_pairs_per_scene": 1}  # fmt: skip
+    homography = {"crop_size": crop, "loss_stride": stride, "train_pairs": 5, "val_pairs": 2}
+    return [
+        {"class_path": "rdn_kornia.data.MegaDepthDataModule", "init_args": megadepth},
+        {"class_path": "rdn_kornia.data.HomographyDataModule", "init_args": homography},
+    ]
+
+
+def test_a_mix_batches_its_sources_together_and_redraws_each(plane_scene) -> None:
+    """The mix holds each source's pairs (its ratio), batches samples of both kinds together (the homography's extra
+    key dropped), and passes every epoch on to each source."""
+    datamodule = MixedDataModule(mixed_sources(plane_scene), loss_stride=STRIDE, batch_size=BATCH)
+    datamodule.setup("fit")
+    assert len(datamodule.train_set) == 3 + 5 and len(datamodule.val_set) == 1 + 2
+    megadepth, homography = datamodule.train_set.datasets
+    assert isinstance(megadepth, MegaDepthPairDataset) and isinstance(homography, HomographyPairDataset)
+    mixed = datamodule.train_set[2], datamodule.train_set[3]
+    assert torch.equal(mixed[0]["image0"], megadepth[2]["image0"]) and torch.equal(
+        mixed[1]["image0"], homography[0]["image0"]
+    )
+    batch = next(iter(torch.utils.data.DataLoader(datamodule.train_set, batch_size=BATCH, sampler=[2, 3])))
+    check_batch(batch, homography=False)
+    datamodule.train_dataloader().sampler.set_epoch(4)
+    assert megadepth.epoch == homography.epoch == 4
+
+
+def test_a_mix_refuses_sources_that_do_not_stack(plane_scene) -> None:
+    sources = mixed_sources(plane_scene)
+    sources[1]["init_args"]["crop_size"] = 2 * CROP
+    with pytest.raises(ValueError, match="crop_size differ"):
+        MixedDataModule(sources, loss_stride=STRIDE)
+    with pytest.raises(ValueError, match="loss_stride"):
+        MixedDataModule(mixed_sources(plane_scene), loss_stride=2 * STRIDE)
+    with pytest.raises(ValueError, match=r"sources\[1\].*not one of"):
+        MixedDataModule([mixed_sources(plane_scene)[0], {"class_path": "os.system", "init_args": {}}])
+    with pytest.raises(ValueError, match=r"sources\[0\] \(HomographyDataModule\).*crop"):
+        MixedDataModule([{"class_path": "HomographyDataModule", "init_args": {"crop": 3}}])
+    with pytest.raises(ValueError, match="at least one source"):
+        MixedDataModule([])
