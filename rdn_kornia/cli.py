@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import typing
 from collections.abc import Callable, Sequence
@@ -60,6 +61,13 @@ def _size(text: str) -> int:
     value = int(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be >= 0 (0 keeps images whole), got {text}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    value = float(text)
+    if not 0 < value < 1:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {text}")
     return value
 
 
@@ -486,24 +494,30 @@ def _render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--photos", type=Path, required=True, help="a built corpus (its train photos) or a photo folder"
     )
-    parser.add_argument("--scenes", type=_positive, default=240, help="training scenes")
-    parser.add_argument("--val-scenes", type=int, default=16, help="validation scenes (held-out photos)")
+    parser.add_argument("--scenes", type=_positive, default=200, help="training scenes")
+    parser.add_argument("--val-scenes", type=_positive, default=16, help="validation scenes (held-out photos)")
     parser.add_argument("--views", type=_positive, default=6, help="cameras per scene")
     parser.add_argument("--size", type=_image_size, default=(384, 512), metavar="HxW", help="rendered image size")
-    parser.add_argument("--val-fraction", type=float, default=0.2, help="share of the photos that texture validation")
+    parser.add_argument(
+        "--val-fraction", type=_fraction,
+        help="share of the photos that texture validation (default: HomographyDataModule's, 0.2, so that a mix "
+        "validates on photos neither source trains on)",
+    )  # fmt: skip
     parser.add_argument("--seed", type=int, default=0, help="seed of every scene and camera")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def _render(args: argparse.Namespace) -> int:
+    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")  # before pyrender imports OpenGL
     from tqdm import tqdm
 
     from .data.corpus import corpus_images, is_corpus
-    from .data.homography import list_images, split_evenly
+    from .data.homography import VAL_FRACTION, list_images, split_evenly
     from .data.parallax import render_parallax_dataset
 
     photos = corpus_images(args.photos) if is_corpus(args.photos) else list_images(args.photos)
-    train, val = split_evenly(photos, args.val_fraction, str(args.photos))
+    fraction = VAL_FRACTION if args.val_fraction is None else args.val_fraction
+    train, val = split_evenly(photos, fraction, str(args.photos))
     with tqdm(total=args.scenes + args.val_scenes, desc="scenes", unit="scene", disable=args.no_progress) as bar:
         root = render_parallax_dataset(
             args.output, train, val, args.scenes, args.val_scenes, args.views, args.size, args.seed,

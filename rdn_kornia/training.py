@@ -31,7 +31,7 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from lightning.pytorch.utilities.rank_zero import rank_zero_info
 
-from .data.datamodule import HomographyDataModule, MegaDepthDataModule
+from .data.datamodule import PairDataModule
 from .evaluation.metrics import MatchingPrecision
 from .files import atomic_output
 from .geometry import grid_points
@@ -487,11 +487,11 @@ class RDNLightningCLI(LightningCLI):
         """Refuse a crop smaller than HFFM's largest cell, a new fit over an earlier run, ``--ckpt_path last``
         with nothing to resume, and (for this package's data modules) a data folder or image that cannot be read."""
         with _bad_input():
-            crop_size = getattr(self.datamodule, "hparams", {}).get("crop_size")
+            crop_size = getattr(self.datamodule, "crop_size", None)
             largest_cell = max(self.model.hparams.pool_sizes)
             if crop_size is not None and crop_size < largest_cell:
                 raise ValueError(
-                    f"--data.init_args.crop_size {crop_size} is smaller than the largest pooling cell "
+                    f"the data's crop_size {crop_size} is smaller than the largest pooling cell "
                     f"(--model.pool_sizes {list(self.model.hparams.pool_sizes)}): give a crop of at least "
                     f"{largest_cell} px or smaller cells"
                 )
@@ -507,7 +507,7 @@ class RDNLightningCLI(LightningCLI):
                             f"--ckpt_path last: {checkpoint.directory(self.trainer)} holds no last.ckpt to resume "
                             "(start a new run without --ckpt_path)"
                         )
-            if isinstance(self.datamodule, (HomographyDataModule, MegaDepthDataModule)):
+            if isinstance(self.datamodule, PairDataModule):
                 self.datamodule.setup(stage)
 
 

@@ -11,4 +11,6 @@ python -m pip install -q --upgrade pip
 python -c "import torch" 2>/dev/null || python -m pip install -q "${TORCH_SPEC:-torch==2.13.0}"
 python -m pip install -q -e ".[${EXTRAS:-dev}]"
 # pyrender (the render extra) pins PyOpenGL 3.1.0, whose OSMesa lacks the contexts pyrender opens: take 3.1.7
-if python -c "import pyrender" 2>/dev/null; then python -m pip install -q "PyOpenGL==3.1.7" 2>/dev/null; fi
+if python -m pip show -q pyrender >/dev/null 2>&1 && [ "$(python -m pip show PyOpenGL | sed -n 's/^Version: //p')" != 3.1.7 ]; then
+    python -m pip install -q "PyOpenGL==3.1.7"
+fi

@@ -359,3 +359,19 @@ def test_sigkill_while_writing_last_ckpt_leaves_the_previous_one_readable(tmp_pa
     assert result.returncode == -signal.SIGKILL
     checkpoint = torch.load(path, weights_only=True)
     assert checkpoint["global_step"] == 1 and torch.equal(checkpoint["weights"], torch.ones(1000))
+
+
+@pytest.mark.parametrize("mixed", [False, True], ids=["homography", "mix"])
+def test_a_crop_smaller_than_the_largest_pooling_cell_is_refused(tmp_path, capsys, mixed):
+    """Also for a mix, whose crop size is its sources' (one line, exit 2, before any step)."""
+    if mixed:
+        sources = [{"class_path": "rdn_kornia.data.HomographyDataModule", "init_args": {"crop_size": 32}}]
+        data = [
+            f"--data={json.dumps({'class_path': 'rdn_kornia.data.MixedDataModule', 'init_args': {'sources': sources}})}"
+        ]
+    else:
+        data = ["--data.init_args.crop_size=32"]
+    with pytest.raises(SystemExit) as exit_info:
+        main([*quickstart(tmp_path), *data])
+    error = capsys.readouterr().err.strip()
+    assert exit_info.value.code == 2 and "crop_size 32 is smaller than the largest pooling cell" in error, error

@@ -24,10 +24,17 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSamp
 from ..image import image_size
 from .builtin import builtin_images
 from .corpus import corpus_images, is_corpus
-from .homography import HomographyPairDataset, list_images, split_evenly
+from .homography import VAL_FRACTION, HomographyPairDataset, list_images, split_evenly
 from .megadepth import MegaDepthPairDataset
 
-__all__ = ["EpochSampler", "HomographyDataModule", "MegaDepthDataModule", "MixedDataModule"]
+__all__ = [
+    "EpochSampler",
+    "HomographyDataModule",
+    "MegaDepthDataModule",
+    "MixedDataModule",
+    "PAIR_KEYS",
+    "PairDataModule",
+]
 
 #: what the training step reads from a sample; a mix keeps only these, so that its sources batch together
 PAIR_KEYS = ("image0", "image1", "points0", "points1", "valid")
@@ -74,8 +81,9 @@ def _check_images(paths: list) -> None:
         image_size(path)
 
 
-class _PairDataModule(lightning.LightningDataModule):
-    """The loaders both data modules share; subclasses say what their two datasets are in :meth:`datasets`."""
+class PairDataModule(lightning.LightningDataModule):
+    """The loaders every data module here shares (``crop_size`` and ``loss_stride`` kept for the training CLI's
+    checks); subclasses say what their two datasets are in :meth:`datasets`."""
 
     def __init__(self, crop_size: int, loss_stride: int, batch_size: int, num_workers: int, seed: int) -> None:
         _check_at_least(
@@ -83,6 +91,8 @@ class _PairDataModule(lightning.LightningDataModule):
             num_workers=(num_workers, 0),
         )  # fmt: skip
         super().__init__()
+        self.crop_size = crop_size
+        self.loss_stride = loss_stride
         self.batch_size = batch_size
         self.num_workers = num_workers
         self.seed = seed
@@ -120,7 +130,7 @@ class _PairDataModule(lightning.LightningDataModule):
         return DataLoader(self.val_set, batch_size=self.batch_size, shuffle=False, num_workers=self.num_workers)
 
 
-class HomographyDataModule(_PairDataModule):
+class HomographyDataModule(PairDataModule):
     """Homography pairs (:class:`~rdn_kornia.data.homography.HomographyPairDataset`) for training and validation.
 
     Without ``image_dir`` it uses the built-in photos' fixed split (:mod:`rdn_kornia.data.builtin`). With a folder,
@@ -159,7 +169,7 @@ class HomographyDataModule(_PairDataModule):
         num_workers: int = 0,
         train_pairs: int = 1000,
         val_pairs: int = 60,
-        val_fraction: float = 0.2,
+        val_fraction: float = VAL_FRACTION,
         seed: int = 0,
         photometric: bool = True,
         illumination: float = 0.0,
@@ -205,7 +215,7 @@ class HomographyDataModule(_PairDataModule):
         return dataset(train_images, hp.train_pairs), dataset(val_images, hp.val_pairs)
 
 
-class MegaDepthDataModule(_PairDataModule):
+class MegaDepthDataModule(PairDataModule):
     """MegaDepth pairs (:class:`~rdn_kornia.data.megadepth.MegaDepthPairDataset`) for training and validation.
 
     Args:
@@ -286,11 +296,12 @@ class _ConcatPairs(ConcatDataset):
         return {key: sample[key] for key in PAIR_KEYS}
 
 
-class MixedDataModule(_PairDataModule):
+class MixedDataModule(PairDataModule):
     """The pairs of several data modules in one stream, for example rendered 3D scenes and homographies of photos.
 
-    Each source keeps its own pairs per epoch (the mix is their ratio) and its own validation pairs; batches are
-    drawn across all of them. The sources' own ``batch_size`` and ``num_workers`` are not used.
+    Each source keeps its own pairs per epoch (the mix is their ratio), its own validation pairs and its own
+    ``seed`` for its draws; batches are drawn across all of them in the order of the mix's ``seed``. Batching and
+    workers are the mix's: a source that sets ``batch_size`` or ``num_workers`` is refused.
 
     The sources are given as ``{"class_path": ..., "init_args": {...}}`` and built at :meth:`setup`, not by the
     training CLI: a data module built while LightningCLI builds the mix would record the mix's hyperparameters as
@@ -354,4 +365,11 @@ def _source_arguments(source: dict, index: int) -> tuple[type, dict]:
     except TypeError as error:
         raise ValueError(f"sources[{index}] ({name}): {error}") from error
     bound.apply_defaults()
-    return _SOURCES[name], dict(bound.arguments)
+    arguments = dict(bound.arguments)
+    loader = sorted({"batch_size", "num_workers"} & set(source.get("init_args", {})))
+    if loader:
+        raise ValueError(f"sources[{index}] ({name}): {', '.join(loader)} are the mix's own options, not a source's")
+    for key in ("crop_size", "loss_stride"):
+        if not isinstance(arguments[key], int):
+            raise ValueError(f"sources[{index}] ({name}): {key} must be an integer, got {arguments[key]!r}")
+    return _SOURCES[name], arguments

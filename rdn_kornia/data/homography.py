@@ -34,6 +34,7 @@ __all__ = [
     "sample_homography_pair",
     "seeded_generator",
     "split_evenly",
+    "VAL_FRACTION",
 ]
 
 
@@ -334,6 +335,10 @@ class HomographyPairDataset(Dataset):
             "valid": valid,
             "H_0to1": H_0to1,
         }
+
+
+#: the share of a photo folder that validates, in every split of it (data modules, rendered scenes)
+VAL_FRACTION = 0.2
 
 
 def split_evenly(paths: list, val_fraction: float, folder: str) -> tuple[list, list]:

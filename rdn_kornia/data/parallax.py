@@ -3,8 +3,8 @@ with photographs, seen from cameras that move strongly, written in D2-Net's Mega
 
 Homography pairs have no depth edges, occlusions or parallax; these scenes have all three, with exact depth.
 Rendering is pyrender's (OpenGL through OSMesa, no display or GPU needed; the ``render`` extra, see
-:func:`open_renderer`). Every scene is drawn from ``(seed, scene index)`` alone, so a build is reproducible and a
-killed one can be rerun.
+:func:`open_renderer`). Every scene is drawn from ``(seed, split, scene index)`` alone, so a build is reproducible
+(with the same OSMesa); a killed one leaves nothing and is rerun whole.
 
 Conventions: world ``z`` is up, in metres. Poses are world-to-camera in OpenCV's frame (``x`` right, ``y`` down,
 ``z`` forward); intrinsics follow COLMAP (top-left pixel *corner* at ``(0, 0)``), as the MegaDepth reader expects:
@@ -38,7 +38,7 @@ from PIL import Image
 
 from ..files import atomic_folder
 from ..geometry import grid_points
-from .megadepth import depth_correspondences
+from .megadepth import depth_correspondences, interpolate_depth
 
 __all__ = [
     "PlanarScene",
@@ -62,16 +62,16 @@ _MAX_TRIES = 20  # cameras drawn per view asked for before a scene is given up
 class PlanarScene:
     """Textured quads: ``corners`` :math:`(Q, 4, 3)` (world, in order around the quad), ``uv`` :math:`(Q, 4, 2)`
     texture coordinates in [0, 1], ``photo`` :math:`(Q,)` the index of each quad's
-    photo, and ``kind``: ``"room"`` or ``"street"``."""
+    photo."""
 
     corners: np.ndarray
     uv: np.ndarray
     photo: np.ndarray
-    kind: str
 
 
 class _Builder:
-    """Collects textured quads: each tile a crop of a random photo at a random texel density."""
+    """Collects textured quads: each tile a crop of a random photo at a random texel density (photos are drawn
+    with replacement, so a scene may show one photo on several tiles, with other crops)."""
 
     def __init__(self, rng: np.random.Generator, photo_sizes: Sequence[tuple[int, int]]) -> None:
         self.rng = rng
@@ -82,7 +82,7 @@ class _Builder:
 
     def quad(self, origin: np.ndarray, across: np.ndarray, up: np.ndarray) -> None:
         """The quad ``origin``, ``origin + across``, ``origin + across + up``, ``origin + up``, cut into tiles of
-        at most 2.5-6 m a side, each a crop of its own photo that the photo holds whole (no repeated texture)."""
+        at most 2.5-6 m a side, each a crop that its photo holds whole (a tile never repeats a texture)."""
         origin, across, up = (np.asarray(v, np.float64) for v in (origin, across, up))
         tile = self.rng.uniform(2.5, 6.0)
         columns = max(1, math.ceil(np.linalg.norm(across) / tile))
@@ -118,15 +118,17 @@ class _Builder:
         if bottom:
             self.quad(low, ey, ex)
 
-    def stairs(self, start: np.ndarray, yaw: float, steps: int, rise: float, run: float, width: float) -> None:
-        """``steps`` steps climbing along ``yaw`` from ``start`` (the middle of the first step's front edge)."""
+    def stairs(self, start: np.ndarray, yaw: float, steps: int, rise: float, run: float, width: float) -> np.ndarray:
+        """``steps`` steps climbing along ``yaw`` from ``start`` (the middle of the first step's front edge);
+        returns the middle of the flight's slope."""
         direction = np.array([math.cos(yaw), math.sin(yaw), 0.0])
         for step in range(steps):
             centre = np.asarray(start, np.float64) + direction * run * (step + 0.5)
             self.box(centre, np.array([run, width, rise * (step + 1)]), yaw)
+        return np.asarray(start, np.float64) + direction * run * steps / 2 + [0.0, 0.0, rise * steps / 2]
 
-    def scene(self, kind: str) -> PlanarScene:
-        return PlanarScene(np.stack(self.corners), np.stack(self.uv), np.array(self.photo), kind)
+    def scene(self) -> PlanarScene:
+        return PlanarScene(np.stack(self.corners), np.stack(self.uv), np.array(self.photo))
 
 
 def _room(builder: _Builder, rng: np.random.Generator) -> dict[str, Any]:
@@ -148,8 +150,7 @@ def _room(builder: _Builder, rng: np.random.Generator) -> dict[str, Any]:
         objects.append(centre + np.array([0, 0, size[2] / 2]))
     if rng.random() < 0.5:
         steps, x = int(rng.integers(4, 11)), rng.uniform(1, width - 1)
-        builder.stairs([x, 0.0, 0.0], math.pi / 2, steps, 0.17, 0.28, rng.uniform(0.8, 1.6))
-        objects.append(np.array([x, steps * 0.14, steps * 0.085]))
+        objects.append(builder.stairs([x, 0.0, 0.0], math.pi / 2, steps, 0.17, 0.28, rng.uniform(0.8, 1.6)))
     return {"bounds": (np.array([0.5, 0.5]), np.array([width - 0.5, depth - 0.5])), "targets": objects,
             "heights": (1.0, min(2.0, height - 0.4))}  # fmt: skip
 
@@ -183,11 +184,12 @@ def _street(builder: _Builder, rng: np.random.Generator) -> dict[str, Any]:
 
 def random_scene(rng: np.random.Generator, photo_sizes: Sequence[tuple[int, int]]) -> tuple[PlanarScene, dict]:
     """A room (with boxes and perhaps stairs) or a street of facades, half of each, textured with crops of photos
-    of sizes ``photo_sizes`` ``(H, W)``; also returns the layout that :func:`sample_cameras` places cameras in."""
+    of sizes ``photo_sizes`` ``(H, W)``; also returns the layout that :func:`camera_sampler` places cameras in: ``bounds`` (the
+    ``(x, y)`` box cameras stand in), ``heights`` (their range) and ``targets`` (points they look at)."""
     builder = _Builder(rng, photo_sizes)
     kind = "room" if rng.random() < 0.5 else "street"
     layout = (_room if kind == "room" else _street)(builder, rng)
-    return builder.scene(kind), layout
+    return builder.scene(), layout
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
@@ -214,8 +216,12 @@ def camera_sampler(
     """A function that draws one camera around a target of the layout, the same target every call: intrinsics
     :math:`(3, 3)` (COLMAP convention, a 45-80 degree horizontal field of view) and pose :math:`(4, 4)`.
 
-    Half of the scenes orbit the target (viewing directions up to about 90 degrees apart, distances varying 2-5x);
-    the others walk towards it (forward motion, the street pair's hard case).
+    Half of the scenes orbit the target, from anywhere in the layout's bounds at least 1 m from it (so viewing
+    directions and distances differ widely); the others walk towards it from one start (forward motion, the street
+    pair's hard case).
+
+    Raises:
+        RuntimeError: no position at least 1 m from the target in 1,000 draws.
     """
     height, width = size
     low, high = layout["bounds"]
@@ -224,7 +230,7 @@ def camera_sampler(
     start = rng.uniform(low, high)
 
     def camera() -> tuple[np.ndarray, np.ndarray]:
-        while True:
+        for _ in range(1000):
             if forward:
                 xy = start + rng.uniform(0.0, 0.7) * (target[:2] - start) + rng.normal(0.0, 0.3, 2)
             else:
@@ -232,6 +238,8 @@ def camera_sampler(
             eye = np.array([*np.clip(xy, low, high), rng.uniform(*layout["heights"])])
             if np.linalg.norm(eye[:2] - target[:2]) >= 1.0:
                 break
+        else:
+            raise RuntimeError(f"no camera position 1 m or more from the target {target} in 1,000 draws")
         focal = width / 2 / math.tan(math.radians(rng.uniform(45.0, 80.0)) / 2)
         K = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1.0]])
         return K, look_at(eye, target + rng.normal(0.0, 0.4, 3), roll=rng.normal(0.0, math.radians(6)))
@@ -242,11 +250,16 @@ def camera_sampler(
 def open_renderer(size: tuple[int, int]) -> Any:
     """pyrender's offscreen renderer of ``size`` ``(H, W)`` through OSMesa (no display, no GPU).
 
+    PyOpenGL chooses its platform when it is first imported, from ``PYOPENGL_PLATFORM``: set it to ``osmesa``
+    before (``rdn-kornia render-scenes`` does).
+
     Raises:
-        ImportError: pyrender, a PyOpenGL with OSMesa contexts (>= 3.1.4; pyrender itself pins 3.1.0) or the OSMesa
-            library is missing, with the commands that install them.
+        ImportError: ``PYOPENGL_PLATFORM`` is not ``osmesa``, or pyrender, a PyOpenGL with OSMesa contexts
+            (>= 3.1.4; pyrender itself pins 3.1.0) or the OSMesa library is missing, with the commands that install
+            them.
     """
-    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+    if os.environ.get("PYOPENGL_PLATFORM") != "osmesa":
+        raise ImportError("rendering goes through OSMesa: set PYOPENGL_PLATFORM=osmesa before OpenGL is imported")
     install = "pip install 'rdn-kornia[render]' 'PyOpenGL==3.1.7' and apt-get install libosmesa6"
     try:
         import pyrender
@@ -300,7 +313,7 @@ def _render_view(
     azimuth, elevation = rng.uniform(0, 2 * math.pi), rng.uniform(0.3, 1.4)
     direction = -np.array([math.cos(azimuth) * math.cos(elevation), math.sin(azimuth) * math.cos(elevation),
                            math.sin(elevation)])  # fmt: skip
-    light_pose = look_at(np.zeros(3), direction + [0, 0, 1e-3])
+    light_pose = look_at(np.zeros(3), direction)
     light = pyrender.DirectionalLight(color=np.ones(3), intensity=rng.uniform(1.0, 4.0))
     light_node = graph.add(light, pose=np.linalg.inv(light_pose) @ _OPENCV_TO_OPENGL)
     colour, depth = renderer.render(graph, flags=pyrender.RenderFlags.SKIP_CULL_FACES)
@@ -312,9 +325,22 @@ def _render_view(
 def view_overlap(
     depths: Sequence[np.ndarray], intrinsics: np.ndarray, poses: np.ndarray, max_depth_error: float = 0.05
 ) -> tuple[np.ndarray, np.ndarray]:
-    """D2-Net's pair statistics from exact depth: ``overlap`` :math:`(V, V)`, the smaller of the two shares of a
-    stride-16 grid that lands visibly in the other view (-1 on the diagonal), and ``scale_ratio`` :math:`(V, V)`,
-    the median over those points of ``max(s0 / s1, s1 / s0)`` with ``s = depth / focal`` (1 where none)."""
+    """Pair statistics from exact depth, in the roles of D2-Net's (not its formulas, which count SfM points).
+
+    Args:
+        depths: the views' depth maps :math:`(H, W)`, 0 where nothing was hit.
+        intrinsics: :math:`(V, 3, 3)`, COLMAP's convention.
+        poses: world-to-camera :math:`(V, 4, 4)`.
+        max_depth_error: the visibility test of :func:`~rdn_kornia.data.megadepth.depth_correspondences`.
+
+    Returns:
+        ``overlap`` :math:`(V, V)`: the smaller of the two shares of a view's stride-16 grid (sky included) that
+        lands visibly in the other view, -1 on the diagonal; ``scale_ratio`` :math:`(V, V)`: the larger of the two
+        directions' medians, over those points, of ``max(s0 / s1, s1 / s0)`` with ``s = depth / focal`` (1 where
+        no point is shared).
+    """
+    if not len(depths) == len(intrinsics) == len(poses):
+        raise ValueError(f"{len(depths)} depth maps, {len(intrinsics)} intrinsics and {len(poses)} poses")
     count = len(depths)
     share = np.zeros((count, count))
     ratio = np.ones((count, count))
@@ -327,13 +353,11 @@ def view_overlap(
                 continue
             T = torch.from_numpy(poses[j] @ np.linalg.inv(poses[i]))
             K0, K1 = torch.from_numpy(intrinsics[i]), torch.from_numpy(intrinsics[j])
-            _, valid = depth_correspondences(points, tensors[i], tensors[j], K0, K1, T, max_depth_error)
+            points1, valid = depth_correspondences(points, tensors[i], tensors[j], K0, K1, T, max_depth_error)
             share[i, j] = float(valid.double().mean())
             if valid.any():
-                p = points[valid]
-                z0 = tensors[i][p[:, 1].round().long(), p[:, 0].round().long()]
-                camera = torch.cat([p + 0.5, torch.ones_like(p[:, :1])], 1) @ torch.linalg.inv(K0).T * z0[:, None]
-                z1 = (camera @ T[:3, :3].T + T[:3, 3])[:, 2]
+                z0, _ = interpolate_depth(tensors[i], points[valid])
+                z1, _ = interpolate_depth(tensors[j], points1[valid])  # within max_depth_error of the projected z
                 scale = (z0 / K0[0, 0]) / (z1 / K1[0, 0])
                 ratio[i, j] = float(torch.maximum(scale, 1 / scale).median())
     overlap = np.minimum(share, share.T)
@@ -393,7 +417,7 @@ def render_parallax_dataset(
     train_photos: Sequence[str | Path],
     val_photos: Sequence[str | Path],
     train_scenes: int = 200,
-    val_scenes: int = 20,
+    val_scenes: int = 16,
     views: int = 6,
     size: tuple[int, int] = (384, 512),
     seed: int = 0,
@@ -408,6 +432,8 @@ def render_parallax_dataset(
     Raises:
         FileExistsError: ``root`` holds files.
         ValueError: no photos for a split that has scenes, or fewer than 2 views.
+        ImportError: rendering is not available here (:func:`open_renderer`).
+        RuntimeError: a scene whose cameras gave too few good views (nothing is written then).
     """
     root = Path(root)
     if root.exists() and any(root.iterdir()):

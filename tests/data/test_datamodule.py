@@ -164,5 +164,13 @@ def test_a_mix_refuses_sources_that_do_not_stack(plane_scene) -> None:
         MixedDataModule([mixed_sources(plane_scene)[0], {"class_path": "os.system", "init_args": {}}])
     with pytest.raises(ValueError, match=r"sources\[0\] \(HomographyDataModule\).*crop"):
         MixedDataModule([{"class_path": "HomographyDataModule", "init_args": {"crop": 3}}])
+    loader = mixed_sources(plane_scene)
+    loader[0]["init_args"]["num_workers"] = 2
+    with pytest.raises(ValueError, match=r"sources\[0\].*num_workers are the mix's own"):
+        MixedDataModule(loader, loss_stride=STRIDE)
+    typed = mixed_sources(plane_scene)
+    typed[1]["init_args"]["crop_size"] = "64"
+    with pytest.raises(ValueError, match="crop_size must be an integer"):
+        MixedDataModule(typed, loss_stride=STRIDE)
     with pytest.raises(ValueError, match="at least one source"):
         MixedDataModule([])

@@ -13,6 +13,7 @@ from PIL import Image
 from rdn_kornia.data import MegaDepthPairDataset, depth_correspondences, read_depth, read_scene_info
 from rdn_kornia.data.parallax import PlanarScene, look_at, open_renderer, render_parallax_dataset, view_overlap
 
+os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")  # what rdn-kornia render-scenes sets, before OpenGL loads
 try:
     open_renderer((32, 32)).delete()
     RENDER_ERROR = None
@@ -55,14 +56,16 @@ def test_rendered_depth_is_exact_in_the_readers_convention(tmp_path):
 
     height, width = 60, 80
     corners = np.array([[[-6, -4, 0], [6, -4, 0], [6, 4, 0], [-6, 4, 0]]], float)  # the plane z = 0
-    scene = PlanarScene(corners, np.array([[[0, 0], [1, 0], [1, 1], [0, 1]]], float), np.array([0]), "room")
+    scene = PlanarScene(corners, np.array([[[0, 0], [1, 0], [1, 1], [0, 1]]], float), np.array([0]))
     texture = Image.open(photos(tmp_path, 1)[0]).convert("RGB")
     K = np.array([[70.0, 0, width / 2], [0, 70.0, height / 2], [0, 0, 1]])
     poses = [look_at([0.3, -1.5, 3.0], [0.2, 0.1, 0]), look_at([1.5, -0.5, 2.0], [0, 0.4, 0], roll=0.1)]
     renderer = open_renderer((height, width))
-    graph = _scene_graph(scene, [texture])
-    views = [_render_view(renderer, graph, K, pose, np.random.default_rng(0)) for pose in poses]
-    renderer.delete()
+    try:
+        graph = _scene_graph(scene, [texture])
+        views = [_render_view(renderer, graph, K, pose, np.random.default_rng(0)) for pose in poses]
+    finally:
+        renderer.delete()
     for (_, depth), pose in zip(views, poses):
         u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)  # pixel centres, corner convention
         rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
@@ -105,24 +108,36 @@ def test_a_build_is_reproducible_and_reads_as_megadepth(tmp_path):
     assert image.size == (64, 48) and depth.shape == (48, 64) and (depth > 0).float().mean() >= 0.5
     overlap = info["overlap_matrix"]
     assert np.allclose(overlap, overlap.T) and (np.diag(overlap) == -1).all()
-    assert ((overlap[~np.eye(3, dtype=bool)] >= 0) & (overlap[~np.eye(3, dtype=bool)] <= 1)).all()
-    dataset = MegaDepthPairDataset(first, first / "train_scenes.txt", min_overlap=0.0, crop_size=32, pairs_per_scene=2)
+    off_diagonal = overlap[~np.eye(3, dtype=bool)]
+    assert ((off_diagonal >= 0) & (off_diagonal <= 1)).all() and off_diagonal.max() > 0.1  # the views share a target
+    dataset = MegaDepthPairDataset(first, first / "train_scenes.txt", min_overlap=0.1, crop_size=32, pairs_per_scene=2)
     sample = dataset[0]
     assert sample["image0"].shape == (3, 32, 32) and sample["valid"].shape == sample["points0"].shape[:1]
+    assert sample["valid"].any()
 
 
-@needs_render
-def test_overlap_counts_what_both_views_see(tmp_path):
-    """Two views of the same plane overlap; a view turned away from it sees none of the other's points."""
-    depth = np.full((32, 32), 2.0, np.float32)
+def test_overlap_counts_what_both_views_see_and_the_scale_between_them():
+    """A wall 2 m in front of camera 0, seen by camera 1 from 4 m: camera 0's whole grid is seen again (at half the
+    size), camera 1 sees camera 0's field in its middle quarter, and the scale ratio is 2. A camera turned away
+    sees nothing of the other's."""
     K = np.array([[30.0, 0, 16], [0, 30.0, 16], [0, 0, 1]])
-    same = np.stack([np.eye(4), np.eye(4)])
-    away = same.copy()
+    depths = [np.full((64, 64), 2.0, np.float32), np.full((64, 64), 4.0, np.float32)]
+    back = np.stack([np.eye(4), np.eye(4)])
+    back[1][2, 3] = 2.0  # camera 1 two metres behind camera 0
+    overlap, ratio = view_overlap(depths, np.stack([K, K]), back)
+    assert overlap[0, 1] == overlap[1, 0] == pytest.approx(0.25, abs=0.07) and ratio[0, 1] == pytest.approx(2.0)
+    away = np.stack([np.eye(4), np.eye(4)])
     away[1][:3, :3] = np.array([[math.cos(2.0), 0, math.sin(2.0)], [0, 1, 0], [-math.sin(2.0), 0, math.cos(2.0)]])
-    overlap, ratio = view_overlap([depth, depth], np.stack([K, K]), same)
-    assert overlap[0, 1] == 1.0 and ratio[0, 1] == pytest.approx(1.0)
-    overlap, _ = view_overlap([depth, depth], np.stack([K, K]), away)
-    assert overlap[0, 1] == 0.0
+    overlap, ratio = view_overlap([depths[0], depths[0]], np.stack([K, K]), away)
+    assert overlap[0, 1] == 0.0 and ratio[0, 1] == 1.0
+    with pytest.raises(ValueError, match="2 depth maps, 1 intrinsics"):
+        view_overlap(depths, K[None], back)
+
+
+def test_the_renderer_asks_for_osmesa(monkeypatch):
+    monkeypatch.setenv("PYOPENGL_PLATFORM", "egl")
+    with pytest.raises(ImportError, match="PYOPENGL_PLATFORM=osmesa"):
+        open_renderer((32, 32))
 
 
 def test_a_build_refuses_a_folder_with_files_and_a_split_without_photos(tmp_path):
