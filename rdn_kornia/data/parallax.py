@@ -184,8 +184,8 @@ def _street(builder: _Builder, rng: np.random.Generator) -> dict[str, Any]:
 
 def random_scene(rng: np.random.Generator, photo_sizes: Sequence[tuple[int, int]]) -> tuple[PlanarScene, dict]:
     """A room (with boxes and perhaps stairs) or a street of facades, half of each, textured with crops of photos
-    of sizes ``photo_sizes`` ``(H, W)``; also returns the layout that :func:`camera_sampler` places cameras in: ``bounds`` (the
-    ``(x, y)`` box cameras stand in), ``heights`` (their range) and ``targets`` (points they look at)."""
+    of sizes ``photo_sizes`` ``(H, W)``; also returns the layout that :func:`camera_sampler` places cameras in:
+    ``bounds`` (the ``(x, y)`` box cameras stand in), ``heights`` (their range) and ``targets`` (points to look at)."""
     builder = _Builder(rng, photo_sizes)
     kind = "room" if rng.random() < 0.5 else "street"
     layout = (_room if kind == "room" else _street)(builder, rng)
