@@ -63,7 +63,8 @@ def mixed_fixture(config: Path, tmp_path: Path) -> Path:
     for source in settings["data"]["init_args"]["sources"]:
         if source["class_path"].endswith("MegaDepthDataModule"):
             megadepth = dict(arg.lstrip("-").split("=", 1) for arg in megadepth_fixture(tmp_path / "megadepth"))
-            source["init_args"].update({key.split(".")[-1]: yaml.safe_load(value) for key, value in megadepth.items()})
+            fixture = {key.split(".")[-1]: yaml.safe_load(value) for key, value in megadepth.items()}
+            source["init_args"].update({key: value for key, value in fixture.items() if key != "num_workers"})
         else:
             source["init_args"]["image_dir"] = corpus_fixture(tmp_path / "corpus")[0].split("=", 1)[1]
     path = tmp_path / config.name

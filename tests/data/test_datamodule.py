@@ -166,7 +166,7 @@ def test_a_mix_refuses_sources_that_do_not_stack(plane_scene) -> None:
         MixedDataModule([{"class_path": "HomographyDataModule", "init_args": {"crop": 3}}])
     loader = mixed_sources(plane_scene)
     loader[0]["init_args"]["num_workers"] = 2
-    with pytest.raises(ValueError, match=r"sources\[0\].*num_workers are the mix's own"):
+    with pytest.raises(ValueError, match=r"sources\[0\] \(MegaDepthDataModule\) sets num_workers: batching"):
         MixedDataModule(loader, loss_stride=STRIDE)
     typed = mixed_sources(plane_scene)
     typed[1]["init_args"]["crop_size"] = "64"
