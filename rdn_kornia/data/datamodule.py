@@ -368,7 +368,8 @@ def _source_arguments(source: dict, index: int) -> tuple[type, dict]:
     arguments = dict(bound.arguments)
     loader = sorted({"batch_size", "num_workers"} & set(source.get("init_args", {})))
     if loader:
-        raise ValueError(f"sources[{index}] ({name}) sets {', '.join(loader)}: batching and workers are the mix's options")
+        options = ", ".join(loader)
+        raise ValueError(f"sources[{index}] ({name}) sets {options}: batching and workers are the mix's options")
     for key in ("crop_size", "loss_stride"):
         if not isinstance(arguments[key], int):
             raise ValueError(f"sources[{index}] ({name}): {key} must be an integer, got {arguments[key]!r}")
