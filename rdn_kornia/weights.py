@@ -32,6 +32,8 @@ PRETRAINED: dict[str, Path] = {
     "realphoto": _PRETRAINED_DIR / "rdn_realphoto.pt",
     # "realphoto" fine-tuned on the real-photo benchmark's range of warps (the default): conf/rdn_realphoto_wide_m2.yaml
     "realphoto_wide_m2": _PRETRAINED_DIR / "rdn_realphoto_wide_m2.pt",
+    # the default fine-tuned on rendered 3D scenes mixed with homographies: conf/rdn_parallax.yaml (docs/weights.md)
+    "parallax": _PRETRAINED_DIR / "rdn_parallax.pt",
 }
 #: the name of the shipped default: the lattice model of FEN width mchan 2, trained on real photographs with rotations
 #: to 45 degrees, scales 0.5-2 and strong perspective (``conf/rdn_realphoto_wide_m2.yaml``, from the ``"realphoto"``
