@@ -37,6 +37,8 @@ def signal_mid_epoch(root: Path, signum: int, epoch: int = 1, after: int = 3) ->
         [sys.executable, "-m", "rdn_kornia.cli", *fit_args(root, "--trainer.max_epochs=3")],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
+        # a background job (nohup, &) ignores SIGINT, and a child inherits that: the child acts as a foreground run
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     output = bytearray()
 
