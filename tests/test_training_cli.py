@@ -28,22 +28,22 @@ CONFIGS = sorted(CONF.glob("rdn_*.yaml")) + [CONF / "quickstart.yaml"]
 TINY = ["--model.mchan=1", "--data.init_args.crop_size=64", "--model.min_correspondences=16"]
 
 
-def megadepth_fixture(root: Path) -> list[str]:
-    """A two-camera D2-Net-layout scene under ``root`` and the arguments that point the MegaDepth config at it."""
+def megadepth_scene(root: Path) -> dict:
+    """A two-camera D2-Net-layout scene under ``root`` and the MegaDepth data options that point at it."""
     write_plane_scene(root, name="0000")
     (root / "scenes.txt").write_text("0000\n")
-    return [
-        f"--data.init_args.root={root}",
-        f"--data.init_args.train_scenes={root / 'scenes.txt'}",
-        f"--data.init_args.val_scenes={root / 'scenes.txt'}",
-        "--data.init_args.num_workers=0",
-        "--data.init_args.min_overlap=0.0",
-    ]
+    scenes = str(root / "scenes.txt")
+    return {"root": str(root), "train_scenes": scenes, "val_scenes": scenes, "min_overlap": 0.0}
 
 
-def corpus_fixture(root: Path) -> list[str]:
-    """A corpus folder (``manifest.json`` and images) of 5 train photos and a test photo, and the argument that
-    points a config at it."""
+def megadepth_fixture(root: Path) -> list[str]:
+    """:func:`megadepth_scene` as the arguments that point the MegaDepth config at it."""
+    options = {**megadepth_scene(root), "num_workers": 0}
+    return [f"--data.init_args.{key}={value}" for key, value in options.items()]
+
+
+def write_corpus(root: Path) -> Path:
+    """A corpus folder ``root`` (``manifest.json`` and images) of 5 train photos and a test photo."""
     from PIL import Image
 
     images = []
@@ -53,7 +53,12 @@ def corpus_fixture(root: Path) -> list[str]:
         Image.fromarray((torch.rand(96, 96, 3) * 255).byte().numpy()).save(path)
         images.append({"id": f"p{index}", "path": f"images/p{index}.png", "split": split, "kind": "photo"})
     (root / "manifest.json").write_text(json.dumps({"max_side": 96, "images": images, "duplicates": []}))
-    return [f"--data.init_args.image_dir={root}"]
+    return root
+
+
+def corpus_fixture(root: Path) -> list[str]:
+    """:func:`write_corpus` and the argument that points a config at it."""
+    return [f"--data.init_args.image_dir={write_corpus(root)}"]
 
 
 def mixed_fixture(config: Path, tmp_path: Path) -> Path:
@@ -62,11 +67,9 @@ def mixed_fixture(config: Path, tmp_path: Path) -> Path:
     settings = yaml.safe_load(config.read_text())
     for source in settings["data"]["init_args"]["sources"]:
         if source["class_path"].endswith("MegaDepthDataModule"):
-            megadepth = dict(arg.lstrip("-").split("=", 1) for arg in megadepth_fixture(tmp_path / "megadepth"))
-            fixture = {key.split(".")[-1]: yaml.safe_load(value) for key, value in megadepth.items()}
-            source["init_args"].update({key: value for key, value in fixture.items() if key != "num_workers"})
+            source["init_args"].update(megadepth_scene(tmp_path / "megadepth"))
         else:
-            source["init_args"]["image_dir"] = corpus_fixture(tmp_path / "corpus")[0].split("=", 1)[1]
+            source["init_args"]["image_dir"] = str(write_corpus(tmp_path / "corpus"))
     path = tmp_path / config.name
     path.write_text(yaml.safe_dump(settings))
     return path

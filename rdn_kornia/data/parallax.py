@@ -39,6 +39,7 @@ from PIL import Image
 from ..files import atomic_folder
 from ..geometry import grid_points
 from .megadepth import depth_correspondences, interpolate_depth
+from .scene_info import object_array
 
 __all__ = [
     "PlanarScene",
@@ -374,12 +375,6 @@ def _load_textures(photos: Sequence[Path]) -> list[Image.Image]:
     return textures
 
 
-def _objects(items: Sequence[Any]) -> np.ndarray:
-    array = np.empty(len(items), dtype=object)
-    array[:] = list(items)
-    return array
-
-
 def _write_scene(
     root: Path, name: str, views: Sequence[tuple[np.ndarray, np.ndarray]], intrinsics: np.ndarray, poses: np.ndarray
 ) -> None:
@@ -398,8 +393,8 @@ def _write_scene(
     overlap, scale_ratio = view_overlap([depth for _, depth in views], intrinsics, poses)
     np.savez(
         root / "scene_info" / f"{name}.npz",
-        image_paths=_objects(image_paths),
-        depth_paths=_objects(depth_paths),
+        image_paths=object_array(image_paths),
+        depth_paths=object_array(depth_paths),
         intrinsics=intrinsics,
         poses=poses,
         overlap_matrix=overlap,

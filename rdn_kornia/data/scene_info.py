@@ -19,7 +19,7 @@ from typing import IO, Any
 
 import numpy as np
 
-__all__ = ["read_scene_info"]
+__all__ = ["object_array", "read_scene_info"]
 
 try:  # numpy >= 2
     from numpy._core import multiarray, numeric
@@ -148,3 +148,12 @@ def read_scene_info(path: str | Path, keys: Sequence[str] | None = None) -> dict
     if missing:
         raise ValueError(f"scene info {path} lacks the keys {missing}; found {sorted(info)}")
     return info if keys is None else {key: info[key] for key in keys}
+
+
+def object_array(items: Sequence[Any]) -> np.ndarray:
+    """``items`` as a 1-D object array :math:`(N,)`, one item per entry even where items are arrays of one shape (as
+    scene infos store paths, ``None``, per-image matrices and pair records)."""
+    array = np.empty(len(items), dtype=object)
+    for index, item in enumerate(items):
+        array[index] = item
+    return array

@@ -33,6 +33,7 @@ import pycolmap
 import torch
 from kornia.feature import LocalFeatureMatcher
 
+from ...data.scene_info import object_array
 from ...files import atomic_folder, atomic_output
 from ...sfm.colmap import model_statistics
 from ...sfm.correspondences import Correspondences, dense_correspondences, sparse_correspondences
@@ -60,13 +61,6 @@ _JPEG_QUALITY = 95
 _MERGE_CELL = 1.0
 
 
-def _objects(items: Sequence[Any]) -> np.ndarray:
-    array = np.empty(len(items), dtype=object)
-    for index, item in enumerate(items):
-        array[index] = item
-    return array
-
-
 def write_scene_info(
     path: Path,
     image_paths: Sequence[str],
@@ -77,11 +71,11 @@ def write_scene_info(
     """A LoFTR scene-info file: ``image_paths``, ``depth_paths`` (``None``), ``intrinsics`` :math:`(3, 3)` (COLMAP
     convention), ``poses`` :math:`(4, 4)` (world-to-camera) and ``pair_infos`` ``((i0, i1), overlap, (0, 2))``."""
     info = {
-        "image_paths": _objects(list(image_paths)),
-        "depth_paths": _objects([None] * len(image_paths)),
-        "intrinsics": _objects([np.asarray(K, np.float64) for K in intrinsics]),
-        "poses": _objects([np.asarray(pose, np.float64) for pose in poses]),
-        "pair_infos": _objects([((i, j), float(overlap), np.zeros((0, 2))) for (i, j), overlap in pairs]),
+        "image_paths": object_array(list(image_paths)),
+        "depth_paths": object_array([None] * len(image_paths)),
+        "intrinsics": object_array([np.asarray(K, np.float64) for K in intrinsics]),
+        "poses": object_array([np.asarray(pose, np.float64) for pose in poses]),
+        "pair_infos": object_array([((i, j), float(overlap), np.zeros((0, 2))) for (i, j), overlap in pairs]),
     }
     with atomic_output(path) as partial, partial.open("wb") as file:
         np.savez(file, **info)
