@@ -2,6 +2,8 @@
 
     python benchmarks/sfm.py --scenes data/posebench/scenes --split test            # the pose benchmark's test scenes
     python benchmarks/sfm.py --scenes data/posebench/scenes --names sceaux_castle --runs 1 --features rdn
+    python benchmarks/sfm.py --scenes data/posebench/scenes --split validation --runs 1 \
+        --rdn-options "" "--max-residual 2" "--no-both-ways "       # RDN variants: options of rdn-kornia sfm
 
 Each scene is a folder of ``rdn-kornia posebench``'s output (``<scene>/sfm/images``, ``<scene>/quality.json`` for its
 split). Every run is the command as a user types it, in a fresh process, into ``--output/<scene>/<features>-<run>``
@@ -14,6 +16,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
+import shlex
 import statistics
 import subprocess
 import sys
@@ -52,7 +56,13 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=3, help="runs per scene and features (default 3)")
     parser.add_argument("--output", type=Path, default=Path("out/sfm"), help="runs go to OUTPUT/<scene>/<features>-N")
     parser.add_argument("--json", type=Path, help="also write every run's summary here")
-    parser.add_argument("--merge-cell", type=float, nargs="+", default=[None], help="rdn: these --merge-cell values")
+    parser.add_argument(
+        "--rdn-options",
+        nargs="+",
+        default=[""],
+        help="rdn: one variant per value, each a string of rdn-kornia sfm options (default: one, its defaults; a "
+        "lone flag needs a space, '--no-both-ways ', or the form --rdn-options=--no-both-ways)",
+    )
     args = parser.parse_args()
     names = args.names or sorted(
         folder.name
@@ -68,17 +78,19 @@ def main() -> None:
     record = {"cpu": cpu_name(), "runs": {}}
     for name in names:
         variants = [
-            (features, cell)
+            (features, options)
             for features in args.features
-            for cell in (args.merge_cell if features == "rdn" else [None])
+            for options in (args.rdn_options if features == "rdn" else [""])
         ]
-        for features, cell in variants:
-            label = features if cell is None else f"{features}, --merge-cell {cell:g}"
-            options = [] if cell is None else ["--merge-cell", str(cell)]
-            folder = features if cell is None else f"{features}-cell{cell:g}"
+        for features, options in variants:
+            label = f"{features}, {options}" if options else features
+            folder = features + re.sub(r"[^A-Za-z0-9.]+", "-", f" {options}".rstrip())
             summaries = [
                 run_once(
-                    args.scenes / name / "sfm" / "images", args.output / name / f"{folder}-{run}", features, options
+                    args.scenes / name / "sfm" / "images",
+                    args.output / name / f"{folder}-{run}",
+                    features,
+                    shlex.split(options),
                 )
                 for run in range(args.runs)
             ]

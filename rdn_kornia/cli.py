@@ -166,22 +166,31 @@ class FeatureOptions:
         return feature.to(self.device)
 
 
-def _add_matcher_arguments(parser: argparse.ArgumentParser) -> None:
+def _add_matcher_arguments(parser: argparse.ArgumentParser, **defaults: object) -> None:
     """One option per field of :class:`~rdn_kornia.matcher.MatcherConfig` (``--max-residual`` for
-    ``max_residual``), with its default and help; ``--matcher`` and ``--threshold`` also serve kornia's matchers."""
+    ``max_residual``), with its default (or the command's own, ``defaults``, by field name) and help; ``--matcher``
+    and ``--threshold`` also serve kornia's matchers."""
     group = parser.add_argument_group("matcher (RDNMatcher's stages; --matcher and --threshold also for kornia's)")
     kinds = typing.get_type_hints(MatcherConfig)
     for item, help in zip(dataclasses.fields(MatcherConfig), MatcherConfig.option_help().values()):
-        flag, kind, default = "--" + item.name.replace("_", "-"), kinds[item.name], item.default
+        flag, kind = "--" + item.name.replace("_", "-"), kinds[item.name]
+        default = defaults.get(item.name, item.default)
+        if item.name in defaults:
+            help += f" (default here {_shown(default)}; RDNMatcher's {_shown(item.default)})"
         if kind is bool:
             group.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help)
             continue
         optional = type(None) in typing.get_args(kind)
         base = next(arg for arg in typing.get_args(kind) if arg is not type(None)) if optional else kind
         parse = _or_none(base) if optional else base
-        shown = f" (default {'none' if default is None else default})" if "default" not in help else ""
+        shown = f" (default {_shown(default)})" if "default" not in help else ""
         choices = MATCHER_MODES if item.name == "matcher" else None
         group.add_argument(flag, type=parse, default=default, choices=choices, help=help + shown)
+
+
+def _shown(default: object) -> str:
+    """An option's default as the command line spells it (``none`` for ``None``)."""
+    return "none" if default is None else str(default)
 
 
 def _matcher_config(args: argparse.Namespace) -> MatcherConfig:
@@ -528,7 +537,7 @@ def _render(args: argparse.Namespace) -> int:
 
 
 def _sfm_arguments(parser: argparse.ArgumentParser) -> None:
-    from .sfm import CAMERA_MODES, DEFAULT_MAX_EXHAUSTIVE, DEFAULT_MERGE_CELL
+    from .sfm import CAMERA_MODES, DEFAULT_MAX_EXHAUSTIVE, DEFAULT_MERGE_CELL, SFM_MAX_RESIDUAL
 
     parser.add_argument("--image-dir", type=Path, required=True, help="image folder, searched recursively")
     parser.add_argument("--output", type=Path, required=True, help="a new folder (a non-empty one is refused)")
@@ -536,8 +545,8 @@ def _sfm_arguments(parser: argparse.ArgumentParser) -> None:
         "--features",
         choices=("rdn", "xfeat"),
         default="rdn",
-        help="rdn: RDNMatcher's sub-pixel matches merged into tracks (default; --refine-radius 0 by default here: "
-        "each image is described once); xfeat: XFeat's features matched by --matcher",
+        help="rdn: RDNMatcher's sub-pixel matches merged into tracks (default); xfeat: XFeat's features matched by "
+        "--matcher",
     )
     parser.add_argument("--pairs", type=Path, help="text file of 'name0 name1' lines (default: all pairs)")
     parser.add_argument(
@@ -553,12 +562,17 @@ def _sfm_arguments(parser: argparse.ArgumentParser) -> None:
         help="rdn: merge an image's matched points within one cell of this side, in pixels of the resized image "
         f"(default {DEFAULT_MERGE_CELL:g})",
     )
+    parser.add_argument(
+        "--both-ways",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="rdn: match each pair in both directions, so that every image's grid seeds tracks (default on)",
+    )
     parser.add_argument("--camera-mode", choices=CAMERA_MODES, default="auto", help="cameras shared (default auto)")
     FeatureOptions.add_arguments(parser, max_size=1024)
-    _add_matcher_arguments(parser)
     # a pixel window needs FEN at every pixel of image 1 in each pair, where the grid parabola reuses each image's
     # one description (rdn_kornia.sfm.dense_correspondences): several times faster on grids wider than stride 4
-    parser.set_defaults(refine_radius=0)
+    _add_matcher_arguments(parser, refine_radius=0, max_residual=SFM_MAX_RESIDUAL)
     parser.add_argument("--num-threads", type=int, default=-1, help="COLMAP's threads (default -1: all cores)")
     parser.add_argument("--seed", type=int, default=0, help="seed of COLMAP's RANSAC and mapper")
     parser.add_argument("--colmap-log", action="store_true", help="show COLMAP's own log (default: warnings only)")
@@ -593,6 +607,7 @@ def _sfm(args: argparse.Namespace) -> int:
             max_exhaustive=args.max_exhaustive,
             max_size=options.max_size,
             merge_cell=args.merge_cell,
+            both_ways=args.both_ways,
             camera_mode=args.camera_mode,
             num_threads=args.num_threads,
             seed=args.seed,
@@ -633,8 +648,7 @@ def _posebench_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--long-side", type=_positive, default=1600, help="the images' long side (default 1600)")
     FeatureOptions.add_arguments(parser, max_size=1024)
-    _add_matcher_arguments(parser)
-    parser.set_defaults(refine_radius=0)  # as rdn-kornia sfm: each image described once
+    _add_matcher_arguments(parser, refine_radius=0)  # as rdn-kornia sfm: each image described once
     parser.add_argument("--num-threads", type=int, default=-1, help="COLMAP's threads (default -1: all cores)")
     parser.add_argument("--seed", type=int, default=0, help="seed of COLMAP's RANSAC and mapper")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")

@@ -137,6 +137,9 @@ class PosePairScores:
         translation_error: translation-direction error in degrees, ``inf`` when no pose could be estimated.
         epipolar_precision: fraction of the matches with a squared symmetric epipolar distance below
             :data:`EPIPOLAR_THRESHOLD` under the true pose (0 without matches).
+        correct: matches within that distance.
+        flat_region_correct: those of them whose image-0 keypoint lies in a flat region of image 0
+            (:func:`~rdn_kornia.evaluation.metrics.flat_region_mask`).
         seconds: time of matching the pair.
     """
 
@@ -148,6 +151,8 @@ class PosePairScores:
     rotation_error: float
     translation_error: float
     epipolar_precision: float
+    correct: int
+    flat_region_correct: int
     seconds: float
 
     @property
@@ -167,6 +172,8 @@ class PosePairScores:
             "translation_error": _finite(self.translation_error),
             "pose_error": _finite(self.pose_error),
             "epipolar_precision": self.epipolar_precision,
+            "correct": self.correct,
+            "flat_region_correct": self.flat_region_correct,
             "seconds": self.seconds,
         }
 
@@ -383,6 +390,8 @@ def score_relative_pose_pair(
         rotation_error=errors[0],
         translation_error=errors[1],
         epipolar_precision=float(correct.double().mean()) if correct.numel() else 0.0,
+        correct=int(correct.sum()),
+        flat_region_correct=count_flat_region_correct(matches.points0, correct, flat_region_mask(pair.image0)[0]),
         seconds=seconds,
     )
     return scores, correct
@@ -397,6 +406,8 @@ def summarise_relative_pose(scores: Sequence[PosePairScores]) -> dict[str, objec
         "pairs": len(scores),
         "auc": {f"{t:g}": float(auc) for t, auc in zip(POSE_THRESHOLDS, pose_auc(errors, POSE_THRESHOLDS))},
         f"epipolar_precision@{EPIPOLAR_THRESHOLD:g}": _mean([s.epipolar_precision for s in scores]),
+        "correct": _mean([s.correct for s in scores]),  # per pair, as the next
+        "flat_region_correct": _mean([s.flat_region_correct for s in scores]),
         "num_keypoints": _mean([(s.num_keypoints0 + s.num_keypoints1) / 2 for s in scores]),  # per image
         "num_matches": _mean([s.num_matches for s in scores]),
         "failures": sum(not math.isfinite(s.pose_error) for s in scores),

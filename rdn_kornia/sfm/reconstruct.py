@@ -18,13 +18,25 @@ from ..image import image_size, list_images
 from .colmap import incremental_mapping, model_statistics, verify_matches, write_database
 from .correspondences import Correspondences, dense_correspondences, sparse_correspondences
 
-__all__ = ["DEFAULT_MAX_EXHAUSTIVE", "STAGES", "exhaustive_pairs", "read_pairs", "reconstruct"]
+__all__ = [
+    "DEFAULT_MAX_EXHAUSTIVE",
+    "DEFAULT_MERGE_CELL",
+    "SFM_MAX_RESIDUAL",
+    "STAGES",
+    "exhaustive_pairs",
+    "read_pairs",
+    "reconstruct",
+]
 
 #: without a pairs file, image sets up to this size are matched exhaustively (all N (N - 1) / 2 pairs)
 DEFAULT_MAX_EXHAUSTIVE = 50
 #: RDN's matched points of an image within one cell of this side (pixels of the resized image) become one keypoint,
 #: so that tracks chain (chosen on the pose benchmark's validation scenes: docs/posebench.md)
 DEFAULT_MERGE_CELL = 2.0
+#: ``rdn-kornia sfm``'s bound of RDNMatcher's neighbours' check (``MatcherConfig.max_residual``, 1 px for a pair):
+#: looser, as COLMAP's two-view verification filters the matches again (chosen on the pose benchmark's validation
+#: scenes with ``both_ways``: docs/posebench.md)
+SFM_MAX_RESIDUAL = 1.5
 #: the timed stages, in the order they run (``seconds`` of the summary; ``total`` is the whole run)
 STAGES: tuple[str, ...] = ("features", "matches", "import", "verification", "mapping")
 
@@ -66,10 +78,12 @@ def _new_output(output: Path) -> Path:
     return output
 
 
-def _correspondences(matcher: torch.nn.Module, paths, pairs, max_size, merge_cell, progress) -> Correspondences:
+def _correspondences(
+    matcher: torch.nn.Module, paths, pairs, max_size, merge_cell, both_ways, progress
+) -> Correspondences:
     if isinstance(matcher, LocalFeatureMatcher):
         return sparse_correspondences(matcher, paths, pairs, max_size, progress)
-    return dense_correspondences(matcher, paths, pairs, max_size, merge_cell, progress)
+    return dense_correspondences(matcher, paths, pairs, max_size, merge_cell, progress, both_ways)
 
 
 def reconstruct(
@@ -81,6 +95,7 @@ def reconstruct(
     max_exhaustive: int = DEFAULT_MAX_EXHAUSTIVE,
     max_size: int | None = 1024,
     merge_cell: float = DEFAULT_MERGE_CELL,
+    both_ways: bool = True,
     camera_mode: str = "auto",
     num_threads: int = -1,
     seed: int = 0,
@@ -105,6 +120,8 @@ def reconstruct(
         max_size: shrink images whose long side exceeds this before extraction; ``None`` keeps their size.
         merge_cell: the dense path's merge cell in pixels of the shrunk images
             (:func:`~rdn_kornia.sfm.merge_keypoints`).
+        both_ways: the dense path matches each pair in both directions, so that every image seeds tracks
+            (:func:`~rdn_kornia.sfm.dense_correspondences`; chosen on the pose benchmark's validation scenes).
         camera_mode: ``auto``, ``single`` or ``per-image`` (:func:`~rdn_kornia.sfm.write_database`).
         num_threads: COLMAP's threads (-1: all cores).
         seed: the seed of COLMAP's RANSAC and mapper.
@@ -139,7 +156,7 @@ def reconstruct(
         pair_list = exhaustive_pairs(len(paths))
     print(f"{len(paths)} images, {len(pair_list)} pairs")
     with atomic_folder(output) as staging:
-        found = _correspondences(matcher, paths, pair_list, max_size, merge_cell, progress)
+        found = _correspondences(matcher, paths, pair_list, max_size, merge_cell, both_ways, progress)
         seconds = dict(found.seconds)
         keypoints = float(np.mean([len(points) for points in found.keypoints]))
         matches = float(np.mean([len(pair) for pair in found.matches.values()]))
@@ -176,6 +193,7 @@ def reconstruct(
             "settings": {
                 "max_size": max_size,
                 "merge_cell": merge_cell,
+                "both_ways": both_ways,
                 "camera_mode": camera_mode,
                 "seed": seed,
                 **(settings or {}),

@@ -108,7 +108,7 @@ def test_summarise_homography_of_known_scores() -> None:
 def test_rows_write_missing_values_as_none() -> None:
     row = _scores("v", 0.0, None, 0, failed=True).row()
     assert row["corner_error"] is None and list(row)[:2] == ["pair", "kind"] and "mma@10" in row
-    pose = PosePairScores("s/0", "s", 10, 10, 0, math.inf, math.inf, 0.0, 0.1)
+    pose = PosePairScores("s/0", "s", 10, 10, 0, math.inf, math.inf, 0.0, 0, 0, 0.1)
     assert pose.row()["pose_error"] is None and pose.pose_error == math.inf
 
 
@@ -121,14 +121,20 @@ def test_relative_pose_pair_scores_and_summary() -> None:
     X = torch.cat([torch.rand(60, 2, generator=generator, dtype=torch.float64) * 4 - 2, torch.full((60, 1), 5.0)], 1)
     X[:, 2] += torch.rand(60, generator=generator, dtype=torch.float64)  # not a plane: the essential matrix is unique
     project = lambda points: (points @ K.T)[:, :2] / points[:, 2:]  # noqa: E731
-    matches = Matches(project(X).float(), project(X + T[:3, 3]).float(), 60, 70)
+    points1 = project(X + T[:3, 3])
+    points1[:10, 1] += 15.0  # off the (horizontal) epipolar lines: wrong
+    matches = Matches(project(X).float(), points1.float(), 60, 70)
     image = torch.zeros(1, 3, 60, 80)
+    image[..., 40:] = torch.rand(1, 3, 60, 40, generator=generator)  # flat left of column 36 (a 9-px window)
     pair = PosePair("s/0", "s", image, image, K, K, T)
     scores, correct = score_relative_pose_pair(pair, matches, seconds=0.25)
-    assert correct.all() and scores.epipolar_precision == 1.0
-    assert scores.pose_error < 1.0 and scores.num_matches == 60
-    failed = PosePairScores("s/1", "s", 10, 10, 0, math.inf, math.inf, 0.0, 0.75)
+    assert correct.tolist() == [False] * 10 + [True] * 50 and scores.epipolar_precision == 50 / 60
+    assert scores.pose_error < 1.0 and scores.num_matches == 60 and scores.correct == 50
+    in_flat_half = (matches.points0[10:, 0] + 0.5).floor() <= 35
+    assert scores.flat_region_correct == int(in_flat_half.sum()) and 0 < scores.flat_region_correct < 50
+    failed = PosePairScores("s/1", "s", 10, 10, 0, math.inf, math.inf, 0.0, 0, 0, 0.75)
     summary = summarise_relative_pose([scores, failed])
     assert summary["pairs"] == 2 and summary["failures"] == 1 and summary["seconds_per_pair"] == 0.5
-    assert summary["epipolar_precision@0.0001"] == 0.5 and summary["num_keypoints"] == 37.5
+    assert summary["epipolar_precision@0.0001"] == 25 / 60 and summary["num_keypoints"] == 37.5
+    assert summary["correct"] == 25.0 and summary["flat_region_correct"] == scores.flat_region_correct / 2
     assert 0.4 < summary["auc"]["20"] <= 0.5  # one perfect pair of two

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -10,9 +11,10 @@ import numpy as np
 import pycolmap
 import pytest
 
-from rdn_kornia.cli import _missing_extra, main
+from rdn_kornia.cli import _missing_extra, _posebench_arguments, _sfm_arguments, main
 from rdn_kornia.evaluation.xfeat import MissingExtraError, xfeat_weights_path
-from rdn_kornia.sfm import read_pairs, write_database
+from rdn_kornia.matcher import MatcherConfig
+from rdn_kornia.sfm import SFM_MAX_RESIDUAL, read_pairs, write_database
 
 from .scene import write_scene
 
@@ -54,6 +56,21 @@ def _check_model(output: Path, true_centres: np.ndarray, min_track_length: float
     return summary
 
 
+def test_sfm_checks_more_loosely_than_a_pair_unless_told():
+    sfm, posebench = argparse.ArgumentParser(), argparse.ArgumentParser()
+    _sfm_arguments(sfm)
+    _posebench_arguments(posebench)
+    command = ["--image-dir", "images", "--output", "out"]
+    assert sfm.parse_args(command).max_residual == SFM_MAX_RESIDUAL > MatcherConfig().max_residual
+    assert sfm.parse_args([*command, "--max-residual", "1"]).max_residual == 1.0
+    assert sfm.parse_args([*command, "--max-residual", "none"]).max_residual is None
+    assert sfm.parse_args(command).refine_radius == 0 and sfm.parse_args(command).both_ways is True
+    assert sfm.parse_args([*command, "--no-both-ways"]).both_ways is False
+    # the pose benchmark's ground truth keeps the pair default it was built with
+    built = posebench.parse_args(["--repos", "repos", "--output", "out"])
+    assert built.max_residual == MatcherConfig().max_residual and built.refine_radius == 0
+
+
 @pytest.mark.slow
 def test_sfm_with_rdn_registers_the_views_with_chained_tracks(scene, tmp_path, capsys):
     images, centres = scene
@@ -64,6 +81,8 @@ def test_sfm_with_rdn_registers_the_views_with_chained_tracks(scene, tmp_path, c
     summary = _check_model(output, centres, min_track_length=2.5)  # tracks chain: most points seen in 3+ views
     assert summary["settings"]["features"] == "rdn" and summary["pairs"] == 10
     assert summary["settings"]["refine_radius"] == 0  # sfm's default: each image described once
+    assert summary["settings"]["max_residual"] == SFM_MAX_RESIDUAL  # and its looser check
+    assert summary["settings"]["both_ways"] is True  # every image seeds tracks
     assert pycolmap.Reconstruction(output / "sparse" / "0").num_cameras() == 1  # one size, no EXIF: one camera
     assert sorted(path.name for path in output.iterdir()) == ["database.db", "sparse", "summary.json"]
 

@@ -85,3 +85,23 @@ def test_dense_correspondences_are_in_file_pixels(views: list[Path], feature: RD
     grid = (matcher.grid(torch.zeros(1, 3, 48, 64)).reshape(-1, 2).double() + 0.5) * 2 - 0.5  # in file pixels
     assert {tuple(point) for point in found.keypoints[0].tolist()} <= {tuple(point) for point in grid.tolist()}
     assert (found.matches[(0, 1)].max(0) < [len(found.keypoints[0]), len(found.keypoints[1])]).all()
+
+
+def test_both_ways_seeds_tracks_from_every_image(views: list[Path], feature: RDNFeature):
+    matcher = RDNMatcher(feature, max_residual=None, refine_radius=0)
+    grid = {
+        tuple(point)
+        for point in ((matcher.grid(torch.zeros(1, 3, 48, 64)).reshape(-1, 2).double() + 0.5) * 2 - 0.5).tolist()
+    }
+    one_way = dense_correspondences(matcher, views, [(0, 1)], max_size=64, progress=False)
+    both_ways = dense_correspondences(matcher, views, [(0, 1)], max_size=64, progress=False, both_ways=True)
+    # one way, image 0 holds grid points only; both ways, image 1's grid is matched into it too: sub-pixel points
+    off_grid = [
+        sum(tuple(point) not in grid for point in found.keypoints[0].tolist()) for found in (one_way, both_ways)
+    ]
+    assert off_grid[0] == 0 and off_grid[1] > 10  # measured: 23 (the rest fall into grid points' cells)
+    assert list(both_ways.matches) == [(0, 1)] and len(both_ways.matches[(0, 1)]) > len(one_way.matches[(0, 1)])
+    matches = both_ways.matches[(0, 1)]
+    assert all(len(np.unique(matches[:, side])) == len(matches) for side in (0, 1))  # each keypoint matched once
+    with pytest.raises(ValueError, match="twice"):
+        dense_correspondences(matcher, views, [(0, 1), (1, 0)], max_size=64, progress=False)
