@@ -537,7 +537,7 @@ def _render(args: argparse.Namespace) -> int:
 
 
 def _sfm_arguments(parser: argparse.ArgumentParser) -> None:
-    from .sfm import CAMERA_MODES, DEFAULT_MAX_EXHAUSTIVE, DEFAULT_MERGE_CELL, SFM_MAX_RESIDUAL
+    from .sfm import CAMERA_MODES, DEFAULT_MAX_EXHAUSTIVE, DEFAULT_MERGE_CELL, SFM_BOTH_WAYS, SFM_MAX_RESIDUAL
 
     parser.add_argument("--image-dir", type=Path, required=True, help="image folder, searched recursively")
     parser.add_argument("--output", type=Path, required=True, help="a new folder (a non-empty one is refused)")
@@ -562,17 +562,11 @@ def _sfm_arguments(parser: argparse.ArgumentParser) -> None:
         help="rdn: merge an image's matched points within one cell of this side, in pixels of the resized image "
         f"(default {DEFAULT_MERGE_CELL:g})",
     )
-    parser.add_argument(
-        "--both-ways",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="rdn: match each pair in both directions, so that every image's grid seeds tracks (default on)",
-    )
     parser.add_argument("--camera-mode", choices=CAMERA_MODES, default="auto", help="cameras shared (default auto)")
     FeatureOptions.add_arguments(parser, max_size=1024)
     # a pixel window needs FEN at every pixel of image 1 in each pair, where the grid parabola reuses each image's
     # one description (rdn_kornia.sfm.dense_correspondences): several times faster on grids wider than stride 4
-    _add_matcher_arguments(parser, refine_radius=0, max_residual=SFM_MAX_RESIDUAL)
+    _add_matcher_arguments(parser, refine_radius=0, max_residual=SFM_MAX_RESIDUAL, both_ways=SFM_BOTH_WAYS)
     parser.add_argument("--num-threads", type=int, default=-1, help="COLMAP's threads (default -1: all cores)")
     parser.add_argument("--seed", type=int, default=0, help="seed of COLMAP's RANSAC and mapper")
     parser.add_argument("--colmap-log", action="store_true", help="show COLMAP's own log (default: warnings only)")
@@ -607,7 +601,6 @@ def _sfm(args: argparse.Namespace) -> int:
             max_exhaustive=args.max_exhaustive,
             max_size=options.max_size,
             merge_cell=args.merge_cell,
-            both_ways=args.both_ways,
             camera_mode=args.camera_mode,
             num_threads=args.num_threads,
             seed=args.seed,

@@ -183,6 +183,25 @@ def test_refined_positions_under_rotation_and_zoom(photo, shipped_feature, angle
     assert near.sum() > 500 and errors.median() < min(median, 0.8 * grid_errors[near].median())
 
 
+@pytest.mark.parametrize("refine_radius", [0, 1])  # 1: pixel windows in both images
+def test_both_ways_joins_the_reverse_direction(photo, shipped_feature, refine_radius):
+    image0, image1 = photo[..., 40:200, 60:260], photo[..., 45:205, 68:268]  # image 1 = image 0 moved by (-8, -5)
+    one_way = RDNMatcher(shipped_feature, refine_radius=refine_radius)
+    both_ways = RDNMatcher(shipped_feature, refine_radius=refine_radius, both_ways=True)
+    forward, reverse = one_way.match_pair(image0, image1), one_way.match_pair(image1, image0)
+    joined = both_ways.match_pair(image0, image1)
+    assert len(forward[0]) > 100 and len(reverse[0]) > 100
+    # with pixel windows both images are described densely, whose FEN differs from the lattice's by rounding
+    close = {"atol": 0.05 if refine_radius else 0.0, "rtol": 0.0}  # measured: at most 0.022 px
+    torch.testing.assert_close(joined[0], torch.cat([forward[0], reverse[1]]), **close)
+    torch.testing.assert_close(joined[1], torch.cat([forward[1], reverse[0]]), **close)
+    torch.testing.assert_close(joined[2], torch.cat([forward[2], reverse[2]]), **close)
+    right = (joined[1] - joined[0] + torch.tensor([8.0, 5.0])).norm(dim=-1) <= 1.0
+    forward_share, reverse_share = right[: len(forward[0])].double().mean(), right[len(forward[0]) :].double().mean()
+    assert forward_share > 0.7 and reverse_share > forward_share - 0.05  # swapped back, as right as the forward ones
+    assert both_ways.settings["both_ways"] and not one_way.settings["both_ways"]
+
+
 def test_output_like_local_feature_matcher(random_feature):
     images = {"image0": torch.rand(2, 3, 48, 64), "image1": torch.rand(2, 3, 40, 56)}
     out = RDNMatcher(random_feature, matcher="smnn", threshold=0.95, max_residual=None)(images)

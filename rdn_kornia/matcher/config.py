@@ -54,6 +54,12 @@ class MatcherConfig:
         "grid, more on wider ones; none: keep all)",
     )
     consistency_radius: int = _option(3, "the half-side, in grid points, of the neighbourhood of that affine fit")
+    # both directions: image 1's grid matched into image 0 as well
+    both_ways: bool = _option(
+        False,
+        "also match image 1's grid into image 0 and join both directions' matches (twice the matching; more matches "
+        "where the motion is not locally affine)",
+    )
     # the confidence: blank and near-blank images carry no evidence, however alike their descriptors
     full_contrast: float | None = _option(
         0.25,

@@ -153,8 +153,10 @@ class RDNMatcher(nn.Module):
         (refused with :class:`~rdn_kornia.memory.InsufficientMemoryError` where its :meth:`peak_memory` exceeds the
         memory available)."""
         self._refuse_unaffordable((tuple(image0.shape[-2:]), tuple(image1.shape[-2:])), image0.device)
-        dense = self.needs_pixels(self.grid(image1))  # the refinement windows lie off the grid
-        matched = self.match_described(self._describe(image0, "image0"), self._describe(image1, "image1", dense))
+        dense0 = self.config.both_ways and self.needs_pixels(self.grid(image0))  # image 0 is refined into too
+        dense1 = self.needs_pixels(self.grid(image1))  # the refinement windows lie off the grid
+        grid0, grid1 = self._describe(image0, "image0", dense0), self._describe(image1, "image1", dense1)
+        matched = self.match_described(grid0, grid1)
         return tuple(part.to(coordinate_dtype(image0.dtype)) for part in matched)
 
     def describe(self, image: torch.Tensor, name: str = "image", dense: bool = False) -> GridDescription:
@@ -189,7 +191,11 @@ class RDNMatcher(nn.Module):
             True
         """
         sizes = (size0,) if size1 is None else (size0, size1)
-        dense_maps = (dense,) if size1 is None else (False, self._reads_pixels(size1))
+        dense_maps = (
+            (dense,)
+            if size1 is None
+            else (self.config.both_ways and self._reads_pixels(size0), self._reads_pixels(size1))
+        )
         detector, descriptor = self.feature.detector, self.feature.descriptor
         pixel_bytes = _FEN_CHANNELS * (2 if descriptor.bf16 else 4)
         total, blocks = 0, []
@@ -204,9 +210,9 @@ class RDNMatcher(nn.Module):
             total += _DISTANCE_BYTES * blocks[0] * blocks[1]
         return _PEAK_MARGIN * total
 
-    def _reads_pixels(self, size1: tuple[int, int]) -> bool:
-        """:meth:`needs_pixels` of the grid of an image 1 of ``(H, W)`` ``size1``, from its size alone."""
-        stride = self.feature.detector.effective_stride(*size1)
+    def _reads_pixels(self, size: tuple[int, int]) -> bool:
+        """:meth:`needs_pixels` of the grid of an image refined into of ``(H, W)`` ``size``, from its size alone."""
+        stride = self.feature.detector.effective_stride(*size)
         return self.refiner is not None and self.refiner.window_radius(stride) > 0
 
     def _refuse_unaffordable(
@@ -247,7 +253,18 @@ class RDNMatcher(nn.Module):
         self, grid0: GridDescription, grid1: GridDescription
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """:meth:`match_pair` of two images from :meth:`describe`: keypoints :math:`(M, 2)` and confidences
-        :math:`(M,)` in the grids' float32. ``grid1.maps`` may be ``None`` where :meth:`needs_pixels` is false."""
+        :math:`(M,)` in the grids' float32. ``grid1.maps`` may be ``None`` where :meth:`needs_pixels` is false (and
+        ``grid0.maps`` too with ``both_ways``, whose matches are those of ``grid0`` into ``grid1``, then those of
+        ``grid1`` into ``grid0`` with their sides swapped)."""
+        matched = self._match_one_way(grid0, grid1)
+        if not self.config.both_ways:
+            return matched
+        reverse1, reverse0, confidence = self._match_one_way(grid1, grid0)
+        return torch.cat([matched[0], reverse0]), torch.cat([matched[1], reverse1]), torch.cat([matched[2], confidence])
+
+    def _match_one_way(
+        self, grid0: GridDescription, grid1: GridDescription
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         (points0, descriptors0, _, contrast0), (points1, descriptors1, maps1, contrast1) = grid0, grid1
         if maps1 is None and self.needs_pixels(points1):
             raise ValueError("the refinement's pixel windows read image 1's maps: describe it with its maps kept")

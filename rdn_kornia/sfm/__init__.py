@@ -30,6 +30,7 @@ from .correspondences import Correspondences, dense_correspondences, sparse_corr
 from .reconstruct import (
     DEFAULT_MAX_EXHAUSTIVE,
     DEFAULT_MERGE_CELL,
+    SFM_BOTH_WAYS,
     SFM_MAX_RESIDUAL,
     STAGES,
     exhaustive_pairs,
@@ -43,6 +44,7 @@ __all__ = [
     "CAMERA_MODES",
     "DEFAULT_MAX_EXHAUSTIVE",
     "DEFAULT_MERGE_CELL",
+    "SFM_BOTH_WAYS",
     "SFM_MAX_RESIDUAL",
     "STAGES",
     "Correspondences",

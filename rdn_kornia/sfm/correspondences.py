@@ -78,20 +78,19 @@ def dense_correspondences(
     max_size: int | None = 1024,
     cell: float = 1.0,
     progress: bool = True,
-    both_ways: bool = False,
 ) -> Correspondences:
     """Match each pair with ``matcher`` and merge each image's points into one keypoint set.
 
     Each image is described once and its grid descriptors kept for all its pairs (grid points x 256 floats per
     image in memory), and each pair's grids are matched from them. A refinement with a pixel window
-    (``MatcherConfig.refine_radius``; by default on grids wider than stride 4) needs FEN at every pixel of image 1,
-    so the pairs into such an image are matched from their images by ``matcher`` itself. Both give ``matcher``'s
+    (``MatcherConfig.refine_radius``; by default on grids wider than stride 4) needs FEN at every pixel of the image
+    refined into, so such pairs are matched from their images by ``matcher`` itself. Both give ``matcher``'s
     matches.
 
     A grid point's matches into all the images it is matched into share its exact position, so they chain into
-    one track without any merging; with ``both_ways`` every image's grid is matched into every other image of its
-    pairs (``(i, j)`` and ``(j, i)``, the matches of both joined under ``(i, j)``), so that each image seeds tracks
-    into all its pairs' images, not only those after it in the pair list. Matching takes twice as long.
+    one track without any merging; with ``MatcherConfig.both_ways`` each pair's matches hold both images' grid
+    points, so that every image seeds tracks into all its pairs' images, not only into those after it in the pair
+    list.
 
     Args:
         matcher: the pair matcher, on the device to match on.
@@ -101,37 +100,32 @@ def dense_correspondences(
         cell: the merge cell's side in pixels of the shrunk images, which the matcher's precision is in
             (:func:`~rdn_kornia.sfm.tracks.merge_keypoints`).
         progress: show progress bars.
-        both_ways: match each pair in both directions.
     """
     if len({frozenset(pair) for pair in pairs}) != len(pairs):
         raise ValueError("a pair is listed twice (in either order): give each pair of images once")
     start = time.perf_counter()
     read = _reader(paths, max_size, _device(matcher))
     used = sorted({index for pair in pairs for index in pair})
-    directed = [*pairs, *((j, i) for i, j in pairs)] if both_ways else list(pairs)
     scales = {index: torch.ones(2, dtype=torch.float64) for index in range(len(paths))}
     grids: dict[int, GridDescription] = {}
     with torch.inference_mode():
         pixels = {index: matcher.needs_pixels(matcher.grid(read(index)[0])) for index in used}
-        described = {index for pair in directed if not pixels[pair[1]] for index in pair}
+        both_ways = matcher.config.both_ways
+        from_images = {(i, j) for i, j in pairs if pixels[j] or (both_ways and pixels[i])}
+        described = {index for pair in pairs if pair not in from_images for index in pair}
         for index in tqdm(used, desc="describe", unit="image", disable=not progress):
             image, scales[index] = read(index)
             if index in described:
                 grids[index] = matcher.describe(image)._replace(maps=None)  # the grids alone: small
         extracted = time.perf_counter()
-        found: dict[Pair, list[tuple[np.ndarray, ...]]] = {pair: [] for pair in pairs}
-        for i, j in tqdm(directed, desc="match pairs", unit="pair", disable=not progress):
-            if pixels[j]:
-                matched = matcher.match_pair(read(i)[0], read(j)[0])
+        found: dict[Pair, tuple[np.ndarray, ...]] = {}
+        for pair in tqdm(pairs, desc="match pairs", unit="pair", disable=not progress):
+            if pair in from_images:
+                matched = matcher.match_pair(read(pair[0])[0], read(pair[1])[0])
             else:
-                matched = matcher.match_described(grids[i], grids[j])
-            points_i, points_j, confidence = (part.double().cpu().numpy() for part in matched)
-            if (i, j) in found:
-                found[(i, j)].append((points_i, points_j, confidence))
-            else:  # the reverse direction of pair (j, i)
-                found[(j, i)].append((points_j, points_i, confidence))
-    joined = {pair: tuple(np.concatenate(parts) for parts in zip(*found[pair])) for pair in pairs}
-    keypoints, matches = merge_matches(joined, len(paths), cell)
+                matched = matcher.match_described(grids[pair[0]], grids[pair[1]])
+            found[pair] = tuple(part.double().cpu().numpy() for part in matched)
+    keypoints, matches = merge_matches(found, len(paths), cell)
     keypoints = [
         scale_points(torch.from_numpy(points), scales[index]).numpy() for index, points in enumerate(keypoints)
     ]

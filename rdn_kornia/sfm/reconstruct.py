@@ -21,6 +21,7 @@ from .correspondences import Correspondences, dense_correspondences, sparse_corr
 __all__ = [
     "DEFAULT_MAX_EXHAUSTIVE",
     "DEFAULT_MERGE_CELL",
+    "SFM_BOTH_WAYS",
     "SFM_MAX_RESIDUAL",
     "STAGES",
     "exhaustive_pairs",
@@ -35,8 +36,11 @@ DEFAULT_MAX_EXHAUSTIVE = 50
 DEFAULT_MERGE_CELL = 2.0
 #: ``rdn-kornia sfm``'s bound of RDNMatcher's neighbours' check (``MatcherConfig.max_residual``, 1 px for a pair):
 #: looser, as COLMAP's two-view verification filters the matches again (chosen on the pose benchmark's validation
-#: scenes with ``both_ways``: docs/posebench.md)
+#: scenes with :data:`SFM_BOTH_WAYS`: docs/posebench.md)
 SFM_MAX_RESIDUAL = 1.5
+#: ``rdn-kornia sfm`` matches each pair both ways (``MatcherConfig.both_ways``, off for a pair), so that every image's
+#: grid seeds tracks (:func:`~rdn_kornia.sfm.dense_correspondences`; chosen on the same scenes)
+SFM_BOTH_WAYS = True
 #: the timed stages, in the order they run (``seconds`` of the summary; ``total`` is the whole run)
 STAGES: tuple[str, ...] = ("features", "matches", "import", "verification", "mapping")
 
@@ -78,12 +82,10 @@ def _new_output(output: Path) -> Path:
     return output
 
 
-def _correspondences(
-    matcher: torch.nn.Module, paths, pairs, max_size, merge_cell, both_ways, progress
-) -> Correspondences:
+def _correspondences(matcher: torch.nn.Module, paths, pairs, max_size, merge_cell, progress) -> Correspondences:
     if isinstance(matcher, LocalFeatureMatcher):
         return sparse_correspondences(matcher, paths, pairs, max_size, progress)
-    return dense_correspondences(matcher, paths, pairs, max_size, merge_cell, progress, both_ways)
+    return dense_correspondences(matcher, paths, pairs, max_size, merge_cell, progress)
 
 
 def reconstruct(
@@ -95,7 +97,6 @@ def reconstruct(
     max_exhaustive: int = DEFAULT_MAX_EXHAUSTIVE,
     max_size: int | None = 1024,
     merge_cell: float = DEFAULT_MERGE_CELL,
-    both_ways: bool = True,
     camera_mode: str = "auto",
     num_threads: int = -1,
     seed: int = 0,
@@ -120,8 +121,6 @@ def reconstruct(
         max_size: shrink images whose long side exceeds this before extraction; ``None`` keeps their size.
         merge_cell: the dense path's merge cell in pixels of the shrunk images
             (:func:`~rdn_kornia.sfm.merge_keypoints`).
-        both_ways: the dense path matches each pair in both directions, so that every image seeds tracks
-            (:func:`~rdn_kornia.sfm.dense_correspondences`; chosen on the pose benchmark's validation scenes).
         camera_mode: ``auto``, ``single`` or ``per-image`` (:func:`~rdn_kornia.sfm.write_database`).
         num_threads: COLMAP's threads (-1: all cores).
         seed: the seed of COLMAP's RANSAC and mapper.
@@ -156,7 +155,7 @@ def reconstruct(
         pair_list = exhaustive_pairs(len(paths))
     print(f"{len(paths)} images, {len(pair_list)} pairs")
     with atomic_folder(output) as staging:
-        found = _correspondences(matcher, paths, pair_list, max_size, merge_cell, both_ways, progress)
+        found = _correspondences(matcher, paths, pair_list, max_size, merge_cell, progress)
         seconds = dict(found.seconds)
         keypoints = float(np.mean([len(points) for points in found.keypoints]))
         matches = float(np.mean([len(pair) for pair in found.matches.values()]))
@@ -193,7 +192,6 @@ def reconstruct(
             "settings": {
                 "max_size": max_size,
                 "merge_cell": merge_cell,
-                "both_ways": both_ways,
                 "camera_mode": camera_mode,
                 "seed": seed,
                 **(settings or {}),

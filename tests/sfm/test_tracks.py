@@ -87,14 +87,20 @@ def test_dense_correspondences_are_in_file_pixels(views: list[Path], feature: RD
     assert (found.matches[(0, 1)].max(0) < [len(found.keypoints[0]), len(found.keypoints[1])]).all()
 
 
-def test_both_ways_seeds_tracks_from_every_image(views: list[Path], feature: RDNFeature):
-    matcher = RDNMatcher(feature, max_residual=None, refine_radius=0)
-    grid = {
-        tuple(point)
-        for point in ((matcher.grid(torch.zeros(1, 3, 48, 64)).reshape(-1, 2).double() + 0.5) * 2 - 0.5).tolist()
-    }
-    one_way = dense_correspondences(matcher, views, [(0, 1)], max_size=64, progress=False)
-    both_ways = dense_correspondences(matcher, views, [(0, 1)], max_size=64, progress=False, both_ways=True)
+@pytest.mark.parametrize("refine_radius", [0, 1])  # 1: the pairs matched from their images, both refined into
+def test_both_ways_seeds_tracks_from_every_image(views: list[Path], feature: RDNFeature, refine_radius: int):
+    one_way, both_ways = (
+        dense_correspondences(
+            RDNMatcher(feature, max_residual=None, refine_radius=refine_radius, both_ways=both),
+            views,
+            [(0, 1)],
+            max_size=64,
+            progress=False,
+        )
+        for both in (False, True)
+    )
+    grid = RDNMatcher(feature).grid(torch.zeros(1, 3, 48, 64)).reshape(-1, 2).double()
+    grid = {tuple(point) for point in ((grid + 0.5) * 2 - 0.5).tolist()}  # in file pixels
     # one way, image 0 holds grid points only; both ways, image 1's grid is matched into it too: sub-pixel points
     off_grid = [
         sum(tuple(point) not in grid for point in found.keypoints[0].tolist()) for found in (one_way, both_ways)
@@ -104,4 +110,4 @@ def test_both_ways_seeds_tracks_from_every_image(views: list[Path], feature: RDN
     matches = both_ways.matches[(0, 1)]
     assert all(len(np.unique(matches[:, side])) == len(matches) for side in (0, 1))  # each keypoint matched once
     with pytest.raises(ValueError, match="twice"):
-        dense_correspondences(matcher, views, [(0, 1), (1, 0)], max_size=64, progress=False)
+        dense_correspondences(RDNMatcher(feature), views, [(0, 1), (1, 0)], max_size=64, progress=False)
