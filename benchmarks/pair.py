@@ -20,6 +20,7 @@ extractions, the matching and the refinement):
   parabola, and a pixel window on grids wider than stride 4) and neighbours' check (``max_residual=1.0``): the
   default pipeline;
 - ``rdn-guided-unchecked``: the same without the check, ``RDNMatcher(feature, max_residual=None)``;
+- ``rdn-guided-both-ways``: the default matched both ways, ``RDNMatcher(feature, both_ways=True)``;
 - ``rdn-guided-float32``: the same with ``RDNFeature.from_pretrained(bf16=False)``, what a CPU without native
   bfloat16 computes (the shipped default takes bf16 where the CPU has it, as here: AMX);
 - ``rdn-guided-window``: ``RDNMatcher(feature, refine_radius=1)``, the pixel-window refinement (the default's on
@@ -78,17 +79,19 @@ PIPELINES = (
     "rdn-guided",
     "rdn-guided-refined",
     "rdn-guided-unchecked",
+    "rdn-guided-both-ways",
     "rdn-guided-float32",
     "rdn-guided-window",
     "xfeat-mnn",
     "opencv-sift-bf",
 )
-GUIDED = {  # RDNMatcher pipelines: (refine, refine_radius, max_residual, bf16 of from_pretrained)
-    "rdn-guided": (False, None, None, None),
-    "rdn-guided-refined": (True, None, 1.0, None),
-    "rdn-guided-unchecked": (True, None, None, None),
-    "rdn-guided-float32": (True, None, 1.0, False),
-    "rdn-guided-window": (True, 1, 1.0, None),
+GUIDED = {  # RDNMatcher pipelines: (refine, refine_radius, max_residual, both_ways, bf16 of from_pretrained)
+    "rdn-guided": (False, None, None, False, None),
+    "rdn-guided-refined": (True, None, 1.0, False, None),
+    "rdn-guided-unchecked": (True, None, None, False, None),
+    "rdn-guided-both-ways": (True, None, 1.0, True, None),
+    "rdn-guided-float32": (True, None, 1.0, False, False),
+    "rdn-guided-window": (True, 1, 1.0, False, None),
 }
 LABELS = {
     "rdn-mnn": "RDN shipped + kornia mnn",
@@ -96,6 +99,7 @@ LABELS = {
     "rdn-guided": "RDN shipped + RDNMatcher guided mnn",
     "rdn-guided-refined": "RDN shipped + RDNMatcher guided mnn + refinement (the default)",
     "rdn-guided-unchecked": "the default without the neighbours' check (max_residual=None)",
+    "rdn-guided-both-ways": "the default matched both ways (both_ways=True)",
     "rdn-guided-float32": "the default, float32 (bf16=False)",
     "rdn-guided-window": "the default + pixel window (refine_radius=1)",
     "xfeat-mnn": "XFeat + kornia mnn",
@@ -160,9 +164,10 @@ def opencv_pipeline(image0: torch.Tensor, image1: torch.Tensor, top_k: int, thre
 
 def guided_pipeline(image0: torch.Tensor, image1: torch.Tensor, pipeline: str, weights: str) -> Callable[[], Matches]:
     """``RDNMatcher`` of one of :data:`GUIDED` with the shipped feature on the pair, as :class:`Matches`."""
-    refine, refine_radius, max_residual, bf16 = GUIDED[pipeline]
+    refine, refine_radius, max_residual, both_ways, bf16 = GUIDED[pipeline]
     feature = RDNFeature.from_pretrained(weights, bf16=bf16)
-    matcher = RDNMatcher(feature, refine=refine, refine_radius=refine_radius, max_residual=max_residual)
+    options = {"refine_radius": refine_radius, "max_residual": max_residual, "both_ways": both_ways}
+    matcher = RDNMatcher(feature, refine=refine, **options)
     counts = [len(matcher.feature.detector.keypoints(*image.shape[-2:])) for image in (image0, image1)]
 
     def call() -> Matches:
