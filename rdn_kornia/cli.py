@@ -170,6 +170,8 @@ def _add_matcher_arguments(parser: argparse.ArgumentParser, **defaults: object) 
     """One option per field of :class:`~rdn_kornia.matcher.MatcherConfig` (``--max-residual`` for
     ``max_residual``), with its default (or the command's own, ``defaults``, by field name) and help; ``--matcher``
     and ``--threshold`` also serve kornia's matchers."""
+    if unknown := sorted(defaults.keys() - {item.name for item in dataclasses.fields(MatcherConfig)}):
+        raise TypeError(f"not MatcherConfig fields: {unknown}")
     group = parser.add_argument_group("matcher (RDNMatcher's stages; --matcher and --threshold also for kornia's)")
     kinds = typing.get_type_hints(MatcherConfig)
     for item, help in zip(dataclasses.fields(MatcherConfig), MatcherConfig.option_help().values()):

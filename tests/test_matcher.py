@@ -200,6 +200,10 @@ def test_both_ways_joins_the_reverse_direction(photo, shipped_feature, refine_ra
     forward_share, reverse_share = right[: len(forward[0])].double().mean(), right[len(forward[0]) :].double().mean()
     assert forward_share > 0.7 and reverse_share > forward_share - 0.05  # swapped back, as right as the forward ones
     assert both_ways.settings["both_ways"] and not one_way.settings["both_ways"]
+    # the memory bound counts image 0's maps at every pixel where the reverse direction's windows read them
+    size = (480, 640)
+    more = both_ways.peak_memory(size, size) > one_way.peak_memory(size, size)
+    assert more == bool(refine_radius)
 
 
 def test_output_like_local_feature_matcher(random_feature):

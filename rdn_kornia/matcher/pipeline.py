@@ -178,10 +178,11 @@ class RDNMatcher(nn.Module):
 
         It counts what grows with the pixels: FEN's 128-channel map of each image (float32, bfloat16 under the
         descriptor's ``bf16``), at every pixel where the network is not a lattice one or where FEN must run off the
-        grid (image 1 where :meth:`needs_pixels`; the described image with ``dense``), else at its stride-4 lattice
-        only; the grid descriptors; and the coarse stage's distances between all pairs of blocks. All of it twice
-        over, for the freed tile activations and temporaries beside it. The weights, the images given and one tile's
-        activations do not grow with the images and are left out.
+        grid (an image refined into where :meth:`needs_pixels`: image 1, and image 0 with ``both_ways``; the
+        described image with ``dense``), else at its stride-4 lattice only; the grid descriptors; and the coarse
+        stage's distances between all pairs of blocks. All of it twice over, for the freed tile activations and
+        temporaries beside it. The weights, the images given and one tile's activations do not grow with the images
+        and are left out.
 
         Example:
             >>> matcher = RDNMatcher(RDNFeature(mchan=1).eval())
@@ -191,11 +192,7 @@ class RDNMatcher(nn.Module):
             True
         """
         sizes = (size0,) if size1 is None else (size0, size1)
-        dense_maps = (
-            (dense,)
-            if size1 is None
-            else (self.config.both_ways and self._reads_pixels(size0), self._reads_pixels(size1))
-        )
+        dense_maps = (dense,) if size1 is None else self._pixel_maps(size0, size1)
         detector, descriptor = self.feature.detector, self.feature.descriptor
         pixel_bytes = _FEN_CHANNELS * (2 if descriptor.bf16 else 4)
         total, blocks = 0, []
@@ -209,6 +206,11 @@ class RDNMatcher(nn.Module):
         if size1 is not None:
             total += _DISTANCE_BYTES * blocks[0] * blocks[1]
         return _PEAK_MARGIN * total
+
+    def _pixel_maps(self, size0: tuple[int, int], size1: tuple[int, int]) -> tuple[bool, bool]:
+        """Which images of a pair of ``(H, W)`` sizes :meth:`match_pair` describes at every pixel: those refined into
+        whose pixel windows read off the grid (image 1, and image 0 with ``both_ways``)."""
+        return self.config.both_ways and self._reads_pixels(size0), self._reads_pixels(size1)
 
     def _reads_pixels(self, size: tuple[int, int]) -> bool:
         """:meth:`needs_pixels` of the grid of an image refined into of ``(H, W)`` ``size``, from its size alone."""
@@ -235,8 +237,8 @@ class RDNMatcher(nn.Module):
             if fitting is None
             else f"shrink the images to a long side of {fitting} px (rdn_kornia.image.resize_max_side)"
         ]
-        if len(sizes) == 2 and self._reads_pixels(sizes[1]):
-            advice.append("refine_radius=0 (no pixel windows: FEN on the grid of image 1 only)")
+        if len(sizes) == 2 and any(self._pixel_maps(*sizes)):
+            advice.append("refine_radius=0 (no pixel windows: FEN on the grids only)")
         if self.feature.detector.max_keypoints is None:
             advice.append("an RDNFeature max_keypoints (fewer grid points)")
         images = " and ".join(f"{width} x {height} px" for height, width in sizes)

@@ -11,7 +11,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from rdn_kornia.cli import _missing_extra, _posebench_arguments, _sfm_arguments, main
+from rdn_kornia.cli import _add_matcher_arguments, _missing_extra, _posebench_arguments, _sfm_arguments, main
 from rdn_kornia.evaluation.xfeat import MissingExtraError, xfeat_weights_path
 from rdn_kornia.matcher import MatcherConfig
 from rdn_kornia.sfm import SFM_MAX_RESIDUAL, read_pairs, write_database
@@ -69,6 +69,8 @@ def test_sfm_checks_more_loosely_than_a_pair_unless_told():
     # the pose benchmark's ground truth keeps the pair default it was built with
     built = posebench.parse_args(["--repos", "repos", "--output", "out"])
     assert built.max_residual == MatcherConfig().max_residual and built.refine_radius == 0
+    with pytest.raises(TypeError, match="max_residuals"):  # a misspelt default is refused, not ignored
+        _add_matcher_arguments(argparse.ArgumentParser(), max_residuals=2.0)
 
 
 @pytest.mark.slow
