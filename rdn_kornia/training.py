@@ -68,6 +68,7 @@ class StepOutput(NamedTuple):
     anchors: torch.Tensor
     candidates1: torch.Tensor
     grid: torch.Tensor
+    distill: torch.Tensor | None = None
 
 
 class RDNTraining(L.LightningModule):
@@ -83,11 +84,17 @@ class RDNTraining(L.LightningModule):
         pool_sizes: HFFM's pooling cell sizes.
         lattice: HFFM pools FEN's stride-4 grid samples only, so that inference runs FEN on that grid alone
             (:class:`~rdn_kornia.models.RDN`); training still runs FEN at every pixel.
+        fusion_dim: the width of HFFM's pointwise fusion between its two layers (the cost per described point).
         init_weights: RDN weights to start from (a shipped name such as ``"builtin"``, or a file of this library):
             fine-tuning; their ``pool_sizes`` must be this model's and ``mchan`` this model's or a divisor of it (a
             narrower FEN is widened to compute the same function, :func:`~rdn_kornia.models.fen.widen_fen`);
-            ``lattice`` may differ (the same parameters, another pooling).
+            ``lattice`` may differ (the same parameters, another pooling); with another ``fusion_dim`` the fusion
+            starts afresh and the rest from the weights.
         r2d2_weights: an R2D2 checkpoint to initialise FEN from (the paper's recipe).
+        teacher_weights: RDN weights (as ``init_weights``) whose descriptors this model also learns to reproduce:
+            distillation, e.g. into a narrower FEN. The teacher is frozen in eval mode and never saved with the model.
+        distill_weight: the weight of the distillation term, the mean ``1 - cos`` between this model's and the
+            teacher's descriptors at every point the triplet loss reads (both images), added to the triplet loss.
         freeze_fen: train HFFM only; FEN also keeps its BatchNorm statistics.
         margin: the triplet margin.
         safe_radius: negatives closer than this many loss-grid cells to the true match are ignored.
@@ -109,8 +116,11 @@ class RDNTraining(L.LightningModule):
         mchan: int = 4,
         pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
         lattice: bool = False,
+        fusion_dim: int = 128,
         init_weights: str | None = None,
         r2d2_weights: str | None = None,
+        teacher_weights: str | None = None,
+        distill_weight: float = 1.0,
         freeze_fen: bool = False,
         margin: float = 1.0,
         safe_radius: int = 4,
@@ -125,9 +135,11 @@ class RDNTraining(L.LightningModule):
             raise ValueError(f"mchan must be >= 1, got {mchan}")
         if not precision_threshold > 0:
             raise ValueError(f"precision_threshold must be > 0 pixels, got {precision_threshold}")
+        if not distill_weight >= 0:
+            raise ValueError(f"distill_weight must be >= 0, got {distill_weight}")
         _check_optimizer(optimizer or ADAM, lr_scheduler or STEP_LR)
         self.save_hyperparameters()
-        self.rdn = RDN(mchan=mchan, pool_sizes=tuple(pool_sizes), lattice=lattice)
+        self.rdn = RDN(mchan=mchan, pool_sizes=tuple(pool_sizes), lattice=lattice, fusion_dim=fusion_dim)
         if init_weights is not None:
             self._start_from(init_weights)
         if r2d2_weights is not None:
@@ -136,6 +148,10 @@ class RDNTraining(L.LightningModule):
             if r2d2_weights is None:
                 warnings.warn("freeze_fen=True without r2d2_weights freezes a randomly initialised FEN", stacklevel=2)
             self.rdn.fen.requires_grad_(False).eval()  # Lightning keeps the modes it finds when fit starts
+        # a plain attribute, not a submodule: the teacher stays out of the state dict and the optimizer
+        self.__dict__["teacher"] = (
+            None if teacher_weights is None else load_rdn(teacher_weights).eval().requires_grad_(False)
+        )
         self.loss = TripletMarginRankingLoss(margin, safe_radius, loss_stride, min_correspondences)
         self.val_precision = MatchingPrecision(precision_threshold)
         self.test_precision = MatchingPrecision(precision_threshold)
@@ -155,8 +171,12 @@ class RDNTraining(L.LightningModule):
         if wider:
             widen_fen(start.fen, self.rdn.fen)
             state = {key: value for key, value in state.items() if not key.startswith("fen.")}
+        fresh = ("fen.",) if wider else ()
+        if start.fusion_dim != self.rdn.fusion_dim:
+            fresh += ("hffm.fusion.",)
+            state = {key: value for key, value in state.items() if not key.startswith("hffm.fusion.")}
         missing, _ = self.rdn.load_state_dict(state, strict=False)
-        expected = {key for key in missing if wider and key.startswith("fen.")}
+        expected = {key for key in missing if key.startswith(fresh)}
         if set(missing) - expected:
             raise ValueError(f"init_weights {init_weights} lack {sorted(set(missing) - expected)}")
 
@@ -181,24 +201,39 @@ class RDNTraining(L.LightningModule):
         batch_size, num_points = points0.shape[:2]
         grid = grid_points(*image0.shape[-2:], self.hparams.loss_stride, device=image0.device)[None]
         grid = grid.expand(batch_size, -1, -1)
-        descriptors0, descriptors1 = self.rdn.at_points(
-            torch.cat([image0, image1]), torch.cat([torch.cat([points0, grid], 1), torch.cat([points1, grid], 1)])
-        ).chunk(2)
+        images = torch.cat([image0, image1])
+        points = torch.cat([torch.cat([points0, grid], 1), torch.cat([points1, grid], 1)])
+        descriptors = self.rdn.at_points(images, points)
+        descriptors0, descriptors1 = descriptors.chunk(2)
         anchors, candidates0 = descriptors0[:, :num_points], descriptors0[:, num_points:]
         positives, candidates1 = descriptors1[:, :num_points], descriptors1[:, num_points:]
         loss = self.loss(anchors, positives, candidates0, candidates1, points0, points1, grid[0], valid)
-        return StepOutput(loss, anchors, candidates1, grid[0])
+        if self.teacher is None:
+            return StepOutput(loss, anchors, candidates1, grid[0])
+        distill = self._distillation(images, points, descriptors)
+        return StepOutput(loss + self.hparams.distill_weight * distill, anchors, candidates1, grid[0], distill)
+
+    def _distillation(self, images: torch.Tensor, points: torch.Tensor, descriptors: torch.Tensor) -> torch.Tensor:
+        """The mean ``1 - cos`` between ``descriptors`` :math:`(B, N, D)` and the teacher's at ``points``."""
+        self.teacher.to(images.device)
+        with torch.no_grad():
+            target = self.teacher.at_points(images, points)
+        return (1 - (descriptors * target).sum(-1)).mean()
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         step = self._step(batch)
         self.log("train/loss", step.loss, prog_bar=True, batch_size=batch["image0"].shape[0])
+        if step.distill is not None:
+            self.log("train/distill", step.distill, batch_size=batch["image0"].shape[0])
         return step.loss
 
     def _evaluate(self, batch: dict[str, torch.Tensor], stage: str, precision: MatchingPrecision) -> None:
         """Loss and mutual-NN matching precision of the anchors against image 1's grid, logged as ``stage/...``."""
-        loss, anchors, candidates1, grid = self._step(batch)
+        loss, anchors, candidates1, grid, distill = self._step(batch)
         batch_size = batch["image0"].shape[0]
         self.log(f"{stage}/loss", loss, prog_bar=True, batch_size=batch_size, sync_dist=True)
+        if distill is not None:
+            self.log(f"{stage}/distill", distill, batch_size=batch_size, sync_dist=True)
         for b, pairs in enumerate(self._matches(anchors, candidates1)):
             pairs = pairs[batch["valid"][b, pairs[:, 0]]]  # only matches whose anchor has a ground truth
             precision.update(grid[pairs[:, 1]], batch["points1"][b, pairs[:, 0]])

@@ -126,7 +126,11 @@ def load_rdn(weights: str | Path = DEFAULT_WEIGHTS) -> RDN:
         config, state = checkpoint["config"], checkpoint["state_dict"]
     else:  # a Lightning checkpoint: the module keeps the network as `self.rdn`
         hparams = checkpoint.get("hyper_parameters", {})
-        config = {key: hparams[key] for key in ("mchan", "pool_sizes", "lattice", "offset_head") if key in hparams}
+        config = {
+            key: hparams[key]
+            for key in ("mchan", "pool_sizes", "lattice", "fusion_dim", "offset_head")
+            if key in hparams
+        }
         state = {
             key.removeprefix(_LIGHTNING_PREFIX): value
             for key, value in checkpoint["state_dict"].items()
@@ -138,6 +142,7 @@ def load_rdn(weights: str | Path = DEFAULT_WEIGHTS) -> RDN:
         mchan=int(config.get("mchan", 4)),
         pool_sizes=tuple(config.get("pool_sizes", (64, 32, 16, 8))),
         lattice=bool(config.get("lattice", False)),  # files without the key pool every pixel
+        fusion_dim=int(config.get("fusion_dim", 128)),  # and those without this one fuse at 128 channels
     )
     try:
         result = rdn.load_state_dict(state, strict=False)

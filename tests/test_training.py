@@ -58,6 +58,7 @@ def test_r2d2_initialisation(tmp_path, r2d2_state_dict):
         ({"loss_stride": 0}, "loss_stride"),
         ({"min_correspondences": 0}, "min_correspondences"),
         ({"precision_threshold": 0.0}, "precision_threshold"),
+        ({"distill_weight": -1.0}, "distill_weight"),
         ({"pool_sizes": (64, 0)}, "pool_sizes"),
         ({"optimizer": {"class_path": "torch.optim.Adam", "init_args": {"lr": 0.0}}}, "lr"),
         ({"optimizer": {"class_path": "torch.optim.Adam", "init_args": {"lr": 1e-3, "betas": (2.0, 0.9)}}}, "Adam"),
@@ -80,6 +81,17 @@ def test_fine_tuning_starts_from_the_given_weights_with_another_pooling():
         RDNTraining(mchan=1, pool_sizes=(32, 8), init_weights="builtin")
 
 
+def test_fine_tuning_with_another_fusion_width_starts_the_fusion_afresh():
+    from rdn_kornia.weights import load_rdn
+
+    module = RDNTraining(mchan=1, lattice=True, fusion_dim=64, init_weights="realphoto_m1")
+    shipped = load_rdn("realphoto_m1").state_dict()
+    state = module.rdn.state_dict()
+    assert module.rdn.fusion_dim == 64 and state["hffm.fusion.1.weight"].shape == (128, 64, 1, 1)
+    kept = [key for key in shipped if not key.startswith("hffm.fusion.")]
+    assert kept and all(torch.equal(state[key], shipped[key]) for key in kept)
+
+
 def test_fine_tuning_a_wider_fen_starts_at_the_narrow_weights_function():
     from rdn_kornia.weights import load_rdn
 
@@ -93,3 +105,33 @@ def test_fine_tuning_a_wider_fen_starts_at_the_narrow_weights_function():
     with torch.no_grad():
         cosine = (module.rdn.at_points(image, points) * shipped.at_points(image, points)).sum(-1)
     assert cosine.min() > 0.999
+
+
+def test_distillation_compares_with_the_teacher_which_is_neither_trained_nor_saved(photo):
+    batch = next(iter(one_pair(photo, 64)))
+    same = RDNTraining(mchan=1, lattice=True, init_weights="realphoto_m1", teacher_weights="realphoto_m1").eval()
+    assert same._step(batch).distill < 1e-5  # eval mode: the same network gives the same descriptors
+    student = RDNTraining(mchan=1, lattice=True, teacher_weights="realphoto_m1", distill_weight=0.5).eval()
+    step = student._step(batch)
+    assert step.distill > 0.05
+    student.__dict__["teacher"] = None
+    alone = student._step(batch)
+    assert alone.distill is None
+    torch.testing.assert_close(step.loss, alone.loss + 0.5 * step.distill)
+    assert not any(key.startswith("teacher") for key in student.state_dict())
+    assert sum(p.numel() for p in student.parameters()) == sum(p.numel() for p in student.rdn.parameters())
+
+
+def test_distillation_brings_the_student_towards_the_teacher(photo, tmp_path):
+    pair = one_pair(photo, 64)
+    batch = next(iter(pair))
+    torch.manual_seed(0)
+    module = RDNTraining(
+        mchan=1, lattice=True, min_correspondences=8, teacher_weights="realphoto_m1", distill_weight=10.0
+    )
+    with torch.no_grad():  # train mode: BatchNorm's batch statistics, not its running ones that lag 15 steps
+        before = module._step(batch).distill
+    trainer(tmp_path, max_steps=15, limit_val_batches=0).fit(module, pair)
+    with torch.no_grad():
+        after = module.train()._step(batch).distill
+    assert after < 0.7 * before

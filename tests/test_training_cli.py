@@ -164,7 +164,8 @@ def check_settings_land(cli: RDNLightningCLI, settings: dict, name: str) -> None
     for key, value in model.items():
         assert cli.model.hparams[key] == value, f"{name}: model.{key}"
     network = {"mchan": model.get("mchan", 4), "pool_sizes": list(model.get("pool_sizes", (64, 32, 16, 8)))}
-    assert cli.model.rdn.config == {**network, "lattice": model.get("lattice", False)}, name
+    network |= {"lattice": model.get("lattice", False), "fusion_dim": model.get("fusion_dim", 128)}
+    assert cli.model.rdn.config == network, name
     frozen = [not p.requires_grad for p in cli.model.rdn.fen.parameters()]
     assert all(frozen) if model.get("freeze_fen") else not any(frozen), f"{name}: model.freeze_fen"
     module, data_class = data["class_path"].rsplit(".", 1)

@@ -8,10 +8,10 @@ from rdn_kornia.weights import DEFAULT_WEIGHTS, PRETRAINED, export_checkpoint, w
 
 
 def test_save_and_load_round_trip(tmp_path):
-    rdn = RDN(mchan=2, pool_sizes=(32, 8)).eval()
+    rdn = RDN(mchan=2, pool_sizes=(32, 8), fusion_dim=48).eval()
     path = save_rdn(rdn, tmp_path / "w.pt", {"note": "test"})
     loaded = load_rdn(path).eval()
-    assert loaded.config == {"mchan": 2, "pool_sizes": [32, 8], "lattice": False}
+    assert loaded.config == {"mchan": 2, "pool_sizes": [32, 8], "lattice": False, "fusion_dim": 48}
     image = torch.rand(1, 3, 40, 40)
     assert torch.allclose(loaded(image), rdn(image))
     assert weights_record(path) == {"note": "test"}

@@ -117,6 +117,8 @@ class HFFM(nn.Module):
         pool_sizes: the cell sizes in pixels.
         branch_dim: channels of each branch.
         out_dim: channels of ``d_high``.
+        hidden_dim: channels between the fusion's two 1x1 convolutions (default ``out_dim``); the pointwise head's
+            cost per pixel is :math:`(D_{in} + 32 \cdot |pool\_sizes|) \cdot hidden + hidden \cdot D_{out}`.
         lattice: pool the stride-4 grid samples of ``d_low`` only; ``pool_sizes`` must then be multiples of 4.
 
     Shape:
@@ -131,6 +133,7 @@ class HFFM(nn.Module):
         branch_dim: int = 32,
         out_dim: int = 128,
         lattice: bool = False,
+        hidden_dim: int | None = None,
     ) -> None:
         super().__init__()
         if not pool_sizes or min(pool_sizes) < 1:
@@ -139,11 +142,14 @@ class HFFM(nn.Module):
             raise ValueError(
                 f"lattice=True pools the stride-4 grid: pool_sizes must be multiples of 4, got {pool_sizes}"
             )
+        hidden_dim = out_dim if hidden_dim is None else hidden_dim
+        if hidden_dim < 1:
+            raise ValueError(f"hidden_dim must be >= 1, got {hidden_dim}")
         self.pool_sizes = tuple(int(size) for size in pool_sizes)
         self.lattice = lattice
         self.branches = nn.ModuleList(_ConvBNReLU(in_dim, branch_dim) for _ in self.pool_sizes)
         self.fusion = nn.Sequential(
-            _ConvBNReLU(in_dim + branch_dim * len(self.pool_sizes), out_dim), nn.Conv2d(out_dim, out_dim, 1)
+            _ConvBNReLU(in_dim + branch_dim * len(self.pool_sizes), hidden_dim), nn.Conv2d(hidden_dim, out_dim, 1)
         )
 
     def pool(self, d_low: torch.Tensor) -> list[torch.Tensor]:

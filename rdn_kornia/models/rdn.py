@@ -124,6 +124,8 @@ class RDN(nn.Module):
         pool_sizes: HFFM's pooling cell sizes in pixels (multiples of 4 with ``lattice``).
         tile_size: FEN's tile side in eval mode (see :class:`FEN`); ``None`` never tiles.
         lattice: pool the stride-4 grid samples of FEN's output only; images need a side of at least 3 px.
+        fusion_dim: the width of HFFM's pointwise fusion between its two layers (``HFFM(hidden_dim=...)``), which
+            sets the cost per described point.
 
     Each public method checks its image and points once (:func:`~rdn_kornia.checks.check_image`); ``name`` is the
     image's or the points' name in the errors, for callers that pass theirs on.
@@ -147,10 +149,11 @@ class RDN(nn.Module):
         pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
         tile_size: int | None = 1024,
         lattice: bool = False,
+        fusion_dim: int = 128,
     ) -> None:
         super().__init__()
         self.fen = FEN(mchan=mchan, dim=128, tile_size=tile_size)
-        self.hffm = HFFM(in_dim=128, pool_sizes=pool_sizes, out_dim=128, lattice=lattice)
+        self.hffm = HFFM(in_dim=128, pool_sizes=pool_sizes, out_dim=128, lattice=lattice, hidden_dim=fusion_dim)
 
     @property
     def lattice(self) -> bool:
@@ -164,7 +167,13 @@ class RDN(nn.Module):
             "mchan": self.fen.mchan,
             "pool_sizes": list(self.hffm.pool_sizes),
             "lattice": self.lattice,
+            "fusion_dim": self.fusion_dim,
         }
+
+    @property
+    def fusion_dim(self) -> int:
+        """The width of HFFM's fusion between its two layers."""
+        return self.hffm.fusion[-1].in_channels
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         """Dense descriptors.

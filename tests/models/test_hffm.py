@@ -55,3 +55,11 @@ def test_context_reaches_beyond_the_local_window():
     changed = d_low.clone()
     changed[..., 60:, 60:] += 1.0
     assert not torch.allclose(hffm(d_low)[..., 2, 2], hffm(changed)[..., 2, 2])
+
+
+def test_the_fusion_width_sets_the_hidden_layer_only():
+    hffm = HFFM(in_dim=16, branch_dim=4, out_dim=8, hidden_dim=3).eval()
+    assert hffm.fusion[0][0].out_channels == 3 and hffm.fusion[-1].out_channels == 8
+    assert hffm(torch.rand(1, 16, 20, 30)).shape == (1, 8, 20, 30)
+    with pytest.raises(ValueError, match="hidden_dim"):
+        HFFM(in_dim=16, hidden_dim=0)

@@ -100,7 +100,7 @@ def rdn() -> RDN:
 
 def test_lattice_is_in_the_config_and_loads_the_same_weights():
     default = RDN(mchan=1)
-    assert default.config == {"mchan": 1, "pool_sizes": [64, 32, 16, 8], "lattice": False}
+    assert default.config == {"mchan": 1, "pool_sizes": [64, 32, 16, 8], "lattice": False, "fusion_dim": 128}
     lattice = RDN(**{**default.config, "lattice": True})
     assert lattice.config["lattice"] and lattice.state_dict().keys() == default.state_dict().keys()
     lattice.load_state_dict(default.state_dict())

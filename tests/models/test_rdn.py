@@ -4,10 +4,10 @@ import torch
 from rdn_kornia.models import RDN, sample_descriptors
 
 
-@pytest.fixture(scope="module")
-def rdn() -> RDN:
+@pytest.fixture(scope="module", params=[128, 40], ids=["fusion128", "fusion40"])
+def rdn(request) -> RDN:
     torch.manual_seed(0)
-    return RDN(mchan=1).eval()
+    return RDN(mchan=1, fusion_dim=request.param).eval()
 
 
 @pytest.mark.parametrize("size", [(1, 1), (9, 13), (70, 45)])
