@@ -34,6 +34,9 @@ PRETRAINED: dict[str, Path] = {
     "realphoto_wide_m2": _PRETRAINED_DIR / "rdn_realphoto_wide_m2.pt",
     # the default fine-tuned on rendered 3D scenes mixed with homographies: conf/rdn_parallax.yaml (docs/weights.md)
     "parallax": _PRETRAINED_DIR / "rdn_parallax.pt",
+    # mchan 1, a fusion of width 64, distilled from the default on the parallax mix: conf/rdn_parallax_m1.yaml (the fast
+    # float32 option, docs/weights.md)
+    "parallax_m1": _PRETRAINED_DIR / "rdn_parallax_m1.pt",
 }
 #: the name of the shipped default: the lattice model of FEN width mchan 2, trained on real photographs with rotations
 #: to 45 degrees, scales 0.5-2 and strong perspective (``conf/rdn_realphoto_wide_m2.yaml``, from the ``"realphoto"``

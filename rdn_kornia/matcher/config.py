@@ -67,7 +67,11 @@ class MatcherConfig:
         "confidence 1 - distance; below it, confidence times the lower contrast / this, and no matches where an image "
         "is uniform (none: 1 - distance at any contrast)",
     )
-    chunk_size: int = _option(256, "blocks matched, and matches refined, at once (bounds the memory)", stored=False)
+    chunk_size: int = _option(
+        64,
+        "blocks matched, and matches refined, at once (bounds the memory; windows of 64 blocks stay in cache)",
+        stored=False,
+    )
 
     def __post_init__(self) -> None:
         descriptor_matcher(self.matcher, self.threshold)  # refuses an unknown mode or a threshold it cannot take

@@ -37,7 +37,7 @@ class GuidedMatcher(nn.Module):
         - Output: flat indices :math:`(M,)` into each grid and the matches' cosine similarities :math:`(M,)`.
     """
 
-    def __init__(self, cell: int = 4, radius: int = 3, neighbours: int = 16, chunk_size: int = 256) -> None:
+    def __init__(self, cell: int = 4, radius: int = 3, neighbours: int = 16, chunk_size: int = 64) -> None:
         super().__init__()
         self.cell, self.radius, self.neighbours, self.chunk_size = cell, radius, neighbours, chunk_size
 
