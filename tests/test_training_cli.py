@@ -201,8 +201,11 @@ def test_every_config_runs_fast_dev_run(config, tmp_path, monkeypatch):
     untrained = RDNLightningCLI(args=at_its_sizes, run=False)
     check_settings_land(untrained, settings, config.name)
     if settings["model"].get("init_weights"):  # HFFM starts from the weights (FEN too, or widened from them)
-        start, state = load_rdn(settings["model"]["init_weights"]).state_dict(), untrained.model.rdn.state_dict()
-        hffm = [key for key in start if not key.startswith("fen.")]
+        weights, network = load_rdn(settings["model"]["init_weights"]), untrained.model.rdn
+        start, state = weights.state_dict(), network.state_dict()
+        # a fusion of another width starts afresh; the branches still start from the weights
+        fresh = ("fen.", "hffm.fusion.") if weights.fusion_dim != network.fusion_dim else ("fen.",)
+        hffm = [key for key in start if not key.startswith(fresh)]
         assert hffm and all(torch.equal(state[key], start[key]) for key in hffm), config.name
     runs = recorded_runs(monkeypatch)
     assert main(["fit", *args]) == 0
