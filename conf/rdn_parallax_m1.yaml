@@ -5,9 +5,10 @@
 #   rdn-kornia corpus data/corpus && rdn-kornia render-scenes data/parallax --photos data/corpus
 #   rdn-kornia fit --config conf/rdn_parallax_m1.yaml
 # The student starts from "realphoto_m1" (mchan 1; its fusion afresh, being narrower); model.distill_weight weighs
-# the mean 1 - cos between its descriptors and the teacher's at the loss's points. Validation (val/precision, the checkpoint choice) mixes the
-# renders textured with held-out photos and the homographies of the held-out photos; whether the result replaces the
-# default is decided on the pose benchmark's validation scenes and the homography benchmarks (docs/weights.md).
+# the mean 1 - cos between its descriptors and the teacher's at the loss's points. Validation (val/precision, the
+# checkpoint choice) mixes the renders textured with held-out photos and the homographies of the held-out photos;
+# whether the result replaces the default is decided on the pose benchmark's validation scenes and the homography
+# benchmarks (docs/weights.md).
 trainer:
   default_root_dir: runs/rdn_parallax_m1
   devices: 1

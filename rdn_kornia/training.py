@@ -167,14 +167,11 @@ class RDNTraining(L.LightningModule):
                 f"init_weights {init_weights} hold {start.config}, this model is {self.rdn.config} (mchan may be a "
                 "multiple of theirs)"
             )
-        state = start.state_dict()
         if wider:
             widen_fen(start.fen, self.rdn.fen)
-            state = {key: value for key, value in state.items() if not key.startswith("fen.")}
-        fresh = ("fen.",) if wider else ()
-        if start.fusion_dim != self.rdn.fusion_dim:
-            fresh += ("hffm.fusion.",)
-            state = {key: value for key, value in state.items() if not key.startswith("hffm.fusion.")}
+        # what is not loaded from the weights: a widened FEN (set above), a fusion of another width (left as built)
+        fresh = (("fen.",) if wider else ()) + (("hffm.fusion.",) if start.fusion_dim != self.rdn.fusion_dim else ())
+        state = {key: value for key, value in start.state_dict().items() if not key.startswith(fresh)}
         missing, _ = self.rdn.load_state_dict(state, strict=False)
         expected = {key for key in missing if key.startswith(fresh)}
         if set(missing) - expected:

@@ -153,8 +153,7 @@ class RDNMatcher(nn.Module):
         (refused with :class:`~rdn_kornia.memory.InsufficientMemoryError` where its :meth:`peak_memory` exceeds the
         memory available)."""
         self._refuse_unaffordable((tuple(image0.shape[-2:]), tuple(image1.shape[-2:])), image0.device)
-        dense0 = self.config.both_ways and self.needs_pixels(self.grid(image0))  # image 0 is refined into too
-        dense1 = self.needs_pixels(self.grid(image1))  # the refinement windows lie off the grid
+        dense0, dense1 = self._pixel_maps(tuple(image0.shape[-2:]), tuple(image1.shape[-2:]))
         grid0, grid1 = self._describe(image0, "image0", dense0), self._describe(image1, "image1", dense1)
         matched = self.match_described(grid0, grid1)
         return tuple(part.to(coordinate_dtype(image0.dtype)) for part in matched)
