@@ -539,7 +539,14 @@ def _render(args: argparse.Namespace) -> int:
 
 
 def _sfm_arguments(parser: argparse.ArgumentParser) -> None:
-    from .sfm import CAMERA_MODES, DEFAULT_MAX_EXHAUSTIVE, DEFAULT_MERGE_CELL, SFM_BOTH_WAYS, SFM_MAX_RESIDUAL
+    from .sfm import (
+        CAMERA_MODES,
+        DEFAULT_MAX_EXHAUSTIVE,
+        DEFAULT_MERGE_CELL,
+        SFM_BOTH_WAYS,
+        SFM_MAX_RESIDUAL,
+        SFM_UNCHECKED_BELOW,
+    )
 
     parser.add_argument("--image-dir", type=Path, required=True, help="image folder, searched recursively")
     parser.add_argument("--output", type=Path, required=True, help="a new folder (a non-empty one is refused)")
@@ -568,7 +575,13 @@ def _sfm_arguments(parser: argparse.ArgumentParser) -> None:
     FeatureOptions.add_arguments(parser, max_size=1024)
     # a pixel window needs FEN at every pixel of image 1 in each pair, where the grid parabola reuses each image's
     # one description (rdn_kornia.sfm.dense_correspondences): several times faster on grids wider than stride 4
-    _add_matcher_arguments(parser, refine_radius=0, max_residual=SFM_MAX_RESIDUAL, both_ways=SFM_BOTH_WAYS)
+    _add_matcher_arguments(
+        parser,
+        refine_radius=0,
+        max_residual=SFM_MAX_RESIDUAL,
+        both_ways=SFM_BOTH_WAYS,
+        unchecked_below=SFM_UNCHECKED_BELOW,
+    )
     parser.add_argument("--num-threads", type=int, default=-1, help="COLMAP's threads (default -1: all cores)")
     parser.add_argument("--seed", type=int, default=0, help="seed of COLMAP's RANSAC and mapper")
     parser.add_argument("--colmap-log", action="store_true", help="show COLMAP's own log (default: warnings only)")

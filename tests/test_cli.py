@@ -28,9 +28,11 @@ def test_match_two_files(tmp_path, photo, capsys):
         Image.fromarray((crop.permute(1, 2, 0).numpy() * 255).astype("uint8")).save(tmp_path / name)
     pair = [str(tmp_path / "a.png"), str(tmp_path / "b.png")]
     counts = {}
+    every_pair = ["--unchecked-below", "none"]  # the check on this small pair even where it keeps few matches
     for value in (None, "none", "2", "1", "0.5", "0.1"):  # None: the default bound
         output = tmp_path / f"m_{value}.png"
-        assert main(["match", *pair, "--output", str(output), *(["--max-residual", value] if value else [])]) == 0
+        bound = ["--max-residual", value] if value else []
+        assert main(["match", *pair, "--output", str(output), *bound, *every_pair]) == 0
         assert output.is_file()
         counts[value] = int(re.search(r"keypoints, (\d+) matches", capsys.readouterr().out)[1])
     assert MatcherConfig().max_residual == 1.0 and counts[None] == counts["1"]
@@ -39,11 +41,15 @@ def test_match_two_files(tmp_path, photo, capsys):
     feature, images = RDNFeature.from_pretrained(), [read_image(path) for path in pair]
     accuracy = {}
     for value, bound in (("none", None), ("0.5", 0.5)):
-        matches = match_pair(RDNMatcher(feature, max_residual=bound), *images)
+        matches = match_pair(RDNMatcher(feature, max_residual=bound, unchecked_below=None), *images)
         assert len(matches.points0) == counts[value]
         errors = (matches.points1 - matches.points0 + torch.tensor([16.0, 8.0])).norm(dim=-1)
         accuracy[value] = float((errors <= 1.0).double().mean())
     assert accuracy["0.5"] > accuracy["none"] + 0.03
+    # by default a pair whose check keeps fewer than unchecked_below matches keeps them all
+    assert counts["0.1"] < MatcherConfig().unchecked_below
+    assert main(["match", *pair, "--output", str(tmp_path / "m.png"), "--max-residual", "0.1"]) == 0
+    assert int(re.search(r"keypoints, (\d+) matches", capsys.readouterr().out)[1]) == counts["none"]
     command = ["match", str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--output", str(tmp_path / "zero.png")]
     assert main([*command, "--max-residual", "0"]) == 2 and "max_residual" in capsys.readouterr().err
     missing = tmp_path / "missing.png"

@@ -6,7 +6,7 @@ import torch.nn.functional as F
 
 from rdn_kornia import RDNFeature
 from rdn_kornia.geometry import grid_points
-from rdn_kornia.matcher import MIN_SUPPORT, MatcherConfig, RDNMatcher, affine_residuals
+from rdn_kornia.matcher import MIN_SUPPORT, MatcherConfig, NeighbourCheck, RDNMatcher, affine_residuals
 from rdn_kornia.weights import DEFAULT_WEIGHTS
 
 SUBPIXEL_SHIFT = torch.tensor([2.6, 1.3])  # off the stride-4 grid in x and y
@@ -302,6 +302,32 @@ def test_affine_residuals_on_a_known_affine_field():
     sparse = torch.tensor([0, 1, 2, 3, 4, 5, 119])
     lonely = affine_residuals(points0, sparse, points0.reshape(-1, 2)[sparse] @ matrix.T + shift, radius=1)
     assert lonely.isinf().all()
+
+
+def test_a_pair_too_sparse_to_verify_keeps_its_matches_unchecked():
+    points0 = grid_points(40, 48, 4).reshape(10, 12, 2)  # 120 grid points
+    matrix, shift = torch.tensor([[1.2, 0.3], [-0.2, 0.9]]), torch.tensor([5.0, -3.0])
+    # scattered matches: none has MIN_SUPPORT matched neighbours, so the check verifies none of them
+    sparse = torch.tensor([0, 5, 11, 40, 64, 90, 119])
+    keypoints1 = points0.reshape(-1, 2)[sparse] @ matrix.T + shift
+    always = NeighbourCheck(1.0, 3, unchecked_below=None)
+    assert not always(points0, sparse, points0, keypoints1).any()
+    # 0 kept is below 6: the pair keeps every match
+    assert NeighbourCheck(1.0, 3, unchecked_below=6)(points0, sparse, points0, keypoints1).all()
+    # a dense affine field with one outlier keeps 118 of 119 matches, above 6: the check applies
+    dense = torch.cat([torch.arange(0, 60), torch.arange(61, 120)])
+    moved = points0.reshape(-1, 2)[dense] @ matrix.T + shift
+    outlier = int((dense == 50).nonzero())
+    moved[outlier] += torch.tensor([4.0, 0.0])
+    kept = NeighbourCheck(1.0, 3, unchecked_below=6)(points0, dense, points0, moved)
+    assert torch.equal(kept, always(points0, dense, points0, moved)) and kept.sum() == 118 and not kept[outlier]
+    # a bound above what the check kept (118 < 119) keeps the outlier too
+    assert NeighbourCheck(1.0, 3, unchecked_below=119)(points0, dense, points0, moved).all()
+    assert NeighbourCheck(1.0, 3, unchecked_below=118)(points0, dense, points0, moved).sum() == 118
+    assert MatcherConfig().unchecked_below == 250
+    for bad in (-1, -10):
+        with pytest.raises(ValueError, match="unchecked_below"):
+            MatcherConfig(unchecked_below=bad)
 
 
 def test_max_residual_keeps_the_matches_consistent_with_their_neighbours(photo, shipped_feature):

@@ -21,9 +21,16 @@ class NeighbourCheck(nn.Module):
     neighbours it misses by more than :data:`SUPPORT_GATE` pixels): a motion-smoothness test in the spirit of GMS.
     The bound grows with the stride on grids wider than stride 4, whose refinement is coarser.
 
+    A match needs :data:`MIN_SUPPORT` matched neighbours to be verified. Where the motion is not locally smooth
+    (depth edges, wide baselines) a pair's mutual matches are too sparse for that, and the check would reject all of
+    them, the right ones with the wrong: where it keeps fewer than ``unchecked_below`` of a pair's matches, it keeps
+    every match of the pair instead, for a robust estimator to sort.
+
     Args:
         max_residual: the bound in pixels on a stride-4 grid.
         radius: the half-side ``r``, in grid points, of the ``(2 r + 1) x (2 r + 1)`` neighbourhood of the fit.
+        unchecked_below: the number of matches kept below which they are too few to trust the check; ``None``: the
+            check always applies.
 
     Shape:
         - Input: the grids :math:`(R_i, C_i, 2)`, the matches' flat indices ``index0`` :math:`(M,)` into the image-0
@@ -31,9 +38,9 @@ class NeighbourCheck(nn.Module):
         - Output: which matches pass, :math:`(M,)` bool.
     """
 
-    def __init__(self, max_residual: float = 1.0, radius: int = 3) -> None:
+    def __init__(self, max_residual: float = 1.0, radius: int = 3, unchecked_below: int | None = None) -> None:
         super().__init__()
-        self.max_residual, self.radius = max_residual, radius
+        self.max_residual, self.radius, self.unchecked_below = max_residual, radius, unchecked_below
 
     def residual_limit(self, points1: torch.Tensor) -> float:
         """The bound in pixels for the refined points of an image-1 grid :math:`(R, C, 2)`."""
@@ -43,7 +50,10 @@ class NeighbourCheck(nn.Module):
         self, points0: torch.Tensor, index0: torch.Tensor, points1: torch.Tensor, keypoints1: torch.Tensor
     ) -> torch.Tensor:
         limit = self.residual_limit(points1)
-        return affine_residuals(points0, index0, keypoints1, self.radius, max(limit, SUPPORT_GATE)) <= limit
+        kept = affine_residuals(points0, index0, keypoints1, self.radius, max(limit, SUPPORT_GATE)) <= limit
+        if self.unchecked_below is not None and int(kept.sum()) < self.unchecked_below:
+            return torch.ones_like(kept)
+        return kept
 
 
 def affine_residuals(

@@ -54,6 +54,12 @@ class MatcherConfig:
         "grid, more on wider ones; none: keep all)",
     )
     consistency_radius: int = _option(3, "the half-side, in grid points, of the neighbourhood of that affine fit")
+    unchecked_below: int | None = _option(
+        250,
+        "where the check keeps fewer of a pair's matches than this, the pair keeps them all unchecked: too sparse to "
+        "verify by their neighbours, as across depth edges and wide baselines, they are left to RANSAC (none: the "
+        "check always applies)",
+    )
     # both directions: image 1's grid matched into image 0 as well
     both_ways: bool = _option(
         False,
@@ -85,6 +91,8 @@ class MatcherConfig:
             raise ValueError(f"RDNMatcher max_distance must be in (0, 2] (unit descriptors) or None, got {distance}")
         if self.max_residual is not None and not self.max_residual > 0:
             raise ValueError(f"RDNMatcher max_residual must be > 0 pixels or None: {self.max_residual}")
+        if self.unchecked_below is not None and self.unchecked_below < 0:
+            raise ValueError(f"RDNMatcher unchecked_below must be >= 0 matches or None, got {self.unchecked_below}")
         if self.full_contrast is not None and not 0 < self.full_contrast <= 1:
             raise ValueError(f"RDNMatcher full_contrast must be in (0, 1] or None, got {self.full_contrast}")
 

@@ -105,7 +105,8 @@ class RDNMatcher(nn.Module):
         self.coarse = CoarseMatcher(c.cell, c.matcher, c.threshold)
         self.guided = GuidedMatcher(c.cell, c.radius, c.neighbours, c.chunk_size)
         self.refiner = SubpixelRefiner(c.refine_radius, c.chunk_size) if c.refine else None
-        self.check = None if c.max_residual is None else NeighbourCheck(c.max_residual, c.consistency_radius)
+        checked = c.max_residual is not None
+        self.check = NeighbourCheck(c.max_residual, c.consistency_radius, c.unchecked_below) if checked else None
 
     @property
     def settings(self) -> dict:

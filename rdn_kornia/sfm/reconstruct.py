@@ -23,6 +23,7 @@ __all__ = [
     "DEFAULT_MERGE_CELL",
     "SFM_BOTH_WAYS",
     "SFM_MAX_RESIDUAL",
+    "SFM_UNCHECKED_BELOW",
     "STAGES",
     "exhaustive_pairs",
     "read_pairs",
@@ -41,6 +42,9 @@ SFM_MAX_RESIDUAL = 1.5
 #: ``rdn-kornia sfm`` matches each pair both ways (``MatcherConfig.both_ways``, off for a pair), so that every image's
 #: grid seeds tracks (:func:`~rdn_kornia.sfm.dense_correspondences`; chosen on the same scenes)
 SFM_BOTH_WAYS = True
+#: ``rdn-kornia sfm``'s check applies to every pair (``MatcherConfig.unchecked_below`` off): a pair too sparse to
+#: verify brings nothing rather than unverified matches into the tracks (its settings were chosen that way)
+SFM_UNCHECKED_BELOW = None
 #: the timed stages, in the order they run (``seconds`` of the summary; ``total`` is the whole run)
 STAGES: tuple[str, ...] = ("features", "matches", "import", "verification", "mapping")
 

@@ -14,7 +14,7 @@ import pytest
 from rdn_kornia.cli import _add_matcher_arguments, _missing_extra, _posebench_arguments, _sfm_arguments, main
 from rdn_kornia.evaluation.xfeat import MissingExtraError, xfeat_weights_path
 from rdn_kornia.matcher import MatcherConfig
-from rdn_kornia.sfm import SFM_MAX_RESIDUAL, read_pairs, write_database
+from rdn_kornia.sfm import SFM_MAX_RESIDUAL, SFM_UNCHECKED_BELOW, read_pairs, write_database
 
 from .scene import write_scene
 
@@ -62,6 +62,7 @@ def test_sfm_checks_more_loosely_than_a_pair_unless_told():
     _posebench_arguments(posebench)
     command = ["--image-dir", "images", "--output", "out"]
     assert sfm.parse_args(command).max_residual == SFM_MAX_RESIDUAL > MatcherConfig().max_residual
+    assert sfm.parse_args(command).unchecked_below is SFM_UNCHECKED_BELOW is None
     assert sfm.parse_args([*command, "--max-residual", "1"]).max_residual == 1.0
     assert sfm.parse_args([*command, "--max-residual", "none"]).max_residual is None
     assert sfm.parse_args(command).refine_radius == 0 and sfm.parse_args(command).both_ways is True
