@@ -424,7 +424,7 @@ def _match_dense_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-dir", type=Path, required=True, help="the folder the names of --pairs are relative to")
     parser.add_argument("--pairs", type=Path, required=True, help="text file of 'name0 name1' lines")
     FeatureOptions.add_arguments(parser, max_size=1024)
-    _add_matcher_arguments(parser)
+    _add_matcher_arguments(parser, unchecked_below=None)  # matches for tracks: the check on every pair, as sfm's
     parser.add_argument(
         "--merge-tolerance",
         type=float,
@@ -656,7 +656,8 @@ def _posebench_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--long-side", type=_positive, default=1600, help="the images' long side (default 1600)")
     FeatureOptions.add_arguments(parser, max_size=1024)
-    _add_matcher_arguments(parser, refine_radius=0)  # as rdn-kornia sfm: each image described once
+    # as rdn-kornia sfm: each image described once, the check on every pair (as the ground truth was built)
+    _add_matcher_arguments(parser, refine_radius=0, unchecked_below=None)
     parser.add_argument("--num-threads", type=int, default=-1, help="COLMAP's threads (default -1: all cores)")
     parser.add_argument("--seed", type=int, default=0, help="seed of COLMAP's RANSAC and mapper")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")

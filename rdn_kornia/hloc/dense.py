@@ -258,7 +258,8 @@ def match_dense(
         pairs: lines ``name0 name1``; a pair is matched once whatever its order.
         features: the features file to write: the merged keypoints.
         matches: the matches file to write.
-        matcher: the pair matcher (default ``RDNMatcher()``, the shipped weights), on the device to match on.
+        matcher: the pair matcher (default ``RDNMatcher(unchecked_below=None)``, the shipped weights, the check on
+            every pair as for ``rdn-kornia sfm``), on the device to match on.
         max_size: shrink images whose long side exceeds this before matching (hloc's ``resize_max``), as
             :func:`~rdn_kornia.hloc.extract_features`; ``None`` keeps their size.
         merge_tolerance: an image's points closer than this (original-image pixels) to an earlier keypoint merge
@@ -280,7 +281,7 @@ def match_dense(
     if not pair_list:
         raise ValueError(f"{pairs} holds no pairs")
     sizes = _image_sizes(image_dir, pair_list, pairs)
-    matcher = RDNMatcher() if matcher is None else matcher
+    matcher = RDNMatcher(unchecked_below=None) if matcher is None else matcher  # for tracks: every pair checked
     run = {"matcher": matcher.settings, "max_size": max_size}
     pair_settings = settings_json(run)  # what the per-pair matches depend on
     digest = hashlib.sha256("\n".join(f"{name0} {name1}" for name0, name1 in pair_list).encode()).hexdigest()

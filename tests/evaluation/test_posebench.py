@@ -465,7 +465,7 @@ def posebench(tmp_path_factory: pytest.TempPathFactory) -> dict:
         {"arc": _scene(images), "arc3": _scene(three, reference=reference)}, {"validation": ["arc"], "test": ["arc3"]}
     )
     (root / "sources.json").write_text(json.dumps(sources, indent=1))
-    rdn = RDNMatcher(build_rdn_feature(), refine_radius=0)  # as rdn-kornia posebench makes it
+    rdn = RDNMatcher(build_rdn_feature(), refine_radius=0, unchecked_below=None)  # as rdn-kornia posebench makes it
     options = {
         "repos": repos,
         "sources": root / "sources.json",

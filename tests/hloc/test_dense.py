@@ -229,6 +229,7 @@ def test_command_line_writes_both_and_names_bad_input(images, tmp_path, capsys):
     with h5py.File(matches, "r") as file:
         settings = file.attrs[SETTINGS_ATTR]
         assert '"merge_tolerance": 0.25' in settings and '"max_residual": null' in settings
+        assert '"unchecked_below": null' in settings  # matches for tracks: the check on every pair, as sfm's
     pairs.write_text("a.png nowhere.png\n")
     capsys.readouterr()
     assert main(command) == 2

@@ -70,6 +70,7 @@ def test_sfm_checks_more_loosely_than_a_pair_unless_told():
     # the pose benchmark's ground truth keeps the pair default it was built with
     built = posebench.parse_args(["--repos", "repos", "--output", "out"])
     assert built.max_residual == MatcherConfig().max_residual and built.refine_radius == 0
+    assert built.unchecked_below is None  # the check on every pair, as the ground truth was built
     with pytest.raises(TypeError, match="max_residuals"):  # a misspelt default is refused, not ignored
         _add_matcher_arguments(argparse.ArgumentParser(), max_residuals=2.0)
 
