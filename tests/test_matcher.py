@@ -376,6 +376,9 @@ def test_the_pixel_window_and_wider_check_are_the_defaults_on_grids_wider_than_s
     # and the neighbours' check's bound grows with the stride beyond 4
     assert default.check.residual_limit(grid(4)) == 1.0 and default.check.residual_limit(grid(12)) == 3.0
     assert RDNMatcher(random_feature, max_residual=0.5).check.residual_limit(grid(8)) == 1.0
+    # and a pair too sparse to verify keeps its matches, unless unchecked_below is None
+    assert default.check.unchecked_below == MatcherConfig().unchecked_below == 250
+    assert RDNMatcher(random_feature, unchecked_below=None).check.unchecked_below is None
 
 
 @pytest.mark.parametrize("options", [{}, {"max_distance": 0.9}, {"max_residual": None}, {"refine": False}])
