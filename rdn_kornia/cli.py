@@ -419,12 +419,12 @@ def _match_pairs(args: argparse.Namespace) -> int:
 
 
 def _match_dense_arguments(parser: argparse.ArgumentParser) -> None:
-    from .hloc.dense import DEFAULT_MERGE_TOLERANCE
+    from .hloc.dense import DEFAULT_MERGE_TOLERANCE, DENSE_UNCHECKED_BELOW
 
     parser.add_argument("--image-dir", type=Path, required=True, help="the folder the names of --pairs are relative to")
     parser.add_argument("--pairs", type=Path, required=True, help="text file of 'name0 name1' lines")
     FeatureOptions.add_arguments(parser, max_size=1024)
-    _add_matcher_arguments(parser, unchecked_below=None)  # matches for tracks: the check on every pair, as sfm's
+    _add_matcher_arguments(parser, unchecked_below=DENSE_UNCHECKED_BELOW)
     parser.add_argument(
         "--merge-tolerance",
         type=float,
