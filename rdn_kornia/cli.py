@@ -27,8 +27,8 @@ from pathlib import Path
 
 import torch
 
-from .feature import GRID_STRIDE, MAX_KEYPOINTS, build_rdn_feature, resolve_bf16
-from .matcher import MatcherConfig, RDNMatcher
+from .feature import GRID_STRIDE, MAX_KEYPOINTS, DenseGridDetector, build_rdn_feature, resolve_bf16
+from .matcher import MATCHER_MAX_KEYPOINTS, MatcherConfig, RDNMatcher
 from .matching import MATCHER_MODES, descriptor_matcher
 from .memory import keep_freed_memory
 from .weights import DEFAULT_WEIGHTS, PRETRAINED
@@ -93,7 +93,8 @@ class FeatureOptions:
         random_init: the width (``mchan``) of an untrained, seeded RDN to use instead of ``weights``.
         stride: grid spacing in pixels (of the resized image).
         max_keypoints: at most this many keypoints per image (the grid widens evenly above it); ``None`` is each
-            method's default (:data:`~rdn_kornia.feature.MAX_KEYPOINTS` for the grid).
+            command's and method's default (for the grid :data:`~rdn_kornia.matcher.MATCHER_MAX_KEYPOINTS` under
+            RDNMatcher, else :data:`~rdn_kornia.feature.MAX_KEYPOINTS`).
         bf16: RDN under bfloat16 autocast; ``None``: where the CPU has native bf16 (the library's default).
         max_size: shrink images whose long side is longer than this (area interpolation); ``None`` keeps them.
         device: where the network runs.
@@ -121,7 +122,9 @@ class FeatureOptions:
         group.add_argument(
             "--max-keypoints",
             type=_positive,
-            help=f"at most this many keypoints per image (default: {MAX_KEYPOINTS} on the grid, 8000 for detectors)",
+            help=f"at most this many keypoints per image (default on the grid: {MATCHER_MAX_KEYPOINTS} where "
+            f"RDNMatcher matches it, {MAX_KEYPOINTS} for sfm, posebench, match-dense and brute-force matching; "
+            "8000 for detectors)",
         )
         group.add_argument(
             "--bf16",
@@ -146,10 +149,12 @@ class FeatureOptions:
     def weights_label(self) -> str:
         return f"untrained (random, mchan {self.random_init})" if self.random_init else str(self.weights)
 
-    def build(self, method: str = "rdn") -> torch.nn.Module:
-        """The feature of ``method`` (see :data:`~rdn_kornia.evaluation.methods.METHODS`) in eval mode."""
+    def build(self, method: str = "rdn", grid_cap: int = MAX_KEYPOINTS) -> torch.nn.Module:
+        """The feature of ``method`` (see :data:`~rdn_kornia.evaluation.methods.METHODS`) in eval mode; ``rdn``'s grid
+        is capped at ``grid_cap`` keypoints where the options set no ``max_keypoints`` (the other methods take
+        :func:`~rdn_kornia.evaluation.methods.build_feature`'s defaults)."""
         if method == "rdn":  # without the evaluation package, which the feature does not need
-            grid = {"stride": self.stride, "max_keypoints": self.max_keypoints or MAX_KEYPOINTS}
+            grid = {"stride": self.stride, "max_keypoints": self.max_keypoints or grid_cap}
             return build_rdn_feature(self.weights, self.random_init, self.bf16, **grid).to(self.device)
         from .evaluation.methods import RDN_METHODS, build_feature
 
@@ -220,9 +225,12 @@ def _add_output_arguments(
 _RESTART = "replace an existing --output instead of resuming"
 
 
-def _pair_matcher(feature: torch.nn.Module, args: argparse.Namespace) -> RDNMatcher:
-    """The default pipeline on ``feature``: :class:`~rdn_kornia.matcher.RDNMatcher` with the matcher options."""
-    return RDNMatcher(feature, _matcher_config(args))
+def _pair_matcher(
+    options: FeatureOptions, args: argparse.Namespace, grid_cap: int = MATCHER_MAX_KEYPOINTS
+) -> RDNMatcher:
+    """The default pipeline: :class:`~rdn_kornia.matcher.RDNMatcher` with the matcher options on the feature of
+    ``options``, its grid capped at ``grid_cap`` unless ``--max-keypoints`` is given."""
+    return RDNMatcher(options.build(grid_cap=grid_cap), _matcher_config(args))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -289,10 +297,12 @@ def _evaluate(args: argparse.Namespace) -> int:
     from .evaluation.methods import build_pair_matcher, build_refiner
 
     options = FeatureOptions.from_args(args, MEGADEPTH1500_MAX_SIZE if args.dataset == "megadepth1500" else None)
-    methods, config = {}, _matcher_config(args)
+    methods, method_runs, config = {}, {}, _matcher_config(args)
     for method in dict.fromkeys(args.method):
-        feature = options.build(method)
+        feature = options.build(method, grid_cap=MATCHER_MAX_KEYPOINTS)
         methods[method] = (build_pair_matcher(method, feature, config), build_refiner(method, feature))
+        if isinstance(getattr(feature, "detector", None), DenseGridDetector):  # the grid cap each method got
+            method_runs[method] = {"max_keypoints": feature.detector.max_keypoints}
     pairs = _benchmark(args, options.max_size)
     run = {
         "dataset": args.dataset,
@@ -314,6 +324,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         num_examples=args.num_examples,
         progress=not args.no_progress,
         overwrite=args.overwrite,
+        method_runs=method_runs,
     )
     for method, summary in summaries.items():
         print(headline(method, summary))
@@ -342,11 +353,11 @@ def _demo(args: argparse.Namespace) -> int:
     options = FeatureOptions.from_args(args)
     shipped = options.weights == DEFAULT_WEIGHTS and options.random_init is None
     label = "shipped weights" if shipped else options.weights_label
-    matchers = {label: _pair_matcher(options.build(), args)}
+    matchers = {label: _pair_matcher(options, args)}
     for weights in args.compare:
         compared = FeatureOptions(**{**options.__dict__, "weights": weights, "random_init": None})
         label = "shipped weights" if weights == DEFAULT_WEIGHTS else f"weights {compared.weights_label}"
-        matchers[label] = _pair_matcher(compared.build(), args)
+        matchers[label] = _pair_matcher(compared, args)
     for line in demo(matchers, args.output, args.photo, args.crop_size, args.seed, args.overwrite):
         print(line)
     print(f"wrote {args.output}")
@@ -365,7 +376,7 @@ def _match(args: argparse.Namespace) -> int:
     from .apps import match_files
 
     options = FeatureOptions.from_args(args)
-    matcher = _pair_matcher(options.build(), args)
+    matcher = _pair_matcher(options, args)
     print(match_files(matcher, args.image0, args.image1, args.output, options.max_size, args.overwrite))
     print(f"wrote {args.output}")
     return 0
@@ -441,6 +452,7 @@ def _match_dense_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _match_dense(args: argparse.Namespace) -> int:
     from .hloc import match_dense
+    from .hloc.dense import DENSE_MAX_KEYPOINTS
 
     options = FeatureOptions.from_args(args)
     match_dense(
@@ -448,7 +460,7 @@ def _match_dense(args: argparse.Namespace) -> int:
         args.pairs,
         args.features,
         args.matches,
-        _pair_matcher(options.build(), args),
+        _pair_matcher(options, args, DENSE_MAX_KEYPOINTS),
         max_size=options.max_size,
         merge_tolerance=args.merge_tolerance,
         overwrite=args.overwrite,
@@ -593,8 +605,10 @@ def _sfm_matcher(features: str, options: FeatureOptions, args: argparse.Namespac
     XFeat's features matched by ``--matcher`` / ``--threshold``."""
     from kornia.feature import LocalFeatureMatcher
 
+    from .sfm import SFM_MAX_KEYPOINTS
+
     if features == "rdn":
-        matcher = _pair_matcher(options.build(), args)
+        matcher = _pair_matcher(options, args, SFM_MAX_KEYPOINTS)
         return matcher, {"weights": options.weights_label, **matcher.settings}
     matcher = LocalFeatureMatcher(options.build("xfeat"), descriptor_matcher(args.matcher, args.threshold))
     coarse = {"mode": args.matcher, "threshold": matcher.matcher.th}

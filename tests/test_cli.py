@@ -1,14 +1,16 @@
 """``rdn-kornia demo`` and ``match`` (the LightningCLI subcommands are tested in tests/test_training_cli.py)."""
 
+import argparse
 import re
 
 import torch
 
-from rdn_kornia.cli import main
-from rdn_kornia.feature import RDNFeature
+from rdn_kornia.cli import FeatureOptions, _add_matcher_arguments, _pair_matcher, _sfm_matcher, main
+from rdn_kornia.feature import MAX_KEYPOINTS, RDNFeature
 from rdn_kornia.image import read_image
-from rdn_kornia.matcher import MatcherConfig, RDNMatcher
+from rdn_kornia.matcher import MATCHER_MAX_KEYPOINTS, MatcherConfig, RDNMatcher
 from rdn_kornia.matching import match_pair
+from rdn_kornia.sfm import SFM_MAX_KEYPOINTS
 
 
 def test_demo_writes_a_picture_and_never_overwrites(tmp_path, capsys):
@@ -55,3 +57,31 @@ def test_match_two_files(tmp_path, photo, capsys):
     missing = tmp_path / "missing.png"
     assert main(["match", str(missing), str(tmp_path / "b.png"), "--output", str(tmp_path / "x.png")]) == 2
     assert str(missing) in capsys.readouterr().err
+
+
+def test_each_command_caps_the_grid_for_how_it_matches():
+    parser = argparse.ArgumentParser()
+    _add_matcher_arguments(parser)
+    args, untrained = parser.parse_args([]), FeatureOptions(random_init=1)
+    # demo, match, evaluate's rdn: RDNMatcher, no all-pairs distances of points
+    assert _pair_matcher(untrained, args).feature.detector.max_keypoints == MATCHER_MAX_KEYPOINTS
+    assert untrained.build("rdn", grid_cap=MATCHER_MAX_KEYPOINTS).detector.max_keypoints == MATCHER_MAX_KEYPOINTS
+    # extract, export-onnx, the brute-force methods: MAX_KEYPOINTS
+    assert untrained.build().detector.max_keypoints == MAX_KEYPOINTS
+    assert untrained.build("rdn_mnn", grid_cap=MATCHER_MAX_KEYPOINTS).detector.max_keypoints == MAX_KEYPOINTS
+    # sfm and posebench: tracks for COLMAP
+    sfm, _ = _sfm_matcher("rdn", untrained, args)
+    assert sfm.feature.detector.max_keypoints == SFM_MAX_KEYPOINTS == MAX_KEYPOINTS < MATCHER_MAX_KEYPOINTS
+    given = FeatureOptions(random_init=1, max_keypoints=5000)  # --max-keypoints wins everywhere
+    assert _pair_matcher(given, args).feature.detector.max_keypoints == 5000
+    assert _sfm_matcher("rdn", given, args)[0].feature.detector.max_keypoints == 5000
+
+
+def test_evaluate_records_the_grid_cap_each_method_got(tmp_path):
+    import json
+
+    command = ["evaluate", "--dataset", "builtin", "--root", str(tmp_path / "builtin"), "--random-init", "1"]
+    command += ["--method", "rdn", "rdn_mnn", "--max-pairs", "1", "--num-examples", "1", "--no-progress"]
+    assert main([*command, "--output", str(tmp_path / "out")]) == 0
+    caps = {m: json.loads((tmp_path / "out" / m / "summary.json").read_text())["run"] for m in ("rdn", "rdn_mnn")}
+    assert caps["rdn"]["max_keypoints"] == MATCHER_MAX_KEYPOINTS and caps["rdn_mnn"]["max_keypoints"] == MAX_KEYPOINTS

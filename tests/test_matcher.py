@@ -5,8 +5,16 @@ import torch
 import torch.nn.functional as F
 
 from rdn_kornia import RDNFeature
+from rdn_kornia.feature import GRID_STRIDE, MAX_KEYPOINTS, DenseGridDetector
 from rdn_kornia.geometry import grid_points
-from rdn_kornia.matcher import MIN_SUPPORT, MatcherConfig, NeighbourCheck, RDNMatcher, affine_residuals
+from rdn_kornia.matcher import (
+    MATCHER_MAX_KEYPOINTS,
+    MIN_SUPPORT,
+    MatcherConfig,
+    NeighbourCheck,
+    RDNMatcher,
+    affine_residuals,
+)
 from rdn_kornia.weights import DEFAULT_WEIGHTS
 
 SUBPIXEL_SHIFT = torch.tensor([2.6, 1.3])  # off the stride-4 grid in x and y
@@ -302,6 +310,20 @@ def test_affine_residuals_on_a_known_affine_field():
     sparse = torch.tensor([0, 1, 2, 3, 4, 5, 119])
     lonely = affine_residuals(points0, sparse, points0.reshape(-1, 2)[sparse] @ matrix.T + shift, radius=1)
     assert lonely.isinf().all()
+
+
+def test_the_default_matcher_keeps_the_stride_4_grid_that_brute_force_widens():
+    matcher = RDNMatcher()
+    assert matcher.feature.detector.max_keypoints == MATCHER_MAX_KEYPOINTS
+    brute_force = DenseGridDetector(GRID_STRIDE, max_keypoints=MAX_KEYPOINTS)
+    for size in ((630, 840), (1200, 1600), (2000, 2667)):
+        assert matcher.feature.detector.effective_stride(*size) == GRID_STRIDE < brute_force.effective_stride(*size)
+    assert matcher.feature.detector.effective_stride(3000, 4000) > GRID_STRIDE  # 750,000 points: over the cap
+    # the widened grid costs the matcher more memory: its refinement reads FEN at every pixel of image 1
+    widened = RDNMatcher(RDNFeature.from_pretrained(bf16=False, max_keypoints=MAX_KEYPOINTS))
+    stride4 = RDNMatcher(RDNFeature.from_pretrained(bf16=False, max_keypoints=MATCHER_MAX_KEYPOINTS))
+    for size in ((630, 840), (1200, 1600)):
+        assert stride4.peak_memory(size, size) < widened.peak_memory(size, size)
 
 
 def test_a_pair_too_sparse_to_verify_keeps_its_matches_unchecked():

@@ -37,7 +37,7 @@ from torch import nn
 
 from ..checks import check_image
 from ..feature import GRID_STRIDE, MAX_KEYPOINTS, DenseGridDetector, build_rdn_feature
-from ..matcher import MatcherConfig, RDNMatcher
+from ..matcher import MATCHER_MAX_KEYPOINTS, MatcherConfig, RDNMatcher
 from ..matching import descriptor_matcher
 from ..models import sample_descriptors
 from ..refinement import GridMatchRefiner
@@ -163,14 +163,17 @@ def build_feature(
         mchan: FEN width multiplier of an untrained RDN.
         stride: grid spacing of the grid methods.
         max_keypoints: at most this many keypoints per image; ``None`` is :data:`BASELINE_KEYPOINTS` for ``xfeat``
-            and ``kornia_sift``, and
-            :data:`~rdn_kornia.feature.MAX_KEYPOINTS` for the grid methods.
+            and ``kornia_sift``, :data:`~rdn_kornia.matcher.MATCHER_MAX_KEYPOINTS` for ``rdn`` (matched by
+            :class:`~rdn_kornia.matcher.RDNMatcher`) and :data:`~rdn_kornia.feature.MAX_KEYPOINTS` for the other
+            grid methods (matched by brute force).
         bf16: RDN under bfloat16 autocast (RDN methods only); ``None``: where the CPU has native bf16.
 
     Raises:
         ValueError: an unknown method, or weights for a method that takes none.
     """
-    grid_max_keypoints = MAX_KEYPOINTS if max_keypoints is None else max_keypoints
+    grid_max_keypoints = max_keypoints
+    if max_keypoints is None:
+        grid_max_keypoints = MATCHER_MAX_KEYPOINTS if method == "rdn" else MAX_KEYPOINTS
     if method in RDN_METHODS:
         untrained = mchan if random_init else None
         return build_rdn_feature(weights, untrained, bf16, stride=stride, max_keypoints=grid_max_keypoints)

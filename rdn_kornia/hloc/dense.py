@@ -42,6 +42,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..feature import MAX_KEYPOINTS, RDNFeature
 from ..files import atomic_output
 from ..geometry import scale_points
 from ..image import image_size, read_image
@@ -63,7 +64,13 @@ from .h5 import (
 from .lock import output_lock
 from .match import read_pairs, unique_pairs
 
-__all__ = ["DEFAULT_MERGE_TOLERANCE", "DENSE_UNCHECKED_BELOW", "match_dense", "merge_keypoints"]
+__all__ = [
+    "DEFAULT_MERGE_TOLERANCE",
+    "DENSE_MAX_KEYPOINTS",
+    "DENSE_UNCHECKED_BELOW",
+    "match_dense",
+    "merge_keypoints",
+]
 
 #: pixels of the original image: below hloc's 1 px detection noise and about what hloc's finest dense setting
 #: (LoFTR, 1 px cells) moves a keypoint, while points farther apart keep their sub-pixel positions
@@ -71,6 +78,9 @@ DEFAULT_MERGE_TOLERANCE = 0.5
 #: the default matcher's ``MatcherConfig.unchecked_below``: off, the check on every pair, as for ``rdn-kornia sfm``
 #: (these matches become tracks)
 DENSE_UNCHECKED_BELOW = None
+#: the default matcher's grid cap: :data:`~rdn_kornia.feature.MAX_KEYPOINTS`, as for ``rdn-kornia sfm``
+#: (:data:`~rdn_kornia.sfm.SFM_MAX_KEYPOINTS`: COLMAP's time grows with the tracks' points and observations)
+DENSE_MAX_KEYPOINTS = MAX_KEYPOINTS
 
 Pair = tuple[str, str]
 
@@ -261,8 +271,8 @@ def match_dense(
         pairs: lines ``name0 name1``; a pair is matched once whatever its order.
         features: the features file to write: the merged keypoints.
         matches: the matches file to write.
-        matcher: the pair matcher (default ``RDNMatcher(unchecked_below=DENSE_UNCHECKED_BELOW)``, the shipped
-            weights), on the device to match on.
+        matcher: the pair matcher (default :class:`~rdn_kornia.RDNMatcher` of the shipped weights with
+            :data:`DENSE_MAX_KEYPOINTS` and :data:`DENSE_UNCHECKED_BELOW`), on the device to match on.
         max_size: shrink images whose long side exceeds this before matching (hloc's ``resize_max``), as
             :func:`~rdn_kornia.hloc.extract_features`; ``None`` keeps their size.
         merge_tolerance: an image's points closer than this (original-image pixels) to an earlier keypoint merge
@@ -284,7 +294,9 @@ def match_dense(
     if not pair_list:
         raise ValueError(f"{pairs} holds no pairs")
     sizes = _image_sizes(image_dir, pair_list, pairs)
-    matcher = RDNMatcher(unchecked_below=DENSE_UNCHECKED_BELOW) if matcher is None else matcher
+    if matcher is None:
+        feature = RDNFeature.from_pretrained(max_keypoints=DENSE_MAX_KEYPOINTS)
+        matcher = RDNMatcher(feature, unchecked_below=DENSE_UNCHECKED_BELOW)
     run = {"matcher": matcher.settings, "max_size": max_size}
     pair_settings = settings_json(run)  # what the per-pair matches depend on
     digest = hashlib.sha256("\n".join(f"{name0} {name1}" for name0, name1 in pair_list).encode()).hexdigest()

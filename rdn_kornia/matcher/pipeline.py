@@ -40,7 +40,14 @@ from .grids import grid_stride
 from .guided import GUIDANCE, GuidedMatcher
 from .subpixel import SubpixelRefiner
 
-__all__ = ["GridDescription", "RDNMatcher"]
+__all__ = ["MATCHER_MAX_KEYPOINTS", "GridDescription", "RDNMatcher"]
+
+#: the grid cap of :class:`RDNMatcher`'s default feature (where :data:`~rdn_kornia.feature.MAX_KEYPOINTS` bounds
+#: brute-force matching's all-pairs distances, which the coarse-to-fine stages do without): a 2000 x 2667 image keeps
+#: its stride-4 grid. Widening the grid does not save time here: at stride 8 the refinement reads FEN at every pixel
+#: of image 1 (see :meth:`RDNMatcher.peak_memory`). What bounds the cap is the coarse stage's distances between all
+#: pairs of blocks, which grow with the square of the points.
+MATCHER_MAX_KEYPOINTS = 350_000
 
 #: the channels of FEN's map, the largest tensor of a pair: at every pixel, or at the stride-4 lattice points only
 _FEN_CHANNELS = 128
@@ -74,7 +81,8 @@ class RDNMatcher(nn.Module):
     Called like ``kornia.feature.LocalFeatureMatcher``: ``out = matcher({"image0": image0, "image1": image1})``.
 
     Args:
-        feature: the grid feature (default :meth:`RDNFeature.from_pretrained`).
+        feature: the grid feature (default :meth:`RDNFeature.from_pretrained` with ``max_keypoints``
+            :data:`MATCHER_MAX_KEYPOINTS`).
         config: the stages' options (default :class:`MatcherConfig`'s defaults).
         options: single options of :class:`MatcherConfig` over ``config``'s, e.g. ``max_residual=None``.
 
@@ -101,7 +109,7 @@ class RDNMatcher(nn.Module):
         super().__init__()
         self.config = dataclasses.replace(config or MatcherConfig(), **options)
         c = self.config
-        self.feature = RDNFeature.from_pretrained() if feature is None else feature
+        self.feature = RDNFeature.from_pretrained(max_keypoints=MATCHER_MAX_KEYPOINTS) if feature is None else feature
         self.coarse = CoarseMatcher(c.cell, c.matcher, c.threshold)
         self.guided = GuidedMatcher(c.cell, c.radius, c.neighbours, c.chunk_size)
         self.refiner = SubpixelRefiner(c.refine_radius, c.chunk_size) if c.refine else None

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from kornia.feature import LocalFeatureMatcher
 
+from ..feature import MAX_KEYPOINTS
 from ..files import atomic_folder
 from ..image import image_size, list_images
 from .colmap import incremental_mapping, model_statistics, verify_matches, write_database
@@ -22,6 +23,7 @@ __all__ = [
     "DEFAULT_MAX_EXHAUSTIVE",
     "DEFAULT_MERGE_CELL",
     "SFM_BOTH_WAYS",
+    "SFM_MAX_KEYPOINTS",
     "SFM_MAX_RESIDUAL",
     "SFM_UNCHECKED_BELOW",
     "STAGES",
@@ -45,6 +47,10 @@ SFM_BOTH_WAYS = True
 #: ``rdn-kornia sfm``'s check applies to every pair (``MatcherConfig.unchecked_below`` off): a pair too sparse to
 #: verify brings nothing rather than unverified matches into the tracks (its settings were chosen that way)
 SFM_UNCHECKED_BELOW = None
+#: ``rdn-kornia sfm``'s grid cap: :data:`~rdn_kornia.feature.MAX_KEYPOINTS`, not RDNMatcher's own
+#: (:data:`~rdn_kornia.matcher.MATCHER_MAX_KEYPOINTS`, the stride-4 grid of a 1024-px image), as COLMAP's mapping time
+#: grows with the points and their observations (chosen on the pose benchmark's validation scenes: docs/posebench.md)
+SFM_MAX_KEYPOINTS = MAX_KEYPOINTS
 #: the timed stages, in the order they run (``seconds`` of the summary; ``total`` is the whole run)
 STAGES: tuple[str, ...] = ("features", "matches", "import", "verification", "mapping")
 

@@ -13,6 +13,8 @@ from rdn_kornia.evaluation.methods import (
     build_feature,
     build_refiner,
 )
+from rdn_kornia.feature import MAX_KEYPOINTS
+from rdn_kornia.matcher import MATCHER_MAX_KEYPOINTS
 
 
 def _lafs(points: list[tuple[float, float]]) -> torch.Tensor:
@@ -73,6 +75,15 @@ def test_build_feature_refuses_bad_requests() -> None:
         build_feature("rdn", weights="nothere.ckpt")
     with pytest.raises(ValueError, match="takes no weights"):
         build_feature("kornia_sift", weights="x.pt")
+
+
+def test_the_grid_cap_is_rdn_matchers_for_rdn_and_brute_forces_for_the_other_grids() -> None:
+    untrained = {"random_init": True, "mchan": 1}
+    assert build_feature("rdn", **untrained).detector.max_keypoints == MATCHER_MAX_KEYPOINTS
+    for method in ("rdn_mnn", "rdn_refined"):
+        assert build_feature(method, **untrained).detector.max_keypoints == MAX_KEYPOINTS
+    assert build_feature("grid_densesift").detector.max_keypoints == MAX_KEYPOINTS
+    assert build_feature("rdn", max_keypoints=5000, **untrained).detector.max_keypoints == 5000
 
 
 def test_only_rdn_refined_gets_a_refiner() -> None:

@@ -12,7 +12,9 @@ from kornia.geometry.transform import translate
 
 from rdn_kornia import RDNFeature, RDNMatcher
 from rdn_kornia.cli import main
+from rdn_kornia.feature import MAX_KEYPOINTS
 from rdn_kornia.hloc import match_dense, merge_keypoints, names_to_pair
+from rdn_kornia.hloc.dense import DENSE_MAX_KEYPOINTS
 from rdn_kornia.hloc.h5 import SETTINGS_ATTR, complete_names
 from rdn_kornia.image import read_image
 from tests.bad_input.test_writers_killed import run
@@ -230,6 +232,7 @@ def test_command_line_writes_both_and_names_bad_input(images, tmp_path, capsys):
         settings = file.attrs[SETTINGS_ATTR]
         assert '"merge_tolerance": 0.25' in settings and '"max_residual": null' in settings
         assert '"unchecked_below": null' in settings  # matches for tracks: the check on every pair, as sfm's
+        assert f'"max_keypoints": {DENSE_MAX_KEYPOINTS}' in settings and DENSE_MAX_KEYPOINTS == MAX_KEYPOINTS
     pairs.write_text("a.png nowhere.png\n")
     capsys.readouterr()
     assert main(command) == 2
