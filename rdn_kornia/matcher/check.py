@@ -47,13 +47,23 @@ class NeighbourCheck(nn.Module):
         return self.max_residual * max(float(grid_stride(points1).max()) / GRID_STRIDE, 1.0)
 
     def forward(
-        self, points0: torch.Tensor, index0: torch.Tensor, points1: torch.Tensor, keypoints1: torch.Tensor
+        self,
+        points0: torch.Tensor,
+        index0: torch.Tensor,
+        points1: torch.Tensor,
+        keypoints1: torch.Tensor,
+        fallback: bool = True,
     ) -> torch.Tensor:
+        """``fallback=False``: the matches the check verifies, even where :meth:`falls_back`."""
         limit = self.residual_limit(points1)
         kept = affine_residuals(points0, index0, keypoints1, self.radius, max(limit, SUPPORT_GATE)) <= limit
-        if self.unchecked_below is not None and int(kept.sum()) < self.unchecked_below:
+        if fallback and self.falls_back(int(kept.sum())):
             return torch.ones_like(kept)
         return kept
+
+    def falls_back(self, verified: int) -> bool:
+        """Whether matches of which the check verifies ``verified`` are kept all, unchecked (``unchecked_below``)."""
+        return self.unchecked_below is not None and verified < self.unchecked_below
 
 
 def affine_residuals(

@@ -60,6 +60,18 @@ class MatcherConfig:
         "verify by their neighbours, as across depth edges and wide baselines, they are left to RANSAC (none: the "
         "check always applies)",
     )
+    # across scales: each image shrunk, matched against the other at full size
+    cross_scale: float | None = _option(
+        0.5,
+        "also match each image shrunk by this factor against the other at full size and join the matches, where the "
+        "pair at full size keeps few (see cross_scale_below; for strong changes of scale, as in forward motion; "
+        "none: one size)",
+    )
+    cross_scale_below: float | None = _option(
+        0.2,
+        "match across scales only where the pair at full size keeps fewer matches than this share of image 0's grid "
+        "points (none: every pair)",
+    )
     # both directions: image 1's grid matched into image 0 as well
     both_ways: bool = _option(
         False,
@@ -93,6 +105,11 @@ class MatcherConfig:
             raise ValueError(f"RDNMatcher max_residual must be > 0 pixels or None: {self.max_residual}")
         if self.unchecked_below is not None and self.unchecked_below < 0:
             raise ValueError(f"RDNMatcher unchecked_below must be >= 0 matches or None, got {self.unchecked_below}")
+        if self.cross_scale is not None and not 0 < self.cross_scale < 1:
+            raise ValueError(f"RDNMatcher cross_scale must be in (0, 1) or None, got {self.cross_scale}")
+        if self.cross_scale_below is not None and not 0 <= self.cross_scale_below <= 1:
+            below = self.cross_scale_below
+            raise ValueError(f"RDNMatcher cross_scale_below must be a share in [0, 1] or None, got {below}")
         if self.full_contrast is not None and not 0 < self.full_contrast <= 1:
             raise ValueError(f"RDNMatcher full_contrast must be in (0, 1] or None, got {self.full_contrast}")
 

@@ -28,8 +28,8 @@ from torch import nn
 
 from ..checks import check_image_layout
 from ..feature import RDNFeature
-from ..geometry import coordinate_dtype, grid_shape
-from ..image import max_side_size
+from ..geometry import coordinate_dtype, grid_shape, scale_points
+from ..image import max_side_size, resize_max_side
 from ..memory import InsufficientMemoryError, available_memory
 from ..models import RDN, RDNMaps
 from ..models.fen import LATTICE_STRIDE
@@ -40,7 +40,7 @@ from .grids import grid_stride
 from .guided import GUIDANCE, GuidedMatcher
 from .subpixel import SubpixelRefiner
 
-__all__ = ["MATCHER_MAX_KEYPOINTS", "GridDescription", "RDNMatcher"]
+__all__ = ["MATCHER_MAX_KEYPOINTS", "MIN_SHRUNK_SIDE", "GridDescription", "RDNMatcher"]
 
 #: the grid cap of :class:`RDNMatcher`'s default feature (where :data:`~rdn_kornia.feature.MAX_KEYPOINTS` bounds
 #: brute-force matching's all-pairs distances, which the coarse-to-fine stages do without): a 2000 x 2667 image keeps
@@ -48,6 +48,8 @@ __all__ = ["MATCHER_MAX_KEYPOINTS", "GridDescription", "RDNMatcher"]
 #: of image 1 (see :meth:`RDNMatcher.peak_memory`). What bounds the cap is the coarse stage's distances between all
 #: pairs of blocks, which grow with the square of the points.
 MATCHER_MAX_KEYPOINTS = 350_000
+#: the shortest side, in pixels, an image shrunk to match across scales may have (:meth:`RDNMatcher.crosses_scales`)
+MIN_SHRUNK_SIDE = 32
 
 #: the channels of FEN's map, the largest tensor of a pair: at every pixel, or at the stride-4 lattice points only
 _FEN_CHANNELS = 128
@@ -160,12 +162,52 @@ class RDNMatcher(nn.Module):
     def match_pair(self, image0: torch.Tensor, image1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Keypoints :math:`(M, 2)` in both images and confidences :math:`(M,)` of one pair :math:`(1, C, H, W)`
         (refused with :class:`~rdn_kornia.memory.InsufficientMemoryError` where its :meth:`peak_memory` exceeds the
-        memory available)."""
-        self._refuse_unaffordable((tuple(image0.shape[-2:]), tuple(image1.shape[-2:])), image0.device)
-        dense0, dense1 = self._pixel_maps(tuple(image0.shape[-2:]), tuple(image1.shape[-2:]))
+        memory available).
+
+        Where the pair :meth:`crosses_scales`, the matches of image 1 shrunk by
+        :attr:`~MatcherConfig.cross_scale` against image 0 at full size, then of image 0 shrunk against image 1, are
+        joined to those at full size, in full-size pixels (a point may then be matched more than once). Those two
+        keep only the matches the neighbours' check verifies (no :attr:`~MatcherConfig.unchecked_below`): at a
+        scale that does not fit the pair, the check verifies few.
+        """
+        sizes = (tuple(image0.shape[-2:]), tuple(image1.shape[-2:]))
+        self._refuse_unaffordable(sizes, image0.device)
+        dense0, dense1 = self._pixel_maps(*sizes)
         grid0, grid1 = self._describe(image0, "image0", dense0), self._describe(image1, "image1", dense1)
         matched = self.match_described(grid0, grid1)
+        if self.crosses_scales(len(matched[0]), *sizes):
+            matched = self._match_scales(
+                [(grid0, grid1, None, None), *self._shrunk_pairs(image0, image1, grid0, grid1)]
+            )
         return tuple(part.to(coordinate_dtype(image0.dtype)) for part in matched)
+
+    def crosses_scales(self, num_matches: int, size0: tuple[int, int], size1: tuple[int, int]) -> bool:
+        """Whether :meth:`match_pair` matches a pair of ``(H, W)`` sizes across scales after matching it at full size
+        kept ``num_matches``: with :attr:`~MatcherConfig.cross_scale` set, fewer matches than
+        :attr:`~MatcherConfig.cross_scale_below` times image 0's grid points, and both images at least
+        :data:`MIN_SHRUNK_SIDE` px on their shorter side once shrunk."""
+        scale, below = self.config.cross_scale, self.config.cross_scale_below
+        if scale is None or min(*size0, *size1) * scale < MIN_SHRUNK_SIDE:
+            return False
+        if below is None:
+            return True
+        return num_matches < below * len(self.feature.detector.keypoints(*size0))
+
+    def _shrunk_pairs(
+        self, image0: torch.Tensor, image1: torch.Tensor, grid0: GridDescription, grid1: GridDescription
+    ) -> list[tuple[GridDescription, GridDescription, torch.Tensor | None, torch.Tensor | None]]:
+        """Image 0 at full size (``grid0``) with image 1 shrunk, and image 0 shrunk with image 1 (``grid1``), each
+        with the scales ``(W' / W, H' / H)`` of the shrunk image (``None`` at full size) for :meth:`_match_scales`."""
+        (shrunk0, scale0), (shrunk1, scale1) = (self._shrunk(image) for image in (image0, image1))
+        full0, full1 = tuple(image0.shape[-2:]), tuple(image1.shape[-2:])
+        small1 = self._describe(shrunk1, "image1", self._pixel_maps(full0, tuple(shrunk1.shape[-2:]))[1])
+        small0 = self._describe(shrunk0, "image0", self._pixel_maps(tuple(shrunk0.shape[-2:]), full1)[0])
+        return [(grid0, small1, None, scale1), (small0, grid1, scale0, None)]
+
+    def _shrunk(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``image`` :math:`(1, C, H, W)` shrunk by :attr:`~MatcherConfig.cross_scale` (area interpolation), and the
+        scale ``(W' / W, H' / H)`` :math:`(2,)` it took."""
+        return resize_max_side(image, round(max(image.shape[-2:]) * self.config.cross_scale))
 
     def describe(self, image: torch.Tensor, name: str = "image", dense: bool = False) -> GridDescription:
         """One image :math:`(1, C, H, W)` described on its grid, to match with others by :meth:`match_described`
@@ -188,7 +230,8 @@ class RDNMatcher(nn.Module):
         descriptor's ``bf16``), at every pixel where the network is not a lattice one or where FEN must run off the
         grid (an image refined into where :meth:`needs_pixels`: image 1, and image 0 with ``both_ways``; the
         described image with ``dense``), else at its stride-4 lattice only; the grid descriptors; and the coarse
-        stage's distances between all pairs of blocks. All of it twice over, for the freed tile activations and
+        stage's distances between all pairs of blocks; with :attr:`~MatcherConfig.cross_scale`, also the shrunk
+        images' maps and descriptors. All of it twice over, for the freed tile activations and
         temporaries beside it. The weights, the images given and one tile's activations do not grow with the images
         and are left out.
 
@@ -201,19 +244,27 @@ class RDNMatcher(nn.Module):
         """
         sizes = (size0,) if size1 is None else (size0, size1)
         dense_maps = (dense,) if size1 is None else self._pixel_maps(size0, size1)
-        detector, descriptor = self.feature.detector, self.feature.descriptor
-        pixel_bytes = _FEN_CHANNELS * (2 if descriptor.bf16 else 4)
-        total, blocks = 0, []
-        for (height, width), dense_map in zip(sizes, dense_maps):
-            stride = detector.effective_stride(height, width)
-            rows, cols = grid_shape(height, width, stride, detector.offset(stride))
-            on_lattice = descriptor.config["lattice"] and not dense_map  # FEN at the lattice points only
-            pixels = height * width / (LATTICE_STRIDE**2 if on_lattice else 1)
-            total += int(pixel_bytes * pixels) + _DESCRIPTOR_BYTES * rows * cols
-            blocks.append(math.ceil(rows / self.config.cell) * math.ceil(cols / self.config.cell))
+        described = [self._described_bytes(size, dense_map) for size, dense_map in zip(sizes, dense_maps)]
+        total = sum(size_bytes for size_bytes, _ in described)
         if size1 is not None:
-            total += _DISTANCE_BYTES * blocks[0] * blocks[1]
+            total += _DISTANCE_BYTES * described[0][1] * described[1][1]
+        if size1 is not None and self.config.cross_scale is not None:  # the shrunk images' beside the full ones
+            for size, dense_map in zip(sizes, dense_maps):
+                shrunk = max_side_size(*size, round(max(size) * self.config.cross_scale))
+                total += self._described_bytes(shrunk, dense_map)[0]
         return _PEAK_MARGIN * total
+
+    def _described_bytes(self, size: tuple[int, int], dense: bool) -> tuple[int, int]:
+        """The bytes of FEN's map and the grid descriptors of an image of ``(H, W)`` ``size`` (FEN at every pixel
+        with ``dense``, or where the network is not a lattice one), and its coarse blocks."""
+        (height, width), detector, descriptor = size, self.feature.detector, self.feature.descriptor
+        stride = detector.effective_stride(height, width)
+        rows, cols = grid_shape(height, width, stride, detector.offset(stride))
+        on_lattice = descriptor.config["lattice"] and not dense  # FEN at the lattice points only
+        pixels = height * width / (LATTICE_STRIDE**2 if on_lattice else 1)
+        pixel_bytes = _FEN_CHANNELS * (2 if descriptor.bf16 else 4)
+        blocks = math.ceil(rows / self.config.cell) * math.ceil(cols / self.config.cell)
+        return int(pixel_bytes * pixels) + _DESCRIPTOR_BYTES * rows * cols, blocks
 
     def _pixel_maps(self, size0: tuple[int, int], size1: tuple[int, int]) -> tuple[bool, bool]:
         """Which images of a pair of ``(H, W)`` sizes :meth:`match_pair` describes at every pixel: those refined into
@@ -266,33 +317,61 @@ class RDNMatcher(nn.Module):
         :math:`(M,)` in the grids' float32. ``grid1.maps`` may be ``None`` where :meth:`needs_pixels` is false (and
         ``grid0.maps`` too with ``both_ways``, whose matches are those of ``grid0`` into ``grid1``, then those of
         ``grid1`` into ``grid0`` with their sides swapped)."""
-        matched = self._match_one_way(grid0, grid1)
-        if not self.config.both_ways:
-            return matched
-        reverse1, reverse0, confidence = self._match_one_way(grid1, grid0)
-        return torch.cat([matched[0], reverse0]), torch.cat([matched[1], reverse1]), torch.cat([matched[2], confidence])
+        return self._match_scales([(grid0, grid1, None, None)])
+
+    def _match_scales(
+        self, pairs: list[tuple[GridDescription, GridDescription, torch.Tensor | None, torch.Tensor | None]]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The joined matches of pairs of descriptions ``(grid0, grid1, scale0, scale1)``, in the full-size pixels of
+        the images (a description of an image shrunk by ``scale`` :math:`(2,)` mapped back). In each direction (one,
+        two with ``both_ways``) the neighbours' check keeps the matches it verifies, of all the pairs, or all of them
+        where it verifies fewer than :attr:`~MatcherConfig.unchecked_below` together."""
+        directions = [[self._match_one_way(grid0, grid1, scale0, scale1) for grid0, grid1, scale0, scale1 in pairs]]
+        if self.config.both_ways:  # grid 1 into grid 0, its sides swapped back
+            reverse = [self._match_one_way(grid1, grid0, scale1, scale0) for grid0, grid1, scale0, scale1 in pairs]
+            directions.append(
+                [(points0, points1, confidence, verified) for points1, points0, confidence, verified in reverse]
+            )
+        kept = []
+        for matches in directions:
+            keep_all = self.check is None or self.check.falls_back(sum(int(verified.sum()) for *_, verified in matches))
+            for points0, points1, confidence, verified in matches:
+                kept.append(
+                    (points0, points1, confidence)
+                    if keep_all
+                    else (points0[verified], points1[verified], confidence[verified])
+                )
+        return tuple(torch.cat(part) for part in zip(*kept))
 
     def _match_one_way(
-        self, grid0: GridDescription, grid1: GridDescription
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        self, grid0: GridDescription, grid1: GridDescription, scale0: torch.Tensor | None, scale1: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``grid0``'s matches into ``grid1``: keypoints :math:`(M, 2)` in the full-size pixels of descriptions of
+        images shrunk by ``scale0`` / ``scale1`` (``None``: at full size), confidences :math:`(M,)`, and which the
+        neighbours' check verifies :math:`(M,)` (all without a check, or without refinement)."""
         (points0, descriptors0, _, contrast0), (points1, descriptors1, maps1, contrast1) = grid0, grid1
         if maps1 is None and self.needs_pixels(points1):
             raise ValueError("the refinement's pixel windows read image 1's maps: describe it with its maps kept")
         evidence = self.contrast_factor(min(contrast0, contrast1))
         if evidence == 0:  # a uniform image: nothing to match
-            return points0.new_zeros(0, 2), points1.new_zeros(0, 2), descriptors0.new_zeros(0)
+            none = descriptors0.new_zeros(0)
+            return points0.new_zeros(0, 2), points1.new_zeros(0, 2), none, none.bool()
         index0, index1, similarity = self.match_grids(descriptors0, points0, descriptors1, points1)
         if self.config.max_distance is not None:
             kept = similarity >= 1 - self.config.max_distance**2 / 2  # distance <= max_distance
             index0, index1, similarity = index0[kept], index1[kept], similarity[kept]
         keypoints0, keypoints1 = points0.reshape(-1, 2)[index0], points1.reshape(-1, 2)[index1]
+        verified = torch.ones_like(index0, dtype=torch.bool)
         if self.refiner is not None and len(index0):
             flat0, descriptor = descriptors0.flatten(0, 1), self.feature.descriptor
             keypoints1 = self.refiner(descriptor, maps1, flat0, index0, similarity, descriptors1, points1, index1)
             if self.check is not None:
-                kept = self.check(points0, index0, points1, keypoints1)
-                keypoints0, keypoints1, similarity = keypoints0[kept], keypoints1[kept], similarity[kept]
-        return keypoints0, keypoints1, evidence * (1 - (2 - 2 * similarity).clamp(min=0).sqrt())
+                verified = self.check(points0, index0, points1, keypoints1, fallback=False)
+        if scale0 is not None:
+            keypoints0 = scale_points(keypoints0, 1 / scale0)
+        if scale1 is not None:
+            keypoints1 = scale_points(keypoints1, 1 / scale1)
+        return keypoints0, keypoints1, evidence * (1 - (2 - 2 * similarity).clamp(min=0).sqrt()), verified
 
     def contrast_factor(self, contrast: float) -> float:
         """What the confidences of a pair whose lower image contrast is ``contrast`` are scaled by: ``contrast /``
