@@ -430,12 +430,12 @@ def _match_pairs(args: argparse.Namespace) -> int:
 
 
 def _match_dense_arguments(parser: argparse.ArgumentParser) -> None:
-    from .hloc.dense import DEFAULT_MERGE_TOLERANCE, DENSE_UNCHECKED_BELOW
+    from .hloc.dense import DEFAULT_MERGE_TOLERANCE, DENSE_CROSS_SCALE, DENSE_UNCHECKED_BELOW
 
     parser.add_argument("--image-dir", type=Path, required=True, help="the folder the names of --pairs are relative to")
     parser.add_argument("--pairs", type=Path, required=True, help="text file of 'name0 name1' lines")
     FeatureOptions.add_arguments(parser, max_size=1024)
-    _add_matcher_arguments(parser, unchecked_below=DENSE_UNCHECKED_BELOW)
+    _add_matcher_arguments(parser, unchecked_below=DENSE_UNCHECKED_BELOW, cross_scale=DENSE_CROSS_SCALE)
     parser.add_argument(
         "--merge-tolerance",
         type=float,
@@ -593,6 +593,7 @@ def _sfm_arguments(parser: argparse.ArgumentParser) -> None:
         max_residual=SFM_MAX_RESIDUAL,
         both_ways=SFM_BOTH_WAYS,
         unchecked_below=SFM_UNCHECKED_BELOW,
+        cross_scale=None,  # tracks share grid points: every pair at full size (dense_correspondences)
     )
     parser.add_argument("--num-threads", type=int, default=-1, help="COLMAP's threads (default -1: all cores)")
     parser.add_argument("--seed", type=int, default=0, help="seed of COLMAP's RANSAC and mapper")
@@ -671,7 +672,7 @@ def _posebench_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--long-side", type=_positive, default=1600, help="the images' long side (default 1600)")
     FeatureOptions.add_arguments(parser, max_size=1024)
     # as rdn-kornia sfm: each image described once, the check on every pair (as the ground truth was built)
-    _add_matcher_arguments(parser, refine_radius=0, unchecked_below=None)
+    _add_matcher_arguments(parser, refine_radius=0, unchecked_below=None, cross_scale=None)
     parser.add_argument("--num-threads", type=int, default=-1, help="COLMAP's threads (default -1: all cores)")
     parser.add_argument("--seed", type=int, default=0, help="seed of COLMAP's RANSAC and mapper")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")

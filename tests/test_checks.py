@@ -68,5 +68,10 @@ def test_the_match_command_checks_each_image_once(checks, tmp_path, photo):
     for index, crop in enumerate((photo[0, :, 100:196, 100:228], photo[0, :, 104:200, 108:236])):
         paths.append(tmp_path / f"{index}.png")
         Image.fromarray((crop.permute(1, 2, 0).numpy() * 255).astype("uint8")).save(paths[-1])
-    assert main(["match", *map(str, paths), "--random-init", "1", "--output", str(tmp_path / "m.png")]) == 0
+    command = ["match", *map(str, paths), "--random-init", "1"]
+    assert main([*command, "--cross-scale", "none", "--output", str(tmp_path / "m.png")]) == 0
     assert checks == ["image0", "image1"]
+    # an untrained network matches this pair poorly, so it is matched across scales too: each shrunk copy once more
+    checks.clear()
+    assert main([*command, "--output", str(tmp_path / "m2.png")]) == 0
+    assert checks == ["image0", "image1", "image1", "image0"]

@@ -9,6 +9,7 @@ from rdn_kornia.feature import GRID_STRIDE, MAX_KEYPOINTS, DenseGridDetector
 from rdn_kornia.geometry import grid_points
 from rdn_kornia.matcher import (
     MATCHER_MAX_KEYPOINTS,
+    MIN_SHRUNK_SIDE,
     MIN_SUPPORT,
     MatcherConfig,
     NeighbourCheck,
@@ -326,6 +327,41 @@ def test_the_default_matcher_keeps_the_stride_4_grid_that_brute_force_widens():
         assert stride4.peak_memory(size, size) < widened.peak_memory(size, size)
 
 
+@pytest.mark.parametrize("zoom", [2.0, 0.5])  # image 1 zoomed in, zoomed out
+def test_matching_across_scales_finds_a_zoomed_pair(photo, shipped_feature, zoom):
+    image0, image1, homography = rotated_and_zoomed(photo, 0.0, zoom)
+    correct = {}
+    for cross_scale in (None, 0.5):
+        out = RDNMatcher(shipped_feature, cross_scale=cross_scale)({"image0": image0, "image1": image1})
+        truth = kornia.geometry.transform_points(homography[None], out["keypoints0"][None])[0]
+        errors = (out["keypoints1"] - truth).norm(dim=-1)
+        correct[cross_scale] = (int((errors < 3).sum()), float((errors < 3).float().mean()))
+    # measured: 215 correct of 777 (zoom 2) and 464 of 774 (zoom 0.5) at one size; 943 of 949 and 1,065 of 1,093
+    assert correct[0.5][0] > 1.8 * correct[None][0] and correct[0.5][1] > 0.9 > correct[None][1]
+
+
+def test_only_a_pair_matched_poorly_at_full_size_crosses_scales(photo, shipped_feature):
+    matcher, grid = RDNMatcher(shipped_feature), 64 * 64  # a 256 x 256 image's stride-4 grid
+    config = matcher.config
+    assert (config.cross_scale, config.cross_scale_below) == (0.5, 0.2)
+    fewest = 820  # the fewest matches of 4096 grid points not under their share 0.2 (819.2)
+    assert matcher.crosses_scales(fewest - 1, (256, 256), (256, 256))
+    assert not matcher.crosses_scales(fewest, (256, 256), (256, 256))
+    small = 2 * MIN_SHRUNK_SIDE - 1  # shrunk below MIN_SHRUNK_SIDE
+    assert not matcher.crosses_scales(0, (256, 256), (small, 256))
+    assert RDNMatcher(shipped_feature, cross_scale_below=None).crosses_scales(grid, (256, 256), (256, 256))
+    assert not RDNMatcher(shipped_feature, cross_scale=None).crosses_scales(0, (256, 256), (256, 256))
+    # a pair matched well at full size is matched at that size only
+    image0, image1, _ = rotated_and_zoomed(photo, 0.0, 1.0)
+    once = RDNMatcher(shipped_feature, cross_scale=None).match_pair(image0, image1)
+    assert len(once[0]) >= 0.2 * grid
+    for part, expected in zip(matcher.match_pair(image0, image1), once):
+        torch.testing.assert_close(part, expected)
+    for options, name in (({"cross_scale": 1.0}, "cross_scale"), ({"cross_scale_below": 1.5}, "cross_scale_below")):
+        with pytest.raises(ValueError, match=name):
+            MatcherConfig(**options)
+
+
 def test_a_pair_too_sparse_to_verify_keeps_its_matches_unchecked():
     points0 = grid_points(40, 48, 4).reshape(10, 12, 2)  # 120 grid points
     matrix, shift = torch.tensor([[1.2, 0.3], [-0.2, 0.9]]), torch.tensor([5.0, -3.0])
@@ -346,6 +382,8 @@ def test_a_pair_too_sparse_to_verify_keeps_its_matches_unchecked():
     # a bound above what the check kept (118 < 119) keeps the outlier too
     assert NeighbourCheck(1.0, 3, unchecked_below=119)(points0, dense, points0, moved).all()
     assert NeighbourCheck(1.0, 3, unchecked_below=118)(points0, dense, points0, moved).sum() == 118
+    assert not NeighbourCheck(1.0, 3, unchecked_below=6)(points0, sparse, points0, keypoints1, fallback=False).any()
+    assert NeighbourCheck(1.0, 3, 6).falls_back(5) and not NeighbourCheck(1.0, 3, 6).falls_back(6)
     assert MatcherConfig().unchecked_below == 250
     for bad in (-1, -10):
         with pytest.raises(ValueError, match="unchecked_below"):

@@ -66,6 +66,7 @@ from .match import read_pairs, unique_pairs
 
 __all__ = [
     "DEFAULT_MERGE_TOLERANCE",
+    "DENSE_CROSS_SCALE",
     "DENSE_MAX_KEYPOINTS",
     "DENSE_UNCHECKED_BELOW",
     "match_dense",
@@ -81,6 +82,8 @@ DENSE_UNCHECKED_BELOW = None
 #: the default matcher's grid cap: :data:`~rdn_kornia.feature.MAX_KEYPOINTS`, as for ``rdn-kornia sfm``
 #: (:data:`~rdn_kornia.sfm.SFM_MAX_KEYPOINTS`: COLMAP's time grows with the tracks' points and observations)
 DENSE_MAX_KEYPOINTS = MAX_KEYPOINTS
+#: the default matcher's ``MatcherConfig.cross_scale``: off, every pair at full size, as for ``rdn-kornia sfm``
+DENSE_CROSS_SCALE = None
 
 Pair = tuple[str, str]
 
@@ -272,7 +275,8 @@ def match_dense(
         features: the features file to write: the merged keypoints.
         matches: the matches file to write.
         matcher: the pair matcher (default :class:`~rdn_kornia.RDNMatcher` of the shipped weights with
-            :data:`DENSE_MAX_KEYPOINTS` and :data:`DENSE_UNCHECKED_BELOW`), on the device to match on.
+            :data:`DENSE_MAX_KEYPOINTS`, :data:`DENSE_UNCHECKED_BELOW` and :data:`DENSE_CROSS_SCALE`), on the device
+            to match on.
         max_size: shrink images whose long side exceeds this before matching (hloc's ``resize_max``), as
             :func:`~rdn_kornia.hloc.extract_features`; ``None`` keeps their size.
         merge_tolerance: an image's points closer than this (original-image pixels) to an earlier keypoint merge
@@ -296,7 +300,7 @@ def match_dense(
     sizes = _image_sizes(image_dir, pair_list, pairs)
     if matcher is None:
         feature = RDNFeature.from_pretrained(max_keypoints=DENSE_MAX_KEYPOINTS)
-        matcher = RDNMatcher(feature, unchecked_below=DENSE_UNCHECKED_BELOW)
+        matcher = RDNMatcher(feature, unchecked_below=DENSE_UNCHECKED_BELOW, cross_scale=DENSE_CROSS_SCALE)
     run = {"matcher": matcher.settings, "max_size": max_size}
     pair_settings = settings_json(run)  # what the per-pair matches depend on
     digest = hashlib.sha256("\n".join(f"{name0} {name1}" for name0, name1 in pair_list).encode()).hexdigest()

@@ -11,6 +11,10 @@ four stages, each a module of its own under one :class:`~rdn_kornia.matcher.Matc
 4. checked (:class:`~rdn_kornia.matcher.NeighbourCheck`): a refined match kept where the affine fit to its
    neighbours' matches agrees with it.
 
+A pair matched poorly at full size (a strong change of scale, as in forward motion) is also matched across scales:
+each image shrunk by :attr:`MatcherConfig.cross_scale <rdn_kornia.matcher.MatcherConfig.cross_scale>` against the
+other at full size, the matches of all three joined (:meth:`RDNMatcher.match_pair`).
+
 A match's confidence is ``1 -`` its descriptor distance, scaled down where either image is of low contrast
 (:attr:`MatcherConfig.full_contrast <rdn_kornia.matcher.MatcherConfig.full_contrast>`): as the contrast falls, FEN's
 descriptors of any two places grow alike, so their distance says ever less. A pair whose estimated peak memory

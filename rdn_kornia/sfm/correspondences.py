@@ -88,7 +88,8 @@ def dense_correspondences(
     matches.
 
     A grid point's matches into all the images it is matched into share its exact position, so they chain into
-    one track without any merging; with ``MatcherConfig.both_ways`` each pair's matches hold both images' grid
+    one track without any merging (so every pair is matched at full size: ``MatcherConfig.cross_scale`` is not
+    applied here); with ``MatcherConfig.both_ways`` each pair's matches hold both images' grid
     points, so that every image seeds tracks into all its pairs' images, not only into those after it in the pair
     list.
 
@@ -103,6 +104,8 @@ def dense_correspondences(
     """
     if len({frozenset(pair) for pair in pairs}) != len(pairs):
         raise ValueError("a pair is listed twice (in either order): give each pair of images once")
+    if matcher.config.cross_scale is not None:  # the same feature, every pair at full size
+        matcher = RDNMatcher(matcher.feature, matcher.config, cross_scale=None)
     start = time.perf_counter()
     read = _reader(paths, max_size, _device(matcher))
     used = sorted({index for pair in pairs for index in pair})
@@ -147,6 +150,8 @@ def sparse_correspondences(
             :class:`~rdn_kornia.evaluation.xfeat.XFeatFeature`) and a ``DescriptorMatcher``, on one device.
         paths, pairs, max_size, progress: as :func:`dense_correspondences`.
     """
+    if matcher.config.cross_scale is not None:  # the same feature, every pair at full size
+        matcher = RDNMatcher(matcher.feature, matcher.config, cross_scale=None)
     start = time.perf_counter()
     read = _reader(paths, max_size, _device(matcher))
     keypoints, descriptors = [], []

@@ -18,7 +18,7 @@ from rdn_kornia.cli import main
 from rdn_kornia.memory import available_memory
 
 #: the matcher that ``rdn-kornia match`` builds by default, whose memory the command estimates
-_COMMAND_MATCHER = RDNMatcher(RDNFeature.from_pretrained())
+_COMMAND_MATCHER = RDNMatcher()  # the match command's: its grid capped at MATCHER_MAX_KEYPOINTS
 
 
 @pytest.fixture

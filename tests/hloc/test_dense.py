@@ -233,6 +233,7 @@ def test_command_line_writes_both_and_names_bad_input(images, tmp_path, capsys):
         assert '"merge_tolerance": 0.25' in settings and '"max_residual": null' in settings
         assert '"unchecked_below": null' in settings  # matches for tracks: the check on every pair, as sfm's
         assert f'"max_keypoints": {DENSE_MAX_KEYPOINTS}' in settings and DENSE_MAX_KEYPOINTS == MAX_KEYPOINTS
+        assert '"cross_scale": null' in settings  # every pair at full size, as sfm's
     pairs.write_text("a.png nowhere.png\n")
     capsys.readouterr()
     assert main(command) == 2

@@ -71,6 +71,8 @@ def test_sfm_checks_more_loosely_than_a_pair_unless_told():
     built = posebench.parse_args(["--repos", "repos", "--output", "out"])
     assert built.max_residual == MatcherConfig().max_residual and built.refine_radius == 0
     assert built.unchecked_below is None  # the check on every pair, as the ground truth was built
+    # tracks share grid points: every pair at full size (and the pose ground truth was built so)
+    assert sfm.parse_args(command).cross_scale is None and built.cross_scale is None
     with pytest.raises(TypeError, match="max_residuals"):  # a misspelt default is refused, not ignored
         _add_matcher_arguments(argparse.ArgumentParser(), max_residuals=2.0)
 
