@@ -150,8 +150,6 @@ def sparse_correspondences(
             :class:`~rdn_kornia.evaluation.xfeat.XFeatFeature`) and a ``DescriptorMatcher``, on one device.
         paths, pairs, max_size, progress: as :func:`dense_correspondences`.
     """
-    if matcher.config.cross_scale is not None:  # the same feature, every pair at full size
-        matcher = RDNMatcher(matcher.feature, matcher.config, cross_scale=None)
     start = time.perf_counter()
     read = _reader(paths, max_size, _device(matcher))
     keypoints, descriptors = [], []
