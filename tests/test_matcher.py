@@ -327,12 +327,13 @@ def test_the_default_matcher_keeps_the_stride_4_grid_that_brute_force_widens():
         assert stride4.peak_memory(size, size) < widened.peak_memory(size, size)
 
 
-@pytest.mark.parametrize("zoom", [2.0, 0.5])  # image 1 zoomed in, zoomed out
-def test_matching_across_scales_finds_a_zoomed_pair(photo, shipped_feature, zoom):
+@pytest.mark.parametrize(("zoom", "both_ways"), [(2.0, False), (0.5, False), (2.0, True)])  # zoomed in, out
+def test_matching_across_scales_finds_a_zoomed_pair(photo, shipped_feature, zoom, both_ways):
     image0, image1, homography = rotated_and_zoomed(photo, 0.0, zoom)
     correct = {}
     for cross_scale in (None, 0.5):
-        out = RDNMatcher(shipped_feature, cross_scale=cross_scale)({"image0": image0, "image1": image1})
+        matcher = RDNMatcher(shipped_feature, cross_scale=cross_scale, both_ways=both_ways)
+        out = matcher({"image0": image0, "image1": image1})
         truth = kornia.geometry.transform_points(homography[None], out["keypoints0"][None])[0]
         errors = (out["keypoints1"] - truth).norm(dim=-1)
         correct[cross_scale] = (int((errors < 3).sum()), float((errors < 3).float().mean()))
@@ -347,6 +348,9 @@ def test_only_a_pair_matched_poorly_at_full_size_crosses_scales(photo, shipped_f
     fewest = 820  # the fewest matches of 4096 grid points not under their share 0.2 (819.2)
     assert matcher.crosses_scales(fewest - 1, (256, 256), (256, 256))
     assert not matcher.crosses_scales(fewest, (256, 256), (256, 256))
+    both_ways = RDNMatcher(shipped_feature, both_ways=True)  # matches from both grids: a share of both
+    assert both_ways.crosses_scales(2 * fewest - 2, (256, 256), (256, 256))
+    assert not both_ways.crosses_scales(2 * fewest - 1, (256, 256), (256, 256))
     small = 2 * MIN_SHRUNK_SIDE - 1  # shrunk below MIN_SHRUNK_SIDE
     assert not matcher.crosses_scales(0, (256, 256), (small, 256))
     assert RDNMatcher(shipped_feature, cross_scale_below=None).crosses_scales(grid, (256, 256), (256, 256))

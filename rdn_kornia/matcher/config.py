@@ -70,7 +70,7 @@ class MatcherConfig:
     cross_scale_below: float | None = _option(
         0.2,
         "match across scales only where the pair at full size keeps fewer matches than this share of image 0's grid "
-        "points (none: every pair)",
+        "points (both images' with both_ways; none: every pair)",
     )
     # both directions: image 1's grid matched into image 0 as well
     both_ways: bool = _option(

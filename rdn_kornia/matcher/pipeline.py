@@ -188,14 +188,16 @@ class RDNMatcher(nn.Module):
     def crosses_scales(self, num_matches: int, size0: tuple[int, int], size1: tuple[int, int]) -> bool:
         """Whether :meth:`match_pair` matches a pair of ``(H, W)`` sizes across scales after matching it at full size
         kept ``num_matches``: with :attr:`~MatcherConfig.cross_scale` set, fewer matches than
-        :attr:`~MatcherConfig.cross_scale_below` times image 0's grid points, and both images at least
+        :attr:`~MatcherConfig.cross_scale_below` times image 0's grid points (both images' with ``both_ways``), and
+        both images at least
         :data:`MIN_SHRUNK_SIDE` px on their shorter side once shrunk."""
         scale, below = self.config.cross_scale, self.config.cross_scale_below
         if scale is None or min(*size0, *size1) * scale < MIN_SHRUNK_SIDE:
             return False
         if below is None:
             return True
-        return num_matches < below * len(self.feature.detector.keypoints(*size0))
+        grids = (size0, size1) if self.config.both_ways else (size0,)  # the grids matched from
+        return num_matches < below * sum(len(self.feature.detector.keypoints(*size)) for size in grids)
 
     def _shrunk_pairs(
         self, image0: torch.Tensor, image1: torch.Tensor, grid0: GridDescription, grid1: GridDescription
@@ -371,10 +373,10 @@ class RDNMatcher(nn.Module):
             keypoints1 = self.refiner(descriptor, maps1, flat0, index0, similarity, descriptors1, points1, index1)
             if self.check is not None:
                 verified = self.check(points0, index0, points1, keypoints1, fallback=False)
-        if scale0 is not None:
-            keypoints0 = scale_points(keypoints0, 1 / scale0)
+        if scale0 is not None:  # the scales of resize_max_side are on the CPU
+            keypoints0 = scale_points(keypoints0, 1 / scale0.to(keypoints0))
         if scale1 is not None:
-            keypoints1 = scale_points(keypoints1, 1 / scale1)
+            keypoints1 = scale_points(keypoints1, 1 / scale1.to(keypoints1))
         return keypoints0, keypoints1, evidence * (1 - (2 - 2 * similarity).clamp(min=0).sqrt()), verified
 
     def contrast_factor(self, contrast: float) -> float:
