@@ -331,8 +331,8 @@ def test_the_default_matcher_keeps_the_stride_4_grid_that_brute_force_widens():
 def test_matching_across_scales_finds_a_zoomed_pair(photo, shipped_feature, zoom, both_ways):
     image0, image1, homography = rotated_and_zoomed(photo, 0.0, zoom)
     correct = {}
-    for cross_scale in (None, 0.5):
-        matcher = RDNMatcher(shipped_feature, cross_scale=cross_scale, both_ways=both_ways)
+    for cross_scale in (None, 0.5):  # on every pair: the trigger is tested below
+        matcher = RDNMatcher(shipped_feature, cross_scale=cross_scale, cross_scale_below=None, both_ways=both_ways)
         out = matcher({"image0": image0, "image1": image1})
         truth = kornia.geometry.transform_points(homography[None], out["keypoints0"][None])[0]
         errors = (out["keypoints1"] - truth).norm(dim=-1)
@@ -344,13 +344,13 @@ def test_matching_across_scales_finds_a_zoomed_pair(photo, shipped_feature, zoom
 def test_only_a_pair_matched_poorly_at_full_size_crosses_scales(photo, shipped_feature):
     matcher, grid = RDNMatcher(shipped_feature), 64 * 64  # a 256 x 256 image's stride-4 grid
     config = matcher.config
-    assert (config.cross_scale, config.cross_scale_below) == (0.5, 0.2)
-    fewest = 820  # the fewest matches of 4096 grid points not under their share 0.2 (819.2)
+    assert (config.cross_scale, config.cross_scale_below) == (0.5, 0.1)
+    fewest = 410  # the fewest matches of 4096 grid points not under their share 0.1 (409.6)
     assert matcher.crosses_scales(fewest - 1, (256, 256), (256, 256))
     assert not matcher.crosses_scales(fewest, (256, 256), (256, 256))
-    both_ways = RDNMatcher(shipped_feature, both_ways=True)  # matches from both grids: a share of both
-    assert both_ways.crosses_scales(2 * fewest - 2, (256, 256), (256, 256))
-    assert not both_ways.crosses_scales(2 * fewest - 1, (256, 256), (256, 256))
+    both_ways = RDNMatcher(shipped_feature, both_ways=True)  # matches from both grids: a share of both (819.2)
+    assert both_ways.crosses_scales(819, (256, 256), (256, 256))
+    assert not both_ways.crosses_scales(820, (256, 256), (256, 256))
     small = 2 * MIN_SHRUNK_SIDE - 1  # shrunk below MIN_SHRUNK_SIDE
     assert not matcher.crosses_scales(0, (256, 256), (small, 256))
     assert RDNMatcher(shipped_feature, cross_scale_below=None).crosses_scales(grid, (256, 256), (256, 256))
@@ -358,7 +358,7 @@ def test_only_a_pair_matched_poorly_at_full_size_crosses_scales(photo, shipped_f
     # a pair matched well at full size is matched at that size only
     image0, image1, _ = rotated_and_zoomed(photo, 0.0, 1.0)
     once = RDNMatcher(shipped_feature, cross_scale=None).match_pair(image0, image1)
-    assert len(once[0]) >= 0.2 * grid
+    assert len(once[0]) >= 0.1 * grid
     for part, expected in zip(matcher.match_pair(image0, image1), once):
         torch.testing.assert_close(part, expected)
     for options, name in (({"cross_scale": 1.0}, "cross_scale"), ({"cross_scale_below": 1.5}, "cross_scale_below")):

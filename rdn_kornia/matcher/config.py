@@ -68,7 +68,7 @@ class MatcherConfig:
         "none: one size)",
     )
     cross_scale_below: float | None = _option(
-        0.2,
+        0.1,
         "match across scales only where the pair at full size keeps fewer matches than this share of image 0's grid "
         "points (both images' with both_ways; none: every pair)",
     )
