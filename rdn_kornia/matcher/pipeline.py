@@ -170,27 +170,26 @@ class RDNMatcher(nn.Module):
 
         Where the pair :meth:`crosses_scales`, the matches of image 1 shrunk by
         :attr:`~MatcherConfig.cross_scale` against image 0 at full size, then of image 0 shrunk against image 1, are
-        joined to those at full size, in full-size pixels (a point may then be matched more than once). Those two
-        keep only the matches the neighbours' check verifies (no :attr:`~MatcherConfig.unchecked_below`): at a
-        scale that does not fit the pair, the check verifies few.
+        joined to those at full size, in full-size pixels (a point may then be matched more than once). The
+        :attr:`~MatcherConfig.unchecked_below` fallback then counts the matches the check verifies at all three
+        together: a pass at a scale that fits the pair adds verified matches, one that fits nothing adds few.
         """
         sizes = (tuple(image0.shape[-2:]), tuple(image1.shape[-2:]))
         self._refuse_unaffordable(sizes, image0.device)
         dense0, dense1 = self._pixel_maps(*sizes)
         grid0, grid1 = self._describe(image0, "image0", dense0), self._describe(image1, "image1", dense1)
-        matched = self.match_described(grid0, grid1)
+        directions = self._directions([(grid0, grid1, None, None)])
+        matched = self._kept(directions)
         if self.crosses_scales(len(matched[0]), *sizes):
-            matched = self._match_scales(
-                [(grid0, grid1, None, None), *self._shrunk_pairs(image0, image1, grid0, grid1)]
-            )
+            shrunk = self._directions(self._shrunk_pairs(image0, image1, grid0, grid1))
+            matched = self._kept([full + more for full, more in zip(directions, shrunk)])
         return tuple(part.to(coordinate_dtype(image0.dtype)) for part in matched)
 
     def crosses_scales(self, num_matches: int, size0: tuple[int, int], size1: tuple[int, int]) -> bool:
         """Whether :meth:`match_pair` matches a pair of ``(H, W)`` sizes across scales after matching it at full size
         kept ``num_matches``: with :attr:`~MatcherConfig.cross_scale` set, fewer matches than
         :attr:`~MatcherConfig.cross_scale_below` times image 0's grid points (both images' with ``both_ways``), and
-        both images at least
-        :data:`MIN_SHRUNK_SIDE` px on their shorter side once shrunk."""
+        both images at least :data:`MIN_SHRUNK_SIDE` px on their shorter side once shrunk."""
         scale, below = self.config.cross_scale, self.config.cross_scale_below
         if scale is None or min(*size0, *size1) * scale < MIN_SHRUNK_SIDE:
             return False
@@ -203,7 +202,7 @@ class RDNMatcher(nn.Module):
         self, image0: torch.Tensor, image1: torch.Tensor, grid0: GridDescription, grid1: GridDescription
     ) -> list[tuple[GridDescription, GridDescription, torch.Tensor | None, torch.Tensor | None]]:
         """Image 0 at full size (``grid0``) with image 1 shrunk, and image 0 shrunk with image 1 (``grid1``), each
-        with the scales ``(W' / W, H' / H)`` of the shrunk image (``None`` at full size) for :meth:`_match_scales`."""
+        with the scales ``(W' / W, H' / H)`` of the shrunk image (``None`` at full size) for :meth:`_directions`."""
         (shrunk0, scale0), (shrunk1, scale1) = (self._shrunk(image) for image in (image0, image1))
         full0, full1 = tuple(image0.shape[-2:]), tuple(image1.shape[-2:])
         small1 = self._describe(shrunk1, "image1", self._pixel_maps(full0, tuple(shrunk1.shape[-2:]))[1])
@@ -323,21 +322,27 @@ class RDNMatcher(nn.Module):
         :math:`(M,)` in the grids' float32. ``grid1.maps`` may be ``None`` where :meth:`needs_pixels` is false (and
         ``grid0.maps`` too with ``both_ways``, whose matches are those of ``grid0`` into ``grid1``, then those of
         ``grid1`` into ``grid0`` with their sides swapped)."""
-        return self._match_scales([(grid0, grid1, None, None)])
+        return self._kept(self._directions([(grid0, grid1, None, None)]))
 
-    def _match_scales(
+    def _directions(
         self, pairs: list[tuple[GridDescription, GridDescription, torch.Tensor | None, torch.Tensor | None]]
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The joined matches of pairs of descriptions ``(grid0, grid1, scale0, scale1)``, in the full-size pixels of
-        the images (a description of an image shrunk by ``scale`` :math:`(2,)` mapped back). In each direction (one,
-        two with ``both_ways``) the neighbours' check keeps the matches it verifies, of all the pairs, or all of them
-        where it verifies fewer than :attr:`~MatcherConfig.unchecked_below` together."""
+    ) -> list[list[tuple[torch.Tensor, ...]]]:
+        """The matches of pairs of descriptions ``(grid0, grid1, scale0, scale1)``, per direction (one, two with
+        ``both_ways``: grid 1 into grid 0, its sides swapped back) and pair: :meth:`_match_one_way`'s keypoints in
+        full-size pixels, confidences and which the check verifies."""
         directions = [[self._match_one_way(grid0, grid1, scale0, scale1) for grid0, grid1, scale0, scale1 in pairs]]
-        if self.config.both_ways:  # grid 1 into grid 0, its sides swapped back
+        if self.config.both_ways:
             reverse = [self._match_one_way(grid1, grid0, scale1, scale0) for grid0, grid1, scale0, scale1 in pairs]
             directions.append(
                 [(points0, points1, confidence, verified) for points1, points0, confidence, verified in reverse]
             )
+        return directions
+
+    def _kept(
+        self, directions: list[list[tuple[torch.Tensor, ...]]]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The joined matches of :meth:`_directions`: in each direction those the neighbours' check verifies, or
+        all of them where it verifies fewer than :attr:`~MatcherConfig.unchecked_below` over all its pairs."""
         kept = []
         for matches in directions:
             keep_all = self.check is None or self.check.falls_back(sum(int(verified.sum()) for *_, verified in matches))
