@@ -212,7 +212,11 @@ class RDNMatcher(nn.Module):
     def _shrunk(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``image`` :math:`(1, C, H, W)` shrunk by :attr:`~MatcherConfig.cross_scale` (area interpolation), and the
         scale ``(W' / W, H' / H)`` :math:`(2,)` it took."""
-        return resize_max_side(image, round(max(image.shape[-2:]) * self.config.cross_scale))
+        return resize_max_side(image, self._shrunk_side(tuple(image.shape[-2:])))
+
+    def _shrunk_side(self, size: tuple[int, int]) -> int:
+        """The long side of an image of ``(H, W)`` ``size`` shrunk by :attr:`~MatcherConfig.cross_scale`."""
+        return round(max(size) * self.config.cross_scale)
 
     def describe(self, image: torch.Tensor, name: str = "image", dense: bool = False) -> GridDescription:
         """One image :math:`(1, C, H, W)` described on its grid, to match with others by :meth:`match_described`
@@ -255,7 +259,7 @@ class RDNMatcher(nn.Module):
             total += _DISTANCE_BYTES * described[0][1] * described[1][1]
         if size1 is not None and self.config.cross_scale is not None:  # the shrunk images' beside the full ones
             for size, dense_map in zip(sizes, dense_maps):
-                shrunk = max_side_size(*size, round(max(size) * self.config.cross_scale))
+                shrunk = max_side_size(*size, self._shrunk_side(size))
                 total += self._described_bytes(shrunk, dense_map)[0]
         return _PEAK_MARGIN * total
 
