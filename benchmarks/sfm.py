@@ -4,12 +4,14 @@
     python benchmarks/sfm.py --scenes data/posebench/scenes --names sceaux_castle --runs 1 --features rdn
     python benchmarks/sfm.py --scenes data/posebench/scenes --split validation --runs 1 \
         --rdn-options "" "--max-residual 2" "--no-both-ways "       # RDN variants: options of rdn-kornia sfm
+    python benchmarks/sfm.py --scenes data/posebench/scenes --split validation --runs 1 \
+        --xfeat-options "" "--mapping-share none"                  # XFeat variants, the same way
 
 Each scene is a folder of ``rdn-kornia posebench``'s output (``<scene>/sfm/images``, ``<scene>/quality.json`` for its
 split). Every run is the command as a user types it, in a fresh process, into ``--output/<scene>/<features>-<run>``
 (a new folder each time; an existing one is refused). COLMAP's mapper is not deterministic across threads, so each
 cell of the table is the median of ``--runs`` runs: registered images, 3D points, mean track length, mean
-reprojection error and total seconds (features, matches, import, verification, mapping).
+reprojection error and total seconds (features, matches, import, verification, mapping, triangulation).
 """
 
 from __future__ import annotations
@@ -63,6 +65,12 @@ def main() -> None:
         help="rdn: one variant per value, each a string of rdn-kornia sfm options (default: one, its defaults; a "
         "lone flag needs a space, '--no-both-ways ', or the form --rdn-options=--no-both-ways)",
     )
+    parser.add_argument(
+        "--xfeat-options",
+        nargs="+",
+        default=[""],
+        help="xfeat: one variant per value, as --rdn-options (default: one, its defaults)",
+    )
     args = parser.parse_args()
     names = args.names or sorted(
         folder.name
@@ -80,7 +88,7 @@ def main() -> None:
         variants = [
             (features, options)
             for features in args.features
-            for options in (args.rdn_options if features == "rdn" else [""])
+            for options in (args.rdn_options if features == "rdn" else args.xfeat_options)
         ]
         for features, options in variants:
             label = f"{features}, {options}" if options else features

@@ -64,6 +64,13 @@ def _size(text: str) -> int:
     return value
 
 
+def _share(text: str) -> float:
+    value = float(text)
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text}")
+    return value
+
+
 def _fraction(text: str) -> float:
     value = float(text)
     if not 0 < value < 1:
@@ -556,6 +563,7 @@ def _sfm_arguments(parser: argparse.ArgumentParser) -> None:
         DEFAULT_MAX_EXHAUSTIVE,
         DEFAULT_MERGE_CELL,
         SFM_BOTH_WAYS,
+        SFM_MAPPING_SHARE,
         SFM_MAX_RESIDUAL,
         SFM_UNCHECKED_BELOW,
     )
@@ -582,6 +590,13 @@ def _sfm_arguments(parser: argparse.ArgumentParser) -> None:
         default=DEFAULT_MERGE_CELL,
         help="rdn: merge an image's matched points within one cell of this side, in pixels of the resized image "
         f"(default {DEFAULT_MERGE_CELL:g})",
+    )
+    parser.add_argument(
+        "--mapping-share",
+        type=_or_none(_share),
+        default=SFM_MAPPING_SHARE,
+        help="run COLMAP's incremental mapper on this random share of the tracks, then triangulate all verified "
+        f"matches from its poses; none: the mapper on all (default {SFM_MAPPING_SHARE:g})",
     )
     parser.add_argument("--camera-mode", choices=CAMERA_MODES, default="auto", help="cameras shared (default auto)")
     FeatureOptions.add_arguments(parser, max_size=1024)
@@ -631,6 +646,7 @@ def _sfm(args: argparse.Namespace) -> int:
             max_exhaustive=args.max_exhaustive,
             max_size=options.max_size,
             merge_cell=args.merge_cell,
+            mapping_share=args.mapping_share,
             camera_mode=args.camera_mode,
             num_threads=args.num_threads,
             seed=args.seed,

@@ -8,8 +8,8 @@ error, the time of each stage):
    into one keypoint set per image so that tracks chain (:mod:`~rdn_kornia.sfm.tracks`), or a detector-descriptor's
    features (XFeat) extracted once per image and matched pair by pair;
 2. a COLMAP database written with pycolmap's ``Database`` (cameras, trivial rigs and frames, images, keypoints,
-   raw matches), COLMAP's two-view geometric verification, COLMAP's incremental mapper
-   (:mod:`~rdn_kornia.sfm.colmap`).
+   raw matches), COLMAP's two-view geometric verification, COLMAP's incremental mapper on a random share of the
+   tracks and COLMAP's point triangulator on all of them from the mapper's poses (:mod:`~rdn_kornia.sfm.colmap`).
 
 Needs the ``sfm`` extra (``pip install rdn-kornia[sfm]``: pycolmap).
 
@@ -22,7 +22,10 @@ from .colmap import (
     CAMERA_MODES,
     colmap_log_level,
     incremental_mapping,
+    match_tracks,
     model_statistics,
+    sample_tracks,
+    triangulate,
     verify_matches,
     write_database,
 )
@@ -30,7 +33,9 @@ from .correspondences import Correspondences, dense_correspondences, sparse_corr
 from .reconstruct import (
     DEFAULT_MAX_EXHAUSTIVE,
     DEFAULT_MERGE_CELL,
+    DENSE_TRANSITIVITY,
     SFM_BOTH_WAYS,
+    SFM_MAPPING_SHARE,
     SFM_MAX_KEYPOINTS,
     SFM_MAX_RESIDUAL,
     SFM_UNCHECKED_BELOW,
@@ -46,7 +51,9 @@ __all__ = [
     "CAMERA_MODES",
     "DEFAULT_MAX_EXHAUSTIVE",
     "DEFAULT_MERGE_CELL",
+    "DENSE_TRANSITIVITY",
     "SFM_BOTH_WAYS",
+    "SFM_MAPPING_SHARE",
     "SFM_MAX_KEYPOINTS",
     "SFM_MAX_RESIDUAL",
     "SFM_UNCHECKED_BELOW",
@@ -56,13 +63,16 @@ __all__ = [
     "dense_correspondences",
     "exhaustive_pairs",
     "incremental_mapping",
+    "match_tracks",
     "merge_keypoints",
     "merge_matches",
     "model_statistics",
     "read_pairs",
     "reconstruct",
+    "sample_tracks",
     "sparse_correspondences",
     "summary_lines",
+    "triangulate",
     "unique_matches",
     "verify_matches",
     "write_database",

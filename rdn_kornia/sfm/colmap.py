@@ -10,10 +10,18 @@
 - **Verification** is COLMAP's (:func:`pycolmap.geometric_verification` on the matched pairs: RANSAC of
   E / F / H per pair, the two-view geometries that the mapper reads); **mapping** is
   :func:`pycolmap.incremental_mapping`, seeded.
+- **Mapping on a share of the tracks** (:func:`sample_tracks`, then :func:`triangulate`): the incremental mapper's
+  repeated bundle adjustments cost time with every 3D point, while the poses need far fewer points than a dense
+  grid gives. So the mapper may run on a seeded random share of the tracks (the connected components of the
+  verified matches, :func:`match_tracks`: a sampled track keeps all its matches, so tracks stay whole; a pair keeps
+  at least 100 matches where it has them, so that weakly connected images still register), and COLMAP's
+  point triangulator then triangulates all verified matches from the found poses, which it keeps fixed
+  (:func:`pycolmap.triangulate_points`, as hloc triangulates from reference poses).
 """
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -28,7 +36,10 @@ __all__ = [
     "CAMERA_MODES",
     "colmap_log_level",
     "incremental_mapping",
+    "match_tracks",
     "model_statistics",
+    "sample_tracks",
+    "triangulate",
     "verify_matches",
     "write_database",
 ]
@@ -129,6 +140,104 @@ def incremental_mapping(
     scratch.mkdir(parents=True, exist_ok=True)
     models = pycolmap.incremental_mapping(database, image_dir, scratch, options)
     return sorted(models.values(), key=lambda model: -model.num_reg_images())
+
+
+def match_tracks(first: np.ndarray, second: np.ndarray, count: int) -> np.ndarray:
+    """The track of each of ``count`` keypoints: the connected components of the graph whose edges are matches.
+
+    Args:
+        first, second: :math:`(M,)` the two keypoints of each match, global keypoint numbers in ``[0, count)``.
+        count: the number of keypoints.
+
+    Returns:
+        :math:`(count,)` int64, the smallest keypoint number of each keypoint's component (an unmatched keypoint is its
+        own track).
+    """
+    first, second = np.asarray(first, np.int64), np.asarray(second, np.int64)
+    label = np.arange(count, dtype=np.int64)
+    while True:  # both ends take the smaller label, then labels jump to their label's label, until nothing moves
+        smaller = np.minimum(label[first], label[second])
+        moved = label.copy()
+        np.minimum.at(moved, first, smaller)
+        np.minimum.at(moved, second, smaller)
+        moved = moved[moved]
+        if np.array_equal(moved, label):
+            return label
+        label = moved
+
+
+def sample_tracks(database: Path, subset: Path, share: float, *, min_matches: int = 100, seed: int = 0) -> int:
+    """A copy ``subset`` of a verified ``database`` whose two-view geometries keep only the inlier matches of a
+    seeded random ``share`` of the tracks (:func:`match_tracks`); the inlier matches kept.
+
+    A pair left with fewer than ``min_matches`` of its inlier matches gets random further tracks of its own until it
+    has ``min_matches`` (or all of them), so that a weakly connected image can still be registered; every track is
+    kept whole or not at all.
+
+    Raises:
+        ValueError: ``share`` is not in ``(0, 1]``, or ``min_matches`` is negative.
+        FileExistsError: ``subset`` exists.
+    """
+    if not 0 < share <= 1:
+        raise ValueError(f"the share of the tracks to map must be in (0, 1], got {share}")
+    if min_matches < 0:
+        raise ValueError(f"the least matches a pair keeps must be >= 0, got {min_matches}")
+    if subset.exists():
+        raise FileExistsError(f"{subset} exists: the database must be new")
+    with pycolmap.Database.open(database) as db:
+        pair_ids, geometries = db.read_two_view_geometries()
+        counts = {image.image_id: db.num_keypoints_for_image(image.image_id) for image in db.read_all_images()}
+    offset, total = {}, 0
+    for image_id in sorted(counts):
+        offset[image_id], total = total, total + counts[image_id]
+    pairs = [pycolmap.pair_id_to_image_pair(pair_id) for pair_id in pair_ids]
+    inliers = [np.asarray(geometry.inlier_matches, np.int64).reshape(-1, 2) for geometry in geometries]
+    ends = [
+        np.concatenate(
+            [np.zeros(0, np.int64)] + [matches[:, side] + offset[pair[side]] for pair, matches in zip(pairs, inliers)]
+        )
+        for side in (0, 1)
+    ]
+    track = match_tracks(*ends, total)
+    rng = np.random.default_rng(seed)
+    sampled = rng.random(total) < share  # decided at each track's label, its smallest keypoint
+    tracks = [track[matches[:, 0] + offset[i]] for (i, _), matches in zip(pairs, inliers)]
+    for pair_tracks in tracks:
+        missing = min_matches - int(sampled[pair_tracks].sum())
+        if missing > 0:
+            sampled[rng.permutation(pair_tracks[~sampled[pair_tracks]])[:missing]] = True
+    kept = 0
+    shutil.copyfile(database, subset)
+    with pycolmap.Database.open(subset) as db:
+        db.clear_two_view_geometries()
+        for (i, j), matches, pair_tracks, geometry in zip(pairs, inliers, tracks, geometries):
+            geometry.inlier_matches = matches[sampled[pair_tracks]]
+            kept += len(geometry.inlier_matches)
+            db.write_two_view_geometry(i, j, geometry)
+    return kept
+
+
+def triangulate(
+    model: pycolmap.Reconstruction,
+    database: Path,
+    image_dir: Path,
+    scratch: Path,
+    num_threads: int = -1,
+    transitivity: int = 1,
+) -> pycolmap.Reconstruction:
+    """``model``'s poses and cameras with its 3D points triangulated again from all verified matches of
+    ``database`` (COLMAP's point triangulator: poses and intrinsics fixed, points refined).
+
+    ``transitivity`` is the triangulator's hops through the correspondence graph to create or continue a track
+    (COLMAP's default 1), and five times it the hops to complete one (COLMAP's 5).
+    """
+    if transitivity < 1:
+        raise ValueError(f"the triangulation's transitivity must be >= 1 hop, got {transitivity}")
+    options = pycolmap.IncrementalPipelineOptions(num_threads=num_threads)
+    options.triangulation.max_transitivity = transitivity
+    options.triangulation.complete_max_transitivity = 5 * transitivity
+    scratch.mkdir(parents=True, exist_ok=True)
+    return pycolmap.triangulate_points(model, database, image_dir, scratch, clear_points=True, options=options)
 
 
 def model_statistics(model: pycolmap.Reconstruction) -> dict[str, float | int]:

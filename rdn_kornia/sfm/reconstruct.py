@@ -1,4 +1,5 @@
-"""An image folder in, a COLMAP reconstruction out: correspondences, database, verification, mapping, summary."""
+"""An image folder in, a COLMAP reconstruction out: correspondences, database, verification, mapping on a share of
+the tracks, triangulation of all, summary."""
 
 from __future__ import annotations
 
@@ -16,13 +17,15 @@ from kornia.feature import LocalFeatureMatcher
 from ..feature import MAX_KEYPOINTS
 from ..files import atomic_folder
 from ..image import image_size, list_images
-from .colmap import incremental_mapping, model_statistics, verify_matches, write_database
+from .colmap import incremental_mapping, model_statistics, sample_tracks, triangulate, verify_matches, write_database
 from .correspondences import Correspondences, dense_correspondences, sparse_correspondences
 
 __all__ = [
     "DEFAULT_MAX_EXHAUSTIVE",
+    "DENSE_TRANSITIVITY",
     "DEFAULT_MERGE_CELL",
     "SFM_BOTH_WAYS",
+    "SFM_MAPPING_SHARE",
     "SFM_MAX_KEYPOINTS",
     "SFM_MAX_RESIDUAL",
     "SFM_UNCHECKED_BELOW",
@@ -38,21 +41,32 @@ DEFAULT_MAX_EXHAUSTIVE = 50
 #: so that tracks chain (chosen on the pose benchmark's validation scenes: docs/posebench.md)
 DEFAULT_MERGE_CELL = 2.0
 #: ``rdn-kornia sfm``'s bound of RDNMatcher's neighbours' check (``MatcherConfig.max_residual``, 1 px for a pair):
-#: looser, as COLMAP's two-view verification filters the matches again (chosen on the pose benchmark's validation
-#: scenes with :data:`SFM_BOTH_WAYS`: docs/posebench.md)
-SFM_MAX_RESIDUAL = 1.5
+#: none, as COLMAP's two-view verification filters the mutual matches again, and with the mapper on a share of the
+#: tracks (:data:`SFM_MAPPING_SHARE`) their larger number costs little time (chosen on the pose benchmark's
+#: validation scenes: docs/posebench.md)
+SFM_MAX_RESIDUAL = None
 #: ``rdn-kornia sfm`` matches each pair both ways (``MatcherConfig.both_ways``, off for a pair), so that every image's
 #: grid seeds tracks (:func:`~rdn_kornia.sfm.dense_correspondences`; chosen on the same scenes)
 SFM_BOTH_WAYS = True
-#: ``rdn-kornia sfm``'s check applies to every pair (``MatcherConfig.unchecked_below`` off): a pair too sparse to
-#: verify brings nothing rather than unverified matches into the tracks (its settings were chosen that way)
+#: where ``rdn-kornia sfm``'s check is turned on (``--max-residual``), it applies to every pair
+#: (``MatcherConfig.unchecked_below`` off): a pair too sparse to verify brings nothing rather than unverified matches
+#: into the tracks
 SFM_UNCHECKED_BELOW = None
 #: ``rdn-kornia sfm``'s grid cap: :data:`~rdn_kornia.feature.MAX_KEYPOINTS`, not RDNMatcher's own
 #: (:data:`~rdn_kornia.matcher.MATCHER_MAX_KEYPOINTS`, the stride-4 grid of a 1024-px image), as COLMAP's mapping time
 #: grows with the points and their observations (chosen on the pose benchmark's validation scenes: docs/posebench.md)
 SFM_MAX_KEYPOINTS = MAX_KEYPOINTS
+#: ``rdn-kornia sfm``'s mapper runs on this share of the tracks, then all verified matches are triangulated from its
+#: poses (:func:`~rdn_kornia.sfm.sample_tracks`; ``None``: the mapper on all; chosen on the pose benchmark's
+#: validation scenes: docs/posebench.md)
+SFM_MAPPING_SHARE = 0.1
+#: the triangulation's hops through the correspondence graph (:func:`~rdn_kornia.sfm.triangulate`) for RDN's
+#: merged tracks: a grid point matched both ways into two images links them through itself, two hops apart; a
+#: detector's keypoints, matched in every pair, keep COLMAP's 1 (chosen on the pose benchmark's validation scenes:
+#: docs/posebench.md)
+DENSE_TRANSITIVITY = 2
 #: the timed stages, in the order they run (``seconds`` of the summary; ``total`` is the whole run)
-STAGES: tuple[str, ...] = ("features", "matches", "import", "verification", "mapping")
+STAGES: tuple[str, ...] = ("features", "matches", "import", "verification", "mapping", "triangulation")
 
 
 def exhaustive_pairs(count: int) -> list[tuple[int, int]]:
@@ -107,6 +121,7 @@ def reconstruct(
     max_exhaustive: int = DEFAULT_MAX_EXHAUSTIVE,
     max_size: int | None = 1024,
     merge_cell: float = DEFAULT_MERGE_CELL,
+    mapping_share: float | None = SFM_MAPPING_SHARE,
     camera_mode: str = "auto",
     num_threads: int = -1,
     seed: int = 0,
@@ -115,7 +130,8 @@ def reconstruct(
 ) -> dict[str, Any]:
     """Reconstruct the images of ``image_dir`` with COLMAP's incremental mapper on ``matcher``'s correspondences.
 
-    Writes a new folder ``output``: ``database.db`` (cameras, images, keypoints, raw matches, two-view geometries),
+    Writes a new folder ``output``: ``database.db`` (cameras, images, keypoints, raw matches, two-view geometries,
+    all verified inliers),
     ``sparse/0``, ``sparse/1``, ... (COLMAP binary models, the most registered images first) and ``summary.json``
     (what is returned). The folder appears only when the run finishes; an existing non-empty ``output`` is refused.
 
@@ -131,6 +147,10 @@ def reconstruct(
         max_size: shrink images whose long side exceeds this before extraction; ``None`` keeps their size.
         merge_cell: the dense path's merge cell in pixels of the shrunk images
             (:func:`~rdn_kornia.sfm.merge_keypoints`).
+        mapping_share: the share of the tracks, in ``(0, 1]``, that the incremental mapper runs on, after which all
+            verified matches are triangulated from its poses (:func:`~rdn_kornia.sfm.sample_tracks`,
+            :func:`~rdn_kornia.sfm.triangulate`, :data:`DENSE_TRANSITIVITY` hops for the dense path); ``None``: the
+            mapper on all of them, no triangulation.
         camera_mode: ``auto``, ``single`` or ``per-image`` (:func:`~rdn_kornia.sfm.write_database`).
         num_threads: COLMAP's threads (-1: all cores).
         seed: the seed of COLMAP's RANSAC and mapper.
@@ -145,9 +165,12 @@ def reconstruct(
     Raises:
         FileNotFoundError, NotADirectoryError: ``image_dir`` or ``pairs`` is missing.
         FileExistsError: ``output`` exists and is not an empty folder.
-        ValueError: fewer than 2 images, an unreadable image, a bad pairs file, too many images without one.
+        ValueError: fewer than 2 images, an unreadable image, a bad pairs file, too many images without one, a
+            ``mapping_share`` outside ``(0, 1]``.
     """
     start = time.perf_counter()
+    if mapping_share is not None and not 0 < mapping_share <= 1:
+        raise ValueError(f"the share of the tracks to map must be in (0, 1] or None, got {mapping_share}")
     image_dir, output = Path(image_dir), _new_output(Path(output))
     paths = list_images(image_dir)
     if len(paths) < 2:
@@ -180,14 +203,40 @@ def reconstruct(
         verified = verify_matches(database, num_threads, seed)
         seconds["verification"] = time.perf_counter() - tick
         print(f"verification: {verified} of {len(pair_list)} pairs verified ({seconds['verification']:.1f} s)")
-        print("mapping (COLMAP incremental mapper) ...")
         tick = time.perf_counter()
-        models = incremental_mapping(database, image_dir, staging / "mapper", num_threads, seed)
+        if mapping_share is None:
+            print("mapping (COLMAP incremental mapper) ...")
+            models = incremental_mapping(database, image_dir, staging / "mapper", num_threads, seed)
+        else:
+            subset = staging / "mapped_tracks.db"
+            kept = sample_tracks(database, subset, mapping_share, seed=seed)
+            print(
+                f"mapping (COLMAP incremental mapper) on {mapping_share:g} of the tracks: {kept} verified matches ..."
+            )
+            models = incremental_mapping(subset, image_dir, staging / "mapper", num_threads, seed)
+            subset.unlink()
+        seconds["mapping"] = time.perf_counter() - tick
+        tick = time.perf_counter()
+        if mapping_share is not None and models:
+            print("triangulating all verified matches from the poses (COLMAP point triangulator) ...")
+            hops = 1 if isinstance(matcher, LocalFeatureMatcher) else DENSE_TRANSITIVITY
+            (staging / "triangulation").mkdir()
+            for index, model in enumerate(models):
+                scratch = staging / "triangulation" / str(index)
+                triangulated = triangulate(model, database, image_dir, scratch, num_threads, hops)
+                if triangulated.num_points3D() >= model.num_points3D():
+                    models[index] = triangulated
+                else:  # poses too poor for the matches (a model that fell apart): the mapper's points stand
+                    print(
+                        f"model {index}: the triangulation from its poses kept {triangulated.num_points3D()} of its "
+                        f"{model.num_points3D()} mapped points; keeping the mapper's"
+                    )
+            shutil.rmtree(staging / "triangulation")
+        seconds["triangulation"] = time.perf_counter() - tick
         shutil.rmtree(staging / "mapper")
         for index, model in enumerate(models):
             (staging / "sparse" / str(index)).mkdir(parents=True)
             model.write(staging / "sparse" / str(index))
-        seconds["mapping"] = time.perf_counter() - tick
         seconds["total"] = time.perf_counter() - start
         summary = {
             "image_dir": str(image_dir),
@@ -202,6 +251,7 @@ def reconstruct(
             "settings": {
                 "max_size": max_size,
                 "merge_cell": merge_cell,
+                "mapping_share": mapping_share,
                 "camera_mode": camera_mode,
                 "seed": seed,
                 **(settings or {}),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from pathlib import Path
@@ -14,7 +15,16 @@ import pytest
 from rdn_kornia.cli import _add_matcher_arguments, _missing_extra, _posebench_arguments, _sfm_arguments, main
 from rdn_kornia.evaluation.xfeat import MissingExtraError, xfeat_weights_path
 from rdn_kornia.matcher import MatcherConfig
-from rdn_kornia.sfm import SFM_MAX_RESIDUAL, SFM_UNCHECKED_BELOW, read_pairs, write_database
+from rdn_kornia.sfm import (
+    DENSE_TRANSITIVITY,
+    SFM_MAPPING_SHARE,
+    SFM_MAX_RESIDUAL,
+    SFM_UNCHECKED_BELOW,
+    STAGES,
+    read_pairs,
+    reconstruct,
+    write_database,
+)
 
 from .scene import write_scene
 
@@ -48,7 +58,7 @@ def _check_model(output: Path, true_centres: np.ndarray, min_track_length: float
     assert model.num_points3D() == summary["model"]["points3D"] > 200
     assert summary["model"]["mean_track_length"] > min_track_length
     assert summary["model"]["mean_reprojection_error"] < 2.0
-    assert set(summary["seconds"]) == {"features", "matches", "import", "verification", "mapping", "total"}
+    assert set(summary["seconds"]) == {*STAGES, "total"} and "triangulation" in STAGES
     images = {image.name: image for image in model.images.values() if image.has_pose}
     views = [index for index in range(len(true_centres)) if f"view{index}.png" in images]
     estimated = np.array([images[f"view{index}.png"].projection_center().ravel() for index in views])
@@ -61,10 +71,11 @@ def test_sfm_checks_more_loosely_than_a_pair_unless_told():
     _sfm_arguments(sfm)
     _posebench_arguments(posebench)
     command = ["--image-dir", "images", "--output", "out"]
-    assert sfm.parse_args(command).max_residual == SFM_MAX_RESIDUAL > MatcherConfig().max_residual
+    assert sfm.parse_args(command).max_residual is SFM_MAX_RESIDUAL is None  # COLMAP's verification filters
+    assert MatcherConfig().max_residual is not None  # a pair's check stays on
     assert sfm.parse_args(command).unchecked_below is SFM_UNCHECKED_BELOW is None
     assert sfm.parse_args([*command, "--max-residual", "1"]).max_residual == 1.0
-    assert sfm.parse_args([*command, "--max-residual", "none"]).max_residual is None
+    assert sfm.parse_args([*command, "--max-residual", "1.5"]).max_residual == 1.5
     assert sfm.parse_args(command).refine_radius == 0 and sfm.parse_args(command).both_ways is True
     assert sfm.parse_args([*command, "--no-both-ways"]).both_ways is False
     # the pose benchmark's ground truth keeps the pair default it was built with
@@ -73,28 +84,72 @@ def test_sfm_checks_more_loosely_than_a_pair_unless_told():
     assert built.unchecked_below is None  # the check on every pair, as the ground truth was built
     # tracks share grid points: every pair at full size (and the pose ground truth was built so)
     assert sfm.parse_args(command).cross_scale is None and built.cross_scale is None
+    assert sfm.parse_args(command).mapping_share == SFM_MAPPING_SHARE < 1
+    assert sfm.parse_args([*command, "--mapping-share", "none"]).mapping_share is None
+    assert sfm.parse_args([*command, "--mapping-share", "1"]).mapping_share == 1.0
+    for share in ("0", "1.5"):
+        with pytest.raises(SystemExit):
+            sfm.parse_args([*command, "--mapping-share", share])
     with pytest.raises(TypeError, match="max_residuals"):  # a misspelt default is refused, not ignored
         _add_matcher_arguments(argparse.ArgumentParser(), max_residuals=2.0)
 
 
 @pytest.mark.slow
-def test_sfm_with_rdn_registers_the_views_with_chained_tracks(scene, tmp_path, capsys):
+def _spy(monkeypatch, name: str) -> list[tuple[tuple, dict]]:
+    """Record the calls of ``rdn_kornia.sfm.reconstruct.<name>``, which still runs."""
+    module = importlib.import_module("rdn_kornia.sfm.reconstruct")  # the package's name is the function's
+    calls, function = [], getattr(module, name)
+
+    def spy(*args, **kwargs):
+        calls.append((args, kwargs))
+        return function(*args, **kwargs)
+
+    monkeypatch.setattr(module, name, spy)
+    return calls
+
+
+@pytest.mark.slow
+def test_sfm_with_rdn_registers_the_views_with_chained_tracks(scene, tmp_path, capsys, monkeypatch):
     images, centres = scene
     output = tmp_path / "sfm"
-    assert main(["sfm", "--image-dir", str(images), "--output", str(output), "--no-progress"]) == 0
+    sampled, triangulated = _spy(monkeypatch, "sample_tracks"), _spy(monkeypatch, "triangulate")
+    assert main(["sfm", "--image-dir", str(images), "--output", str(output), "--no-progress", "--seed", "3"]) == 0
+    # the seed goes to the sampling, and the pairs' floor stays sample_tracks' own; the dense path's transitivity
+    assert len(sampled) == 1 and sampled[0][0][2] == SFM_MAPPING_SHARE and sampled[0][1] == {"seed": 3}
+    assert len(triangulated) == 1 and triangulated[0][0][-1] == DENSE_TRANSITIVITY > 1
     printed = capsys.readouterr().out
     assert "registered" in printed and "mapping" in printed and f"wrote {output}" in printed
     summary = _check_model(output, centres, min_track_length=2.5)  # tracks chain: most points seen in 3+ views
     assert summary["settings"]["features"] == "rdn" and summary["pairs"] == 10
     assert summary["settings"]["refine_radius"] == 0  # sfm's default: each image described once
-    assert summary["settings"]["max_residual"] == SFM_MAX_RESIDUAL  # and its looser check
+    assert summary["settings"]["max_residual"] is SFM_MAX_RESIDUAL  # no neighbours' check: COLMAP's verifies
     assert summary["settings"]["both_ways"] is True  # every image seeds tracks
+    assert summary["settings"]["mapping_share"] == SFM_MAPPING_SHARE  # the mapper on a share, then triangulation
+    assert summary["seconds"]["triangulation"] > 0
     assert pycolmap.Reconstruction(output / "sparse" / "0").num_cameras() == 1  # one size, no EXIF: one camera
     assert sorted(path.name for path in output.iterdir()) == ["database.db", "sparse", "summary.json"]
 
 
 @pytest.mark.slow
-def test_sfm_with_xfeat_on_the_same_mapper(scene, tmp_path):
+def test_a_triangulation_that_loses_points_leaves_the_mapped_model(scene, tmp_path, capsys, monkeypatch):
+    module = importlib.import_module("rdn_kornia.sfm.reconstruct")
+
+    def pointless(model, *args):
+        copy = pycolmap.Reconstruction(model)
+        for point in list(copy.point3D_ids()):
+            copy.delete_point3D(point)
+        return copy
+
+    monkeypatch.setattr(module, "triangulate", pointless)
+    images, centres = scene
+    output = tmp_path / "sfm"
+    assert main(["sfm", "--image-dir", str(images), "--output", str(output), "--no-progress"]) == 0
+    assert "points; keeping the mapper's" in capsys.readouterr().out
+    _check_model(output, centres, min_track_length=2.5)  # the mapper's own points, on a tenth of the tracks
+
+
+@pytest.mark.slow
+def test_sfm_with_xfeat_on_the_same_mapper(scene, tmp_path, monkeypatch):
     try:
         xfeat_weights_path()
     except MissingExtraError:
@@ -102,9 +157,16 @@ def test_sfm_with_xfeat_on_the_same_mapper(scene, tmp_path):
     images, centres = scene
     output = tmp_path / "sfm-xfeat"
     argv = ["sfm", "--image-dir", str(images), "--output", str(output), "--features", "xfeat", "--no-progress"]
-    assert main(argv) == 0
+    triangulated = _spy(monkeypatch, "triangulate")
+    assert main([*argv, "--mapping-share", "none"]) == 0
     summary = _check_model(output, centres, min_track_length=2.0)
     assert summary["settings"]["features"] == "xfeat"
+    assert summary["settings"]["mapping_share"] is None and summary["seconds"]["triangulation"] == 0  # all mapped
+    assert not triangulated
+    argv[argv.index(str(output))] = str(tmp_path / "shared")
+    assert main(argv) == 0
+    _check_model(tmp_path / "shared", centres, min_track_length=2.0)
+    assert len(triangulated) == 1 and triangulated[0][0][-1] == 1  # a detector's keypoints: COLMAP's transitivity
 
 
 def test_database_keypoints_are_in_colmap_pixels(tmp_path):
@@ -188,3 +250,10 @@ def test_missing_pycolmap_names_the_extra(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "pycolmap", None)  # import pycolmap now fails as if it were absent
     assert main(["sfm", "--image-dir", ".", "--output", "out"]) == 2
     assert "in the 'sfm' extra" in capsys.readouterr().err
+
+
+def test_reconstruct_refuses_a_share_outside_0_1_before_any_work(tmp_path):
+    for share in (0.0, 1.2):
+        with pytest.raises(ValueError, match=r"share of the tracks to map must be in \(0, 1\] or None"):
+            reconstruct(tmp_path / "missing", tmp_path / "out", matcher=None, mapping_share=share)
+    assert not (tmp_path / "out").exists()

@@ -1,0 +1,126 @@
+"""The mapping on a share of the tracks: tracks as components of the matches, and their sampling."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from rdn_kornia.sfm import match_tracks, sample_tracks, triangulate, write_database
+
+
+def _components(first: np.ndarray, second: np.ndarray, count: int) -> np.ndarray:
+    """The reference: a depth-first search labelling each component with its smallest member."""
+    neighbours = [[] for _ in range(count)]
+    for a, b in zip(first.tolist(), second.tolist()):
+        neighbours[a].append(b)
+        neighbours[b].append(a)
+    label = np.full(count, -1)
+    for start in range(count):
+        if label[start] >= 0:
+            continue
+        stack, members = [start], []
+        label[start] = start
+        while stack:
+            node = stack.pop()
+            members.append(node)
+            for other in neighbours[node]:
+                if label[other] < 0:
+                    label[other] = start
+                    stack.append(other)
+    return label
+
+
+def test_tracks_are_the_components_of_the_matches():
+    first, second = np.array([0, 1, 3]), np.array([1, 2, 4])
+    assert match_tracks(first, second, 6).tolist() == [0, 0, 0, 3, 3, 5]  # 5 matched nothing: its own track
+    # a long chain matched in shuffled order needs many rounds of propagation
+    order = np.random.default_rng(0).permutation(200)
+    chain = np.random.default_rng(1).permutation(199)
+    assert match_tracks(order[chain], order[chain + 1], 200).tolist() == [0] * 200
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        first, second = rng.integers(0, 300, 250), rng.integers(0, 300, 250)
+        np.testing.assert_array_equal(match_tracks(first, second, 300), _components(first, second, 300))
+    assert match_tracks(np.zeros(0, int), np.zeros(0, int), 3).tolist() == [0, 1, 2]
+
+
+def _verified_database(folder: Path, tracks: int) -> Path:
+    """Three images, each with one keypoint per track, and every pair's inlier matches joining track k's keypoints
+    (keypoints in a different order in each image)."""
+    from PIL import Image
+
+    path = folder / "a.png"
+    Image.fromarray(np.zeros((30, 40, 3), np.uint8)).save(path)
+    rng = np.random.default_rng(0)
+    orders = [rng.permutation(tracks) for _ in range(3)]  # orders[i][k]: track k's keypoint in image i
+    keypoints = [rng.uniform(0, 30, (tracks, 2)) for _ in range(3)]
+    database = folder / "database.db"
+    names = ["a.png", "b.png", "c.png"]
+    write_database(database, names, [path] * 3, [(40, 30)] * 3, keypoints, {})
+    with pycolmap.Database.open(database) as db:
+        for i, j in ((0, 1), (0, 2), (1, 2)):
+            geometry = pycolmap.TwoViewGeometry()
+            geometry.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+            geometry.inlier_matches = np.stack([orders[i], orders[j]], axis=1).astype(np.uint32)
+            db.write_two_view_geometry(i + 1, j + 1, geometry)
+    return database
+
+
+def _inliers(database: Path) -> dict[tuple[int, int], np.ndarray]:
+    with pycolmap.Database.open(database) as db:
+        ids, geometries = db.read_two_view_geometries()
+    return {
+        pycolmap.pair_id_to_image_pair(pair): np.asarray(geometry.inlier_matches)
+        for pair, geometry in zip(ids, geometries)
+    }
+
+
+def test_a_share_of_the_tracks_keeps_whole_tracks(tmp_path):
+    database = _verified_database(tmp_path, tracks=2000)
+    before = _inliers(database)
+    kept = sample_tracks(database, tmp_path / "subset.db", 0.25, seed=3)
+    after = _inliers(tmp_path / "subset.db")
+    assert set(after) == set(before) and kept == sum(len(matches) for matches in after.values())
+    # each track is kept in all three pairs or in none: image 0's keypoints of the kept tracks agree across pairs
+    from_01, from_02 = set(after[1, 2][:, 0].tolist()), set(after[1, 3][:, 0].tolist())
+    assert from_01 == from_02 and len(after[1, 2]) == len(after[1, 3]) == len(after[2, 3])
+    assert 0.2 < len(from_01) / 2000 < 0.3  # a quarter of the tracks (binomial sd 0.01): over the pairs' 100
+    for pair, matches in after.items():  # kept matches are the original ones
+        assert {tuple(row) for row in matches.tolist()} <= {tuple(row) for row in before[pair].tolist()}
+    assert {pair: len(matches) for pair, matches in _inliers(database).items()} == {p: 2000 for p in before}
+    assert sample_tracks(database, tmp_path / "all.db", 1.0) == 3 * 2000
+    assert sample_tracks(database, tmp_path / "again.db", 0.25, seed=3) == kept  # seeded
+
+
+def test_a_pair_keeps_its_least_matches_in_whole_tracks(tmp_path):
+    database = _verified_database(tmp_path, tracks=2000)
+    sample_tracks(database, tmp_path / "bare.db", 0.01, min_matches=0)
+    assert all(len(matches) < 60 for matches in _inliers(tmp_path / "bare.db").values())  # about 20 a pair
+    sample_tracks(database, tmp_path / "floor.db", 0.01, min_matches=300)
+    after = _inliers(tmp_path / "floor.db")
+    assert all(300 <= len(matches) < 2000 for matches in after.values())
+    assert set(after[1, 2][:, 0].tolist()) == set(after[1, 3][:, 0].tolist())  # the added tracks whole too
+    sample_tracks(database, tmp_path / "all.db", 0.01, min_matches=5000)  # more than a pair has: all of them
+    assert all(len(matches) == 2000 for matches in _inliers(tmp_path / "all.db").values())
+
+
+def test_sampling_refuses_a_bad_share_and_an_existing_subset(tmp_path):
+    database = _verified_database(tmp_path, tracks=10)
+    for share in (0.0, 1.5, -0.1):
+        with pytest.raises(ValueError, match=r"share of the tracks to map must be in \(0, 1\]"):
+            sample_tracks(database, tmp_path / "subset.db", share)
+    with pytest.raises(ValueError, match="least matches a pair keeps must be >= 0"):
+        sample_tracks(database, tmp_path / "subset.db", 0.5, min_matches=-1)
+    (tmp_path / "subset.db").write_bytes(b"mine")
+    with pytest.raises(FileExistsError, match="subset.db exists"):
+        sample_tracks(database, tmp_path / "subset.db", 0.5)
+    assert (tmp_path / "subset.db").read_bytes() == b"mine"
+
+
+def test_triangulation_refuses_no_hops(tmp_path):
+    database = _verified_database(tmp_path, tracks=10)
+    with pytest.raises(ValueError, match="transitivity must be >= 1 hop, got 0"):
+        triangulate(pycolmap.Reconstruction(), database, tmp_path, tmp_path / "scratch", transitivity=0)
