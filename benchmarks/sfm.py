@@ -10,8 +10,9 @@
 Each scene is a folder of ``rdn-kornia posebench``'s output (``<scene>/sfm/images``, ``<scene>/quality.json`` for its
 split). Every run is the command as a user types it, in a fresh process, into ``--output/<scene>/<features>-<run>``
 (a new folder each time; an existing one is refused). COLMAP's mapper is not deterministic across threads, so each
-cell of the table is the median of ``--runs`` runs: registered images, 3D points, mean track length, mean
-reprojection error and total seconds (features, matches, import, verification, mapping, triangulation).
+cell of the table is the median of ``--runs`` runs: registered images, 3D points, mean track length (observations
+a point), mean distinct images a point, mean reprojection error and total seconds (features, matches, import,
+verification, mapping, triangulation).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from pathlib import Path
 
 from bench_common import cpu_name, write_json
 
-FIELDS = ("registered_images", "points3D", "mean_track_length", "mean_reprojection_error")
+FIELDS = ("registered_images", "points3D", "mean_track_length", "mean_track_images", "mean_reprojection_error")
 
 
 def run_once(images: Path, output: Path, features: str, options: list[str]) -> dict:
@@ -81,8 +82,8 @@ def main() -> None:
     if not names:
         sys.exit(f"no scenes of split {args.split} under {args.scenes}")
     print(f"CPU: {cpu_name()}; rdn-kornia sfm defaults, median of {args.runs} runs")
-    print("| scene | features | registered | 3D points | track length | reprojection (px) | total (s) |")
-    print("|---|---|---|---|---|---|---|")
+    print("| scene | features | registered | 3D points | track | images a point | reprojection (px) | total (s) |")
+    print("|---|---|---|---|---|---|---|---|")
     record = {"cpu": cpu_name(), "runs": {}}
     for name in names:
         variants = [
@@ -107,6 +108,7 @@ def main() -> None:
             print(
                 f"| {name} | {label} | {medians['registered_images']:.0f}/{medians['images']} | "
                 f"{medians['points3D']:,.0f} | {medians['mean_track_length']:.2f} | "
+                f"{medians['mean_track_images']:.2f} | "
                 f"{medians['mean_reprojection_error']:.2f} | {medians['seconds']:.1f} |",
                 flush=True,
             )

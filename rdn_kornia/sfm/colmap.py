@@ -154,16 +154,16 @@ def match_tracks(first: np.ndarray, second: np.ndarray, count: int) -> np.ndarra
         own track).
     """
     first, second = np.asarray(first, np.int64), np.asarray(second, np.int64)
-    label = np.arange(count, dtype=np.int64)
-    while True:  # both ends take the smaller label, then labels jump to their label's label, until nothing moves
+    label = np.arange(count, dtype=np.int64)  # always a member of the keypoint's component, at most the keypoint
+    while True:
         smaller = np.minimum(label[first], label[second])
-        moved = label.copy()
-        np.minimum.at(moved, first, smaller)
-        np.minimum.at(moved, second, smaller)
-        moved = moved[moved]
-        if np.array_equal(moved, label):
+        for ends in (first, second):  # each end and the label it points to take the match's smaller label
+            np.minimum.at(label, label[ends], smaller)
+            np.minimum.at(label, ends, smaller)
+        while not np.array_equal(label[label], label):  # labels jump to their label's label
+            label = label[label]
+        if np.array_equal(label[first], label[second]):
             return label
-        label = moved
 
 
 def sample_tracks(database: Path, subset: Path, share: float, *, min_matches: int = 100, seed: int = 0) -> int:
@@ -225,11 +225,15 @@ def triangulate(
     num_threads: int = -1,
     transitivity: int = 1,
 ) -> pycolmap.Reconstruction:
-    """``model``'s poses and cameras with its 3D points triangulated again from all verified matches of
-    ``database`` (COLMAP's point triangulator: poses and intrinsics fixed, points refined).
+    """A copy of ``model`` (its poses and cameras) with its 3D points triangulated again from all verified matches
+    of ``database`` (COLMAP's point triangulator: poses and intrinsics fixed, points refined); ``model`` is left
+    as it is.
 
     ``transitivity`` is the triangulator's hops through the correspondence graph to create or continue a track
     (COLMAP's default 1), and five times it the hops to complete one (COLMAP's 5).
+
+    Raises:
+        ValueError: ``transitivity`` is below 1.
     """
     if transitivity < 1:
         raise ValueError(f"the triangulation's transitivity must be >= 1 hop, got {transitivity}")
@@ -237,15 +241,20 @@ def triangulate(
     options.triangulation.max_transitivity = transitivity
     options.triangulation.complete_max_transitivity = 5 * transitivity
     scratch.mkdir(parents=True, exist_ok=True)
-    return pycolmap.triangulate_points(model, database, image_dir, scratch, clear_points=True, options=options)
+    copy = pycolmap.Reconstruction(model)  # the triangulator works in place
+    return pycolmap.triangulate_points(copy, database, image_dir, scratch, clear_points=True, options=options)
 
 
 def model_statistics(model: pycolmap.Reconstruction) -> dict[str, float | int]:
-    """Registered images, 3D points, mean track length, observations and reprojection error (pixels) of a model."""
+    """Registered images, 3D points, mean track length (observations per point, COLMAP's), mean distinct images per
+    point (a track may observe one point twice in an image: two merged keypoints of one image a few pixels apart),
+    observations per image and reprojection error (pixels) of a model."""
+    images = [len({element.image_id for element in point.track.elements}) for point in model.points3D.values()]
     return {
         "registered_images": int(model.num_reg_images()),
         "points3D": int(model.num_points3D()),
         "mean_track_length": float(model.compute_mean_track_length()),
+        "mean_track_images": float(np.mean(images)) if images else 0.0,
         "mean_observations_per_image": float(model.compute_mean_observations_per_reg_image()),
         "mean_reprojection_error": float(model.compute_mean_reprojection_error()),
     }

@@ -22,8 +22,8 @@ from .correspondences import Correspondences, dense_correspondences, sparse_corr
 
 __all__ = [
     "DEFAULT_MAX_EXHAUSTIVE",
-    "DENSE_TRANSITIVITY",
     "DEFAULT_MERGE_CELL",
+    "DENSE_TRANSITIVITY",
     "SFM_BOTH_WAYS",
     "SFM_MAPPING_SHARE",
     "SFM_MAX_KEYPOINTS",
@@ -153,14 +153,15 @@ def reconstruct(
             mapper on all of them, no triangulation.
         camera_mode: ``auto``, ``single`` or ``per-image`` (:func:`~rdn_kornia.sfm.write_database`).
         num_threads: COLMAP's threads (-1: all cores).
-        seed: the seed of COLMAP's RANSAC and mapper.
+        seed: the seed of COLMAP's RANSAC and mapper, and of the tracks' sampling.
         settings: recorded in the summary as they are (the command puts its feature options there).
         progress: show progress bars.
 
     Returns:
         The summary: ``images``, ``pairs``, ``keypoints_per_image``, ``matches_per_pair``, ``verified_pairs``,
         ``models``, ``model`` (:func:`~rdn_kornia.sfm.model_statistics` of ``sparse/0``, ``None`` without a model),
-        ``seconds`` (each of :data:`STAGES` and ``total``) and ``settings``.
+        ``seconds`` (each of :data:`STAGES` and ``total``; ``mapping`` includes the tracks' sampling) and
+        ``settings``.
 
     Raises:
         FileNotFoundError, NotADirectoryError: ``image_dir`` or ``pairs`` is missing.
@@ -271,7 +272,8 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
     else:
         lines = [
             f"model sparse/0 of {summary['models']}: {model['registered_images']} of {summary['images']} images "
-            f"registered, {model['points3D']} 3D points, mean track length {model['mean_track_length']:.2f}, "
+            f"registered, {model['points3D']} 3D points, mean track length {model['mean_track_length']:.2f} "
+            f"({model['mean_track_images']:.2f} images), "
             f"mean reprojection error {model['mean_reprojection_error']:.3f} px"
         ]
     times = ", ".join(f"{stage} {summary['seconds'][stage]:.1f} s" for stage in (*STAGES, "total"))

@@ -21,11 +21,10 @@ def _components(first: np.ndarray, second: np.ndarray, count: int) -> np.ndarray
     for start in range(count):
         if label[start] >= 0:
             continue
-        stack, members = [start], []
+        stack = [start]
         label[start] = start
         while stack:
             node = stack.pop()
-            members.append(node)
             for other in neighbours[node]:
                 if label[other] < 0:
                     label[other] = start
@@ -45,6 +44,9 @@ def test_tracks_are_the_components_of_the_matches():
         first, second = rng.integers(0, 300, 250), rng.integers(0, 300, 250)
         np.testing.assert_array_equal(match_tracks(first, second, 300), _components(first, second, 300))
     assert match_tracks(np.zeros(0, int), np.zeros(0, int), 3).tolist() == [0, 1, 2]
+    # a path of 100,000 keypoints in shuffled order, in few rounds (one label step a round would take minutes)
+    order = np.random.default_rng(3).permutation(100_000)
+    assert (match_tracks(order[:-1], order[1:], 100_000) == 0).all()
 
 
 def _verified_database(folder: Path, tracks: int) -> Path:
@@ -124,3 +126,19 @@ def test_triangulation_refuses_no_hops(tmp_path):
     database = _verified_database(tmp_path, tracks=10)
     with pytest.raises(ValueError, match="transitivity must be >= 1 hop, got 0"):
         triangulate(pycolmap.Reconstruction(), database, tmp_path, tmp_path / "scratch", transitivity=0)
+
+
+@pytest.mark.slow
+def test_triangulation_leaves_its_model_as_it_is(tmp_path):
+    from rdn_kornia.cli import main
+
+    from .scene import write_scene
+
+    images = tmp_path / "images"
+    write_scene(images, count=3)
+    argv = ["sfm", "--image-dir", str(images), "--output", str(tmp_path / "sfm"), "--no-progress"]
+    assert main([*argv, "--mapping-share", "none"]) == 0
+    model = pycolmap.Reconstruction(tmp_path / "sfm" / "sparse" / "0")
+    before = model.num_points3D()
+    result = triangulate(model, tmp_path / "sfm" / "database.db", images, tmp_path / "scratch", transitivity=2)
+    assert result is not model and model.num_points3D() == before > 0 and result.num_points3D() > 0

@@ -57,6 +57,9 @@ def _check_model(output: Path, true_centres: np.ndarray, min_track_length: float
     assert model.num_reg_images() == summary["model"]["registered_images"] >= 4
     assert model.num_points3D() == summary["model"]["points3D"] > 200
     assert summary["model"]["mean_track_length"] > min_track_length
+    images = [len({element.image_id for element in point.track.elements}) for point in model.points3D.values()]
+    assert summary["model"]["mean_track_images"] == pytest.approx(np.mean(images))
+    assert 2 <= summary["model"]["mean_track_images"] <= min(summary["model"]["mean_track_length"], 5)
     assert summary["model"]["mean_reprojection_error"] < 2.0
     assert set(summary["seconds"]) == {*STAGES, "total"} and "triangulation" in STAGES
     images = {image.name: image for image in model.images.values() if image.has_pose}
@@ -66,7 +69,7 @@ def _check_model(output: Path, true_centres: np.ndarray, min_track_length: float
     return summary
 
 
-def test_sfm_checks_more_loosely_than_a_pair_unless_told():
+def test_sfm_defaults_differ_from_a_pairs_where_colmap_verifies():
     sfm, posebench = argparse.ArgumentParser(), argparse.ArgumentParser()
     _sfm_arguments(sfm)
     _posebench_arguments(posebench)
@@ -94,7 +97,6 @@ def test_sfm_checks_more_loosely_than_a_pair_unless_told():
         _add_matcher_arguments(argparse.ArgumentParser(), max_residuals=2.0)
 
 
-@pytest.mark.slow
 def _spy(monkeypatch, name: str) -> list[tuple[tuple, dict]]:
     """Record the calls of ``rdn_kornia.sfm.reconstruct.<name>``, which still runs."""
     module = importlib.import_module("rdn_kornia.sfm.reconstruct")  # the package's name is the function's
