@@ -192,16 +192,13 @@ def sample_tracks(database: Path, subset: Path, share: float, *, min_matches: in
         offset[image_id], total = total, total + counts[image_id]
     pairs = [pycolmap.pair_id_to_image_pair(pair_id) for pair_id in pair_ids]
     inliers = [np.asarray(geometry.inlier_matches, np.int64).reshape(-1, 2) for geometry in geometries]
-    ends = [
-        np.concatenate(
-            [np.zeros(0, np.int64)] + [matches[:, side] + offset[pair[side]] for pair, matches in zip(pairs, inliers)]
-        )
-        for side in (0, 1)
-    ]
-    track = match_tracks(*ends, total)
+    # each pair's matches as global keypoint numbers (M, 2): image i's keypoints numbered after those of lower ids
+    numbered = [matches + np.array([offset[i], offset[j]]) for (i, j), matches in zip(pairs, inliers)]
+    first, second = np.concatenate([np.zeros((0, 2), np.int64), *numbered]).T
+    track = match_tracks(first, second, total)
     rng = np.random.default_rng(seed)
     sampled = rng.random(total) < share  # decided at each track's label, its smallest keypoint
-    tracks = [track[matches[:, 0] + offset[i]] for (i, _), matches in zip(pairs, inliers)]
+    tracks = [track[matches[:, 0]] for matches in numbered]
     for pair_tracks in tracks:
         missing = min_matches - int(sampled[pair_tracks].sum())
         if missing > 0:

@@ -8,7 +8,7 @@ import shutil
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -19,6 +19,9 @@ from ..files import atomic_folder
 from ..image import image_size, list_images
 from .colmap import incremental_mapping, model_statistics, sample_tracks, triangulate, verify_matches, write_database
 from .correspondences import Correspondences, dense_correspondences, sparse_correspondences
+
+if TYPE_CHECKING:
+    import pycolmap
 
 __all__ = [
     "DEFAULT_MAX_EXHAUSTIVE",
@@ -110,6 +113,27 @@ def _correspondences(matcher: torch.nn.Module, paths, pairs, max_size, merge_cel
     if isinstance(matcher, LocalFeatureMatcher):
         return sparse_correspondences(matcher, paths, pairs, max_size, progress)
     return dense_correspondences(matcher, paths, pairs, max_size, merge_cell, progress)
+
+
+def _triangulated(
+    models: list[pycolmap.Reconstruction], database: Path, image_dir: Path, scratch: Path, num_threads: int, hops: int
+) -> list[pycolmap.Reconstruction]:
+    """Each mapped model with all verified matches triangulated from its poses
+    (:func:`~rdn_kornia.sfm.triangulate`), or as it is where that leaves fewer points (poses too poor for the
+    matches: a model that fell apart)."""
+    kept = []
+    scratch.mkdir()
+    for index, model in enumerate(models):
+        triangulated = triangulate(model, database, image_dir, scratch / str(index), num_threads, hops)
+        if triangulated.num_points3D() < model.num_points3D():
+            print(
+                f"model {index}: the triangulation from its poses kept {triangulated.num_points3D()} of its "
+                f"{model.num_points3D()} mapped points; keeping the mapper's"
+            )
+            triangulated = model
+        kept.append(triangulated)
+    shutil.rmtree(scratch)
+    return kept
 
 
 def reconstruct(
@@ -221,18 +245,7 @@ def reconstruct(
         if mapping_share is not None and models:
             print("triangulating all verified matches from the poses (COLMAP point triangulator) ...")
             hops = 1 if isinstance(matcher, LocalFeatureMatcher) else DENSE_TRANSITIVITY
-            (staging / "triangulation").mkdir()
-            for index, model in enumerate(models):
-                scratch = staging / "triangulation" / str(index)
-                triangulated = triangulate(model, database, image_dir, scratch, num_threads, hops)
-                if triangulated.num_points3D() >= model.num_points3D():
-                    models[index] = triangulated
-                else:  # poses too poor for the matches (a model that fell apart): the mapper's points stand
-                    print(
-                        f"model {index}: the triangulation from its poses kept {triangulated.num_points3D()} of its "
-                        f"{model.num_points3D()} mapped points; keeping the mapper's"
-                    )
-            shutil.rmtree(staging / "triangulation")
+            models = _triangulated(models, database, image_dir, staging / "triangulation", num_threads, hops)
         seconds["triangulation"] = time.perf_counter() - tick
         shutil.rmtree(staging / "mapper")
         for index, model in enumerate(models):
