@@ -3,6 +3,8 @@ points matched in the image-1 window where it lands, mutually."""
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -66,6 +68,7 @@ class GuidedMatcher(nn.Module):
         index0, index1 = index0[mutual], nearest0[mutual]
         return index0, index1, dots(flat0, index0, flat1, index1)
 
+    @torch.no_grad()  # indices only: the buffers' writes would refuse descriptors that require grad
     def nearest(
         self,
         flat0: torch.Tensor,
@@ -97,14 +100,18 @@ class GuidedMatcher(nn.Module):
         # the blocks of one window size share chunks (sizes as one integer: unique over rows is slow)
         kinds, kind = (sides[:, 0] * (rows1 + 1) + sides[:, 1]).unique(return_inverse=True)
         kinds = torch.stack([kinds // (rows1 + 1), kinds % (rows1 + 1)], -1)
+        # the chunks' descriptors are gathered into buffers reused throughout: fresh memory pages in slowly
+        largest = int((sides[:, 0] * sides[:, 1]).max())
+        query_buffer = flat0.new_empty(self.chunk_size * members.shape[1] * dim)
+        key_buffer = flat1.new_empty(self.chunk_size * largest * dim)
         for (width, height), group in zip(kinds.tolist(), kind.argsort(stable=True).split(kind.bincount().tolist())):
             for chunk in group.split(self.chunk_size):  # edge blocks repeat points, with the same answer
                 window_x = start[chunk, 0, None] + torch.arange(width, device=device)
                 window_y = start[chunk, 1, None] + torch.arange(height, device=device)
                 candidates = (window_y[:, :, None] * cols1 + window_x[:, None, :]).flatten(1)  # (n, W) image-1 indices
                 indices = members[chunk]
-                queries = flat0.index_select(0, indices.flatten()).view(*indices.shape, dim)
-                keys = flat1.index_select(0, candidates.flatten()).view(*candidates.shape, dim)
+                queries = _gathered(flat0, indices, query_buffer)
+                keys = _gathered(flat1, candidates, key_buffer)
                 scores = torch.bmm(queries, keys.transpose(1, 2))  # (n, k², W)
                 nearest1[indices] = candidates.gather(1, scores.argmax(dim=-1))
         return nearest1
@@ -137,6 +144,13 @@ class GuidedMatcher(nn.Module):
         fitted = _similarity(source, target, agree.to(source.dtype))  # (Nb, 2, 3)
         valid = least.isfinite() & _bounded(torch.hypot(fitted[..., 0, 0], fitted[..., 1, 0]))
         return torch.where(valid[:, None, None], offsets @ fitted.transpose(1, 2), translated)
+
+
+def _gathered(rows: torch.Tensor, indices: torch.Tensor, buffer: torch.Tensor) -> torch.Tensor:
+    """``rows[indices]`` :math:`(n, m, D)` of rows :math:`(N, D)` at indices :math:`(n, m)`, written into the front of
+    ``buffer`` (flat, at least :math:`n m D` long)."""
+    size = (*indices.shape, rows.shape[-1])
+    return torch.index_select(rows, 0, indices.flatten(), out=buffer[: math.prod(size)].view(-1, size[-1])).view(size)
 
 
 def _similarity(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
