@@ -21,6 +21,7 @@ Example:
 from .colmap import (
     CAMERA_MODES,
     colmap_log_level,
+    drop_repeated_observations,
     incremental_mapping,
     match_tracks,
     model_statistics,
@@ -60,6 +61,7 @@ __all__ = [
     "STAGES",
     "Correspondences",
     "colmap_log_level",
+    "drop_repeated_observations",
     "dense_correspondences",
     "exhaustive_pairs",
     "incremental_mapping",

@@ -35,6 +35,7 @@ from ..geometry import to_pixel_corner
 __all__ = [
     "CAMERA_MODES",
     "colmap_log_level",
+    "drop_repeated_observations",
     "incremental_mapping",
     "match_tracks",
     "model_statistics",
@@ -242,10 +243,37 @@ def triangulate(
     return pycolmap.triangulate_points(copy, database, image_dir, scratch, clear_points=True, options=options)
 
 
+def drop_repeated_observations(model: pycolmap.Reconstruction) -> int:
+    """Keep one observation per image of each 3D point of ``model`` (in place): of a point's observations in one
+    image, the one nearest to its projection; the number of observations deleted.
+
+    A track may observe one point twice in an image: two merged keypoints of one image a few pixels apart. Such a
+    repeat adds no view, counts twice in COLMAP's track length and weighs the image twice. The keypoints of the
+    deleted observations stay, unassigned; the points' mean reprojection errors are recomputed.
+    """
+    repeated = []
+    for point in model.points3D.values():
+        observed: dict[int, list[int]] = {}
+        for element in point.track.elements:
+            observed.setdefault(element.image_id, []).append(element.point2D_idx)
+        for image_id, indices in observed.items():
+            if len(indices) == 1:
+                continue
+            image = model.images[image_id]
+            projected = image.project_point(point.xyz)  # None behind the camera: the first is kept
+            distances = [0.0 if projected is None else np.hypot(*(image.points2D[i].xy - projected)) for i in indices]
+            nearest = indices[int(np.argmin(distances))]
+            repeated.extend((image_id, index) for index in indices if index != nearest)
+    for image_id, index in repeated:
+        model.delete_observation(image_id, index)
+    model.update_point_3d_errors()
+    return len(repeated)
+
+
 def model_statistics(model: pycolmap.Reconstruction) -> dict[str, float | int]:
     """Registered images, 3D points, mean track length (observations per point, COLMAP's), mean distinct images per
-    point (a track may observe one point twice in an image: two merged keypoints of one image a few pixels apart),
-    observations per image and reprojection error (pixels) of a model."""
+    point (the same once :func:`drop_repeated_observations` has run), observations per image and reprojection error
+    (pixels) of a model."""
     images = [len({element.image_id for element in point.track.elements}) for point in model.points3D.values()]
     return {
         "registered_images": int(model.num_reg_images()),

@@ -17,7 +17,15 @@ from kornia.feature import LocalFeatureMatcher
 from ..feature import MAX_KEYPOINTS
 from ..files import atomic_folder
 from ..image import image_size, list_images
-from .colmap import incremental_mapping, model_statistics, sample_tracks, triangulate, verify_matches, write_database
+from .colmap import (
+    drop_repeated_observations,
+    incremental_mapping,
+    model_statistics,
+    sample_tracks,
+    triangulate,
+    verify_matches,
+    write_database,
+)
 from .correspondences import Correspondences, dense_correspondences, sparse_correspondences
 
 if TYPE_CHECKING:
@@ -156,8 +164,9 @@ def reconstruct(
 
     Writes a new folder ``output``: ``database.db`` (cameras, images, keypoints, raw matches, two-view geometries,
     all verified inliers),
-    ``sparse/0``, ``sparse/1``, ... (COLMAP binary models, the most registered images first) and ``summary.json``
-    (what is returned). The folder appears only when the run finishes; an existing non-empty ``output`` is refused.
+    ``sparse/0``, ``sparse/1``, ... (COLMAP binary models, the most registered images first, each 3D point observed
+    at most once an image: :func:`~rdn_kornia.sfm.drop_repeated_observations`) and ``summary.json`` (what is
+    returned). The folder appears only when the run finishes; an existing non-empty ``output`` is refused.
 
     Args:
         image_dir: images, searched recursively (:func:`~rdn_kornia.image.list_images`); names in the database
@@ -247,6 +256,8 @@ def reconstruct(
             hops = 1 if isinstance(matcher, LocalFeatureMatcher) else DENSE_TRANSITIVITY
             models = _triangulated(models, database, image_dir, staging / "triangulation", num_threads, hops)
         seconds["triangulation"] = time.perf_counter() - tick
+        repeated = sum(drop_repeated_observations(model) for model in models)
+        print(f"{repeated} repeated observations dropped (a 3D point observed twice in one image)")
         shutil.rmtree(staging / "mapper")
         for index, model in enumerate(models):
             (staging / "sparse" / str(index)).mkdir(parents=True)

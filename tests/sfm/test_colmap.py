@@ -1,4 +1,5 @@
-"""The mapping on a share of the tracks: tracks as components of the matches, and their sampling."""
+"""The mapping on a share of the tracks: tracks as components of the matches, and their sampling; the models' one
+observation per image."""
 
 from __future__ import annotations
 
@@ -8,7 +9,14 @@ import numpy as np
 import pycolmap
 import pytest
 
-from rdn_kornia.sfm import match_tracks, sample_tracks, triangulate, write_database
+from rdn_kornia.sfm import (
+    drop_repeated_observations,
+    match_tracks,
+    model_statistics,
+    sample_tracks,
+    triangulate,
+    write_database,
+)
 
 
 def _components(first: np.ndarray, second: np.ndarray, count: int) -> np.ndarray:
@@ -142,3 +150,49 @@ def test_triangulation_leaves_its_model_as_it_is(tmp_path):
     before = model.num_points3D()
     result = triangulate(model, tmp_path / "sfm" / "database.db", images, tmp_path / "scratch", transitivity=2)
     assert result is not model and model.num_points3D() == before > 0 and result.num_points3D() > 0
+
+
+def _model_with_repeats() -> pycolmap.Reconstruction:
+    """Three cameras 1 apart along x looking down z, and two 3D points at depth 10: point 1 is seen once in each
+    image at its exact projection and a second time in image 2, 3 px off; point 2 once in images 1 and 3, and twice
+    in image 2, where the first observation is 2 px off and the second exact."""
+    model = pycolmap.Reconstruction()
+    model.add_camera_with_trivial_rig(
+        pycolmap.Camera(model="SIMPLE_PINHOLE", width=200, height=200, params=[100.0, 100.0, 100.0], camera_id=1)
+    )
+    points = np.array([[0.0, 0.0, 10.0], [2.0, 1.0, 10.0]])
+    for image_id, x in enumerate([0.0, 1.0, 2.0], start=1):
+        seen = 100 + 10 * (points[:, :2] - [x, 0.0])  # (2, 2) exact projections
+        keypoints = [*seen] if image_id != 2 else [seen[0], seen[0] + [3, 0], seen[1] + [0, 2], seen[1]]
+        image = pycolmap.Image(
+            name=f"{image_id}.png",
+            points2D=pycolmap.Point2DList([pycolmap.Point2D(np.asarray(xy, np.float64)) for xy in keypoints]),
+            camera_id=1,
+            image_id=image_id,
+        )
+        model.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(), np.array([-x, 0.0, 0.0])))
+    tracks = [[(1, 0), (2, 1), (2, 0), (3, 0)], [(1, 1), (2, 2), (2, 3), (3, 1)]]
+    for xyz, track in zip(points, tracks):
+        elements = pycolmap.Track()
+        elements.add_elements([pycolmap.TrackElement(image_id, index) for image_id, index in track])
+        model.add_point3D(xyz, elements)
+    model.update_point_3d_errors()
+    return model
+
+
+def test_a_point_keeps_its_nearest_observation_in_each_image():
+    model = _model_with_repeats()
+    before = model_statistics(model)
+    assert before["mean_track_length"] == 4 and before["mean_track_images"] == 3
+    assert before["mean_reprojection_error"] > 0.5  # the 2 and 3 px repeats
+    assert drop_repeated_observations(model) == 2
+    kept = {
+        point.xyz[0]: sorted((element.image_id, element.point2D_idx) for element in point.track.elements)
+        for point in model.points3D.values()
+    }
+    assert kept == {0.0: [(1, 0), (2, 0), (3, 0)], 2.0: [(1, 1), (2, 3), (3, 1)]}  # the exact ones
+    statistics = model_statistics(model)
+    assert statistics["points3D"] == 2 and statistics["mean_track_length"] == statistics["mean_track_images"] == 3
+    assert statistics["mean_reprojection_error"] < 1e-6  # the errors recomputed without the repeats
+    assert not model.images[2].points2D[1].has_point3D() and not model.images[2].points2D[2].has_point3D()
+    assert drop_repeated_observations(model) == 0

@@ -57,9 +57,10 @@ def _check_model(output: Path, true_centres: np.ndarray, min_track_length: float
     assert model.num_reg_images() == summary["model"]["registered_images"] >= 4
     assert model.num_points3D() == summary["model"]["points3D"] > 200
     assert summary["model"]["mean_track_length"] > min_track_length
-    images = [len({element.image_id for element in point.track.elements}) for point in model.points3D.values()]
-    assert summary["model"]["mean_track_images"] == pytest.approx(np.mean(images))
-    assert 2 <= summary["model"]["mean_track_images"] <= min(summary["model"]["mean_track_length"], 5)
+    tracks = [[element.image_id for element in point.track.elements] for point in model.points3D.values()]
+    assert all(len(set(track)) == len(track) for track in tracks)  # one observation a point per image
+    assert summary["model"]["mean_track_images"] == pytest.approx(summary["model"]["mean_track_length"])
+    assert 2 <= summary["model"]["mean_track_images"] <= 5
     assert summary["model"]["mean_reprojection_error"] < 2.0
     assert set(summary["seconds"]) == {*STAGES, "total"} and "triangulation" in STAGES
     images = {image.name: image for image in model.images.values() if image.has_pose}
