@@ -171,9 +171,12 @@ def sample_tracks(database: Path, subset: Path, share: float, *, min_matches: in
     """A copy ``subset`` of a verified ``database`` whose two-view geometries keep only the inlier matches of a
     seeded random ``share`` of the tracks (:func:`match_tracks`); the inlier matches kept.
 
-    A pair left with fewer than ``min_matches`` of its inlier matches gets random further tracks of its own until it
-    has ``min_matches`` (or all of them), so that a weakly connected image can still be registered; every track is
-    kept whole or not at all.
+    A track is a component of the matches with at most one keypoint in each image, and is kept whole or not at all.
+    A component with two keypoints in one image is not one point but several, joined by matches of neighbouring
+    keypoints (dense matches percolate into components of thousands of keypoints): each of its matches is kept or
+    not on its own. A pair left with fewer than ``min_matches`` of its inlier matches gets random further tracks
+    (or such matches) of its own until it has ``min_matches`` (or all of them), so that a weakly connected image can
+    still be registered.
 
     Raises:
         ValueError: ``share`` is not in ``(0, 1]``, or ``min_matches`` is negative.
@@ -197,9 +200,18 @@ def sample_tracks(database: Path, subset: Path, share: float, *, min_matches: in
     numbered = [matches + np.array([offset[i], offset[j]]) for (i, j), matches in zip(pairs, inliers)]
     first, second = np.concatenate([np.zeros((0, 2), np.int64), *numbered]).T
     track = match_tracks(first, second, total)
+    image = np.repeat(np.arange(len(counts)), [counts[image_id] for image_id in sorted(counts)])  # of each keypoint
+    matched = np.unique(np.concatenate([first, second]))
+    images = np.unique(track[matched] * len(counts) + image[matched]) // len(counts)  # a track's label per image
+    whole = np.bincount(track[matched], minlength=total) == np.bincount(images, minlength=total)
+    # what is sampled: a track at its label (its smallest keypoint), any other match at total + its number
+    starts = np.cumsum([0, *(len(matches) for matches in numbered)])
+    tracks = [
+        np.where(whole[track[matches[:, 0]]], track[matches[:, 0]], total + start + np.arange(len(matches)))
+        for matches, start in zip(numbered, starts)
+    ]
     rng = np.random.default_rng(seed)
-    sampled = rng.random(total) < share  # decided at each track's label, its smallest keypoint
-    tracks = [track[matches[:, 0]] for matches in numbered]
+    sampled = rng.random(total + starts[-1]) < share
     for pair_tracks in tracks:
         missing = min_matches - int(sampled[pair_tracks].sum())
         if missing > 0:

@@ -57,9 +57,10 @@ def test_tracks_are_the_components_of_the_matches():
     assert (match_tracks(order[:-1], order[1:], 100_000) == 0).all()
 
 
-def _verified_database(folder: Path, tracks: int) -> Path:
+def _verified_database(folder: Path, tracks: int, percolated: bool = False) -> Path:
     """Three images, each with one keypoint per track, and every pair's inlier matches joining track k's keypoints
-    (keypoints in a different order in each image)."""
+    (keypoints in a different order in each image); ``percolated``: images 0 and 1 also match track k's keypoint of
+    image 0 with track k + 1's of image 1, which joins all tracks into one component."""
     from PIL import Image
 
     path = folder / "a.png"
@@ -74,7 +75,10 @@ def _verified_database(folder: Path, tracks: int) -> Path:
         for i, j in ((0, 1), (0, 2), (1, 2)):
             geometry = pycolmap.TwoViewGeometry()
             geometry.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
-            geometry.inlier_matches = np.stack([orders[i], orders[j]], axis=1).astype(np.uint32)
+            matches = np.stack([orders[i], orders[j]], axis=1)
+            if percolated and (i, j) == (0, 1):
+                matches = np.concatenate([matches, np.stack([orders[0][:-1], orders[1][1:]], axis=1)])
+            geometry.inlier_matches = matches.astype(np.uint32)
             db.write_two_view_geometry(i + 1, j + 1, geometry)
     return database
 
@@ -103,6 +107,18 @@ def test_a_share_of_the_tracks_keeps_whole_tracks(tmp_path):
     assert {pair: len(matches) for pair, matches in _inliers(database).items()} == {p: 2000 for p in before}
     assert sample_tracks(database, tmp_path / "all.db", 1.0) == 3 * 2000
     assert sample_tracks(database, tmp_path / "again.db", 0.25, seed=3) == kept  # seeded
+
+
+def test_a_percolated_component_is_sampled_match_by_match(tmp_path):
+    """Dense matches join neighbouring points into one component: not a track, so a share of its matches is kept,
+    not all of them or none."""
+    database = _verified_database(tmp_path, tracks=2000, percolated=True)
+    before = _inliers(database)
+    assert len(before[1, 2]) == 3999 and len(before[1, 3]) == 2000
+    for seed in (0, 1):
+        sample_tracks(database, tmp_path / f"subset{seed}.db", 0.25, min_matches=0, seed=seed)
+        after = _inliers(tmp_path / f"subset{seed}.db")
+        assert all(0.2 < len(after[pair]) / len(before[pair]) < 0.3 for pair in before)  # binomial sd under 0.01
 
 
 def test_a_pair_keeps_its_least_matches_in_whole_tracks(tmp_path):
