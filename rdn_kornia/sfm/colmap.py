@@ -169,7 +169,8 @@ def match_tracks(first: np.ndarray, second: np.ndarray, count: int) -> np.ndarra
 
 def sample_tracks(database: Path, subset: Path, share: float, *, min_matches: int = 100, seed: int = 0) -> int:
     """A copy ``subset`` of a verified ``database`` whose two-view geometries keep only the inlier matches of a
-    seeded random ``share`` of the tracks (:func:`match_tracks`); the inlier matches kept.
+    seeded random ``share`` of the tracks (:func:`match_tracks`), and of the matches that no track holds; the
+    inlier matches kept.
 
     A track is a component of the matches with at most one keypoint in each image, and is kept whole or not at all.
     A component with two keypoints in one image is not one point but several, joined by matches of neighbouring
@@ -268,6 +269,8 @@ def drop_repeated_observations(model: pycolmap.Reconstruction) -> int:
         observed: dict[int, list[int]] = {}
         for element in point.track.elements:
             observed.setdefault(element.image_id, []).append(element.point2D_idx)
+        if len(observed) < 2:  # a point of one image (not the triangulator's): deleting would delete it
+            continue
         for image_id, indices in observed.items():
             if len(indices) == 1:
                 continue

@@ -57,10 +57,11 @@ def test_tracks_are_the_components_of_the_matches():
     assert (match_tracks(order[:-1], order[1:], 100_000) == 0).all()
 
 
-def _verified_database(folder: Path, tracks: int, percolated: bool = False) -> Path:
+def _verified_database(folder: Path, tracks: int, percolated: int = 0) -> Path:
     """Three images, each with one keypoint per track, and every pair's inlier matches joining track k's keypoints
-    (keypoints in a different order in each image); ``percolated``: images 0 and 1 also match track k's keypoint of
-    image 0 with track k + 1's of image 1, which joins all tracks into one component."""
+    (keypoints in a different order in each image); images 0 and 1 also match track k's keypoint of image 0 with
+    track k + 1's of image 1 for k < ``percolated`` - 1, which joins the first ``percolated`` tracks into one
+    component."""
     from PIL import Image
 
     path = folder / "a.png"
@@ -76,8 +77,10 @@ def _verified_database(folder: Path, tracks: int, percolated: bool = False) -> P
             geometry = pycolmap.TwoViewGeometry()
             geometry.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
             matches = np.stack([orders[i], orders[j]], axis=1)
-            if percolated and (i, j) == (0, 1):
-                matches = np.concatenate([matches, np.stack([orders[0][:-1], orders[1][1:]], axis=1)])
+            if (i, j) == (0, 1):
+                joined = max(percolated - 1, 0)
+                joins = np.stack([orders[0][:joined], orders[1][1 : joined + 1]], axis=1)
+                matches = np.concatenate([matches, joins.reshape(-1, 2)])
             geometry.inlier_matches = matches.astype(np.uint32)
             db.write_two_view_geometry(i + 1, j + 1, geometry)
     return database
@@ -111,14 +114,24 @@ def test_a_share_of_the_tracks_keeps_whole_tracks(tmp_path):
 
 def test_a_percolated_component_is_sampled_match_by_match(tmp_path):
     """Dense matches join neighbouring points into one component: not a track, so a share of its matches is kept,
-    not all of them or none."""
-    database = _verified_database(tmp_path, tracks=2000, percolated=True)
+    not all of them or none, while the tracks beside it are kept whole."""
+    database = _verified_database(tmp_path, tracks=2000, percolated=1000)
     before = _inliers(database)
-    assert len(before[1, 2]) == 3999 and len(before[1, 3]) == 2000
+    assert len(before[1, 2]) == 2999 and len(before[1, 3]) == 2000
+    component = set(before[1, 2][:1000, 0].tolist())  # image 0's keypoints of the percolated tracks
     for seed in (0, 1):
         sample_tracks(database, tmp_path / f"subset{seed}.db", 0.25, min_matches=0, seed=seed)
         after = _inliers(tmp_path / f"subset{seed}.db")
-        assert all(0.2 < len(after[pair]) / len(before[pair]) < 0.3 for pair in before)  # binomial sd under 0.01
+        assert all(0.2 < len(after[pair]) / len(before[pair]) < 0.3 for pair in before)  # binomial sd under 0.02
+        from_01, from_02 = (set(after[pair][:, 0].tolist()) for pair in ((1, 2), (1, 3)))
+        assert from_01 - component == from_02 - component  # the tracks beside it whole: in both pairs or neither
+        assert 0.15 < len(from_02 & component) / 1000 < 0.35  # its matches one by one
+        assert len(from_01 & component) != len(from_02 & component)  # not as whole tracks (sd about 20 each)
+    sample_tracks(database, tmp_path / "floor.db", 0.01, min_matches=300)
+    after = _inliers(tmp_path / "floor.db")
+    assert all(300 <= len(matches) < len(before[pair]) for pair, matches in after.items())
+    for pair, matches in after.items():  # kept matches are the original ones
+        assert {tuple(row) for row in matches.tolist()} <= {tuple(row) for row in before[pair].tolist()}
 
 
 def test_a_pair_keeps_its_least_matches_in_whole_tracks(tmp_path):
@@ -187,7 +200,7 @@ def _model_with_repeats() -> pycolmap.Reconstruction:
             image_id=image_id,
         )
         model.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(), np.array([-x, 0.0, 0.0])))
-    tracks = [[(1, 0), (2, 1), (2, 0), (3, 0)], [(1, 1), (2, 2), (2, 3), (3, 1)]]
+    tracks = [[(1, 0), (2, 0), (2, 1), (3, 0)], [(1, 1), (2, 2), (2, 3), (3, 1)]]  # the exact one first, then last
     for xyz, track in zip(points, tracks):
         elements = pycolmap.Track()
         elements.add_elements([pycolmap.TrackElement(image_id, index) for image_id, index in track])
