@@ -13,8 +13,9 @@
 - **Mapping on a share of the tracks** (:func:`sample_tracks`, then :func:`triangulate`): the incremental mapper's
   repeated bundle adjustments cost time with every 3D point, while the poses need far fewer points than a dense
   grid gives. So the mapper may run on a seeded random share of the tracks (the connected components of the
-  verified matches, :func:`match_tracks`: a sampled track keeps all its matches, so tracks stay whole; a pair keeps
-  at least 100 matches where it has them, so that weakly connected images still register), and COLMAP's
+  verified matches, :func:`match_tracks`, with at most one keypoint an image: a sampled track keeps all its
+  matches; the matches of other components are sampled one by one; a pair keeps at least 100 matches where it has
+  them, so that weakly connected images still register), and COLMAP's
   point triangulator then triangulates all verified matches from the found poses, which it keeps fixed
   (:func:`pycolmap.triangulate_points`, as hloc triangulates from reference poses).
 """
@@ -144,7 +145,8 @@ def incremental_mapping(
 
 
 def match_tracks(first: np.ndarray, second: np.ndarray, count: int) -> np.ndarray:
-    """The track of each of ``count`` keypoints: the connected components of the graph whose edges are matches.
+    """The component of each of ``count`` keypoints in the graph whose edges are matches (a track where it holds at
+    most one keypoint an image: :func:`sample_tracks`).
 
     Args:
         first, second: :math:`(M,)` the two keypoints of each match, global keypoint numbers in ``[0, count)``.
@@ -192,16 +194,16 @@ def sample_tracks(database: Path, subset: Path, share: float, *, min_matches: in
     with pycolmap.Database.open(database) as db:
         pair_ids, geometries = db.read_two_view_geometries()
         counts = {image.image_id: db.num_keypoints_for_image(image.image_id) for image in db.read_all_images()}
-    offset, total = {}, 0
-    for image_id in sorted(counts):
-        offset[image_id], total = total, total + counts[image_id]
+    ids = sorted(counts)
+    sizes = np.array([counts[image_id] for image_id in ids], np.int64)
+    offset, total = dict(zip(ids, (np.cumsum(sizes) - sizes).tolist())), int(sizes.sum())
     pairs = [pycolmap.pair_id_to_image_pair(pair_id) for pair_id in pair_ids]
     inliers = [np.asarray(geometry.inlier_matches, np.int64).reshape(-1, 2) for geometry in geometries]
     # each pair's matches as global keypoint numbers (M, 2): image i's keypoints numbered after those of lower ids
     numbered = [matches + np.array([offset[i], offset[j]]) for (i, j), matches in zip(pairs, inliers)]
     first, second = np.concatenate([np.zeros((0, 2), np.int64), *numbered]).T
     track = match_tracks(first, second, total)
-    image = np.repeat(np.arange(len(counts)), [counts[image_id] for image_id in sorted(counts)])  # of each keypoint
+    image = np.repeat(np.arange(len(ids)), sizes)  # of each keypoint
     matched = np.unique(np.concatenate([first, second]))
     images = np.unique(track[matched] * len(counts) + image[matched]) // len(counts)  # a track's label per image
     whole = np.bincount(track[matched], minlength=total) == np.bincount(images, minlength=total)
