@@ -18,7 +18,8 @@ Configurations, all on the same image (scikit-image's ``astronaut`` resized to e
 
 - the shipped default, ``RDNFeature.from_pretrained()`` with the library's defaults and no process-wide setting
   (its width, BatchNorm folded, channels-last, the default grid, bfloat16 autocast where the CPU has native bf16):
-  the reference row; the same with ``bf16=False`` (float32: what a CPU without native bf16 runs); the same with
+  the reference row; the same with ``bf16=False`` (float32: what a CPU without native bf16 runs); each
+  ``--weights`` with ``int8=True`` (FEN's lattice on oneDNN's int8 kernels; x86 only); the same with
   ``compile=True`` (FEN compiled by inductor with frozen weights: its compilation is part of the first call, so of
   its peak memory, not of its time);
 - the shipped default in a process that first calls ``rdn_kornia.memory.keep_freed_memory()``, as the
@@ -77,7 +78,7 @@ from bench_common import (
 from kornia.color import rgb_to_grayscale
 
 from rdn_kornia import FEN, DenseGridDetector, RDNFeature, sample_descriptors
-from rdn_kornia.cpu import compile_supported
+from rdn_kornia.cpu import compile_supported, int8_supported
 from rdn_kornia.feature import GRID_STRIDE, MAX_KEYPOINTS
 from rdn_kornia.memory import keep_freed_memory
 from rdn_kornia.weights import DEFAULT_WEIGHTS
@@ -105,6 +106,7 @@ class Case:
     weights: str = DEFAULT_WEIGHTS  # the shipped rows' weights by name (rdn_kornia.weights.PRETRAINED)
     huge_pages: bool = False  # run with THP_MEM_ALLOC_ENABLE=1
     bf16: bool | None = None  # the shipped rows' bf16 (None: from_pretrained's default, native bf16 only)
+    int8: bool = False  # the shipped rows' int8 (FEN's lattice on oneDNN's int8 kernels)
 
     @property
     def label(self) -> str:
@@ -121,7 +123,9 @@ class Case:
             "match-smnn": f"match_smnn {SMNN_THRESHOLD}",
         }
         kept = " + keep_freed_memory() (the rdn-kornia command)" if self.keep_freed_memory else ""
-        precision = {None: "", False: ", bf16=False (float32)", True: ", bf16=True"}[self.bf16]
+        precision = (
+            ", int8=True" if self.int8 else {None: "", False: ", bf16=False (float32)", True: ", bf16=True"}[self.bf16]
+        )
         return names[self.method] + precision + kept + (" + THP_MEM_ALLOC_ENABLE=1" if self.huge_pages else "")
 
 
@@ -148,7 +152,7 @@ def prepare(case: Case, threads: int) -> Callable[[], int]:
     budget = grid_size(case.height, case.width)
     if case.method in ("rdn-shipped", "rdn-shipped-compiled"):
         compiled = case.method == "rdn-shipped-compiled"
-        shipped = RDNFeature.from_pretrained(case.weights, bf16=case.bf16, compile=compiled)
+        shipped = RDNFeature.from_pretrained(case.weights, bf16=case.bf16, compile=compiled, int8=case.int8)
         return lambda: shipped(image)[2].shape[1]
     if case.method in ("rdn-dense", "rdn-points"):
         feature = RDNFeature(mchan=case.mchan).eval()
@@ -284,6 +288,11 @@ def report_extraction(size: tuple[int, int], args: argparse.Namespace, missing: 
     height, width = size
     shipped = [Case("rdn-shipped", height, width, weights=name) for name in args.weights]
     shipped += [Case("rdn-shipped", height, width, bf16=False)]
+    shipped += (
+        [Case("rdn-shipped", height, width, weights=name, int8=True) for name in args.weights]
+        if int8_supported()
+        else []
+    )
     shipped += [Case("rdn-shipped", height, width, keep_freed_memory=True)]
     shipped += [Case("rdn-shipped", height, width, huge_pages=True)]
     shipped += [Case("rdn-shipped-compiled", height, width)] if compile_supported() else []

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import torch
 
-from .feature import GRID_STRIDE, MAX_KEYPOINTS, DenseGridDetector, build_rdn_feature, resolve_bf16
+from .feature import GRID_STRIDE, MAX_KEYPOINTS, DenseGridDetector, RDNDescriptor, build_rdn_feature, resolve_bf16
 from .matcher import MATCHER_MAX_KEYPOINTS, MatcherConfig, RDNMatcher
 from .matching import MATCHER_MODES, descriptor_matcher
 from .memory import keep_freed_memory
@@ -103,6 +103,8 @@ class FeatureOptions:
             command's and method's default (for the grid :data:`~rdn_kornia.matcher.MATCHER_MAX_KEYPOINTS` under
             RDNMatcher, else :data:`~rdn_kornia.feature.MAX_KEYPOINTS`).
         bf16: RDN under bfloat16 autocast; ``None``: where the CPU has native bf16 (the library's default).
+        int8: RDN's FEN in int8 (:class:`~rdn_kornia.RDNDescriptor`); ``None``: where ``bf16`` is unset and
+            the CPU has no native bf16 (the library's default).
         max_size: shrink images whose long side is longer than this (area interpolation); ``None`` keeps them.
         device: where the network runs.
     """
@@ -114,6 +116,7 @@ class FeatureOptions:
     bf16: bool | None = None
     max_size: int | None = None
     device: str = "cpu"
+    int8: bool | None = None
 
     @staticmethod
     def add_arguments(parser: argparse.ArgumentParser, max_size: int | None, note: str = "") -> None:
@@ -139,6 +142,12 @@ class FeatureOptions:
             help="RDN under bfloat16 autocast, or float32 with --no-bf16 (default: bf16 where the CPU has it natively)",
         )
         group.add_argument(
+            "--int8",
+            action=argparse.BooleanOptionalAction,
+            help="RDN's FEN in int8 on oneDNN with the shipped calibration (x86), or not with --no-int8 (default: int8 "
+            "where --bf16 is not given and the CPU has no native bf16)",
+        )
+        group.add_argument(
             "--max-size",
             type=_size,
             default=max_size,
@@ -150,7 +159,9 @@ class FeatureOptions:
     def from_args(cls, args: argparse.Namespace, default_max_size: int | None = None) -> FeatureOptions:
         """The options of parsed arguments; ``--max-size`` not given means ``default_max_size``, 0 none."""
         max_size = default_max_size if args.max_size is None else (args.max_size or None)
-        return cls(args.weights, args.random_init, args.stride, args.max_keypoints, args.bf16, max_size, args.device)
+        return cls(
+            args.weights, args.random_init, args.stride, args.max_keypoints, args.bf16, max_size, args.device, args.int8
+        )
 
     @property
     def weights_label(self) -> str:
@@ -162,7 +173,7 @@ class FeatureOptions:
         :func:`~rdn_kornia.evaluation.methods.build_feature`'s defaults)."""
         if method == "rdn":  # without the evaluation package, which the feature does not need
             grid = {"stride": self.stride, "max_keypoints": self.max_keypoints or grid_cap}
-            return build_rdn_feature(self.weights, self.random_init, self.bf16, **grid).to(self.device)
+            return build_rdn_feature(self.weights, self.random_init, self.bf16, self.int8, **grid).to(self.device)
         from .evaluation.methods import RDN_METHODS, build_feature
 
         rdn = method in RDN_METHODS
@@ -174,6 +185,7 @@ class FeatureOptions:
             stride=self.stride,
             max_keypoints=self.max_keypoints,
             bf16=self.bf16 if rdn else False,
+            int8=self.int8 if rdn else False,
         )
         return feature.to(self.device)
 
@@ -310,6 +322,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         methods[method] = (build_pair_matcher(method, feature, config), build_refiner(method, feature))
         if isinstance(getattr(feature, "detector", None), DenseGridDetector):  # the grid cap each method got
             method_runs[method] = {"max_keypoints": feature.detector.max_keypoints}
+        if isinstance(getattr(feature, "descriptor", None), RDNDescriptor):  # the precision each RDN method got
+            method_runs.setdefault(method, {}).update(bf16=feature.descriptor.bf16, int8=feature.descriptor.int8)
     pairs = _benchmark(args, options.max_size)
     run = {
         "dataset": args.dataset,

@@ -15,13 +15,16 @@ import torch
 __all__ = [
     "Bf16Unsupported",
     "CompileUnsupported",
+    "Int8Unsupported",
     "bf16_kernels",
     "compile_supported",
     "cpu_report",
+    "int8_supported",
     "native_bf16",
     "onednn_isa",
     "require_bf16_kernels",
     "require_compile_support",
+    "require_int8_support",
 ]
 
 #: the environment variables that restrict torch's CPU kernels to a lower instruction set
@@ -30,6 +33,10 @@ RESTRICTIONS = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA")
 
 class Bf16Unsupported(ValueError):
     """``bf16=True`` on a CPU without oneDNN's bfloat16 convolutions."""
+
+
+class Int8Unsupported(RuntimeError):
+    """int8 asked for where torch has no oneDNN int8 convolutions (:func:`int8_supported`)."""
 
 
 class CompileUnsupported(ValueError):
@@ -160,3 +167,26 @@ def cpu_report() -> dict[str, object]:
     where = f"restricted by {', '.join(f'{k}={v}' for k, v in restricted.items())}: " if restricted else ""
     report["label"] = f"{report['cpu']} ({report['isa']}; {where}{kernels})"
     return report
+
+
+def int8_supported() -> bool:
+    """Whether this machine runs oneDNN's int8 convolutions: an x86-64 CPU and a torch built with oneDNN."""
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return False
+    if not torch.backends.mkldnn.is_available() or "onednn" not in torch.backends.quantized.supported_engines:
+        return False
+    return hasattr(torch.ops.onednn, "qconv2d_pointwise") and hasattr(torch.ops.onednn, "qconv_prepack")
+
+
+def require_int8_support() -> None:
+    """Refuse int8 where :func:`int8_supported` is false.
+
+    Raises:
+        Int8Unsupported: naming the machine and what it lacks.
+    """
+    if not int8_supported():
+        raise Int8Unsupported(
+            f"int8 needs oneDNN's int8 convolutions (an x86-64 CPU and a torch built with oneDNN); this machine is "
+            f"{platform.machine()!r} with quantized engines {torch.backends.quantized.supported_engines}: use float32 "
+            "(int8=False)"
+        )

@@ -12,11 +12,11 @@ from kornia.feature import LocalFeature, get_laf_center, laf_from_center_scale_o
 from torch import nn
 
 from .checks import check_image_layout
-from .cpu import native_bf16, require_bf16_kernels
+from .cpu import int8_supported, native_bf16, require_bf16_kernels
 from .geometry import coordinate_dtype, grid_points, grid_shape
 from .models import RDN, RDNMaps, optimize_for_inference
 from .models.fen import LATTICE_STRIDE
-from .weights import DEFAULT_WEIGHTS, load_rdn
+from .weights import DEFAULT_WEIGHTS, int8_calibration, load_rdn
 
 __all__ = [
     "GRID_STRIDE",
@@ -166,6 +166,14 @@ class RDNDescriptor(nn.Module):
         optimize: inference only: fold BatchNorm into the convolutions, fuse each ReLU with its convolution and use
             channels-last memory (:func:`~rdn_kornia.models.optimize_for_inference`): the same descriptors, faster.
         compile: with ``optimize``, also compile FEN with inductor (seconds per new image size).
+        int8: with ``optimize``, run FEN in int8 on oneDNN (:meth:`~rdn_kornia.models.FEN.quantize`), with the
+            activation ranges shipped for these weights (:func:`~rdn_kornia.weights.int8_calibration`): faster than
+            float32 on every x86 CPU; descriptors differ from float32 ones by rounding. Not with ``bf16`` or
+            ``compile``; refused with :class:`~rdn_kornia.cpu.Int8Unsupported` where oneDNN has no int8
+            convolutions (e.g. ARM). ``None`` (the default of :meth:`RDNFeature.from_pretrained`): on where ``bf16``
+            is ``None`` and resolves to off (no native bf16), oneDNN has int8 convolutions, ``optimize`` is on without
+            ``compile`` and a calibration ships for the weights; :attr:`int8` holds the choice made. Training runs
+            float32 either way.
 
     Shape:
         - Input: image :math:`(B, 3, H, W)` RGB or :math:`(B, 1, H, W)` grey in [0, 1], LAFs :math:`(B, N, 2, 3)`.
@@ -186,10 +194,16 @@ class RDNDescriptor(nn.Module):
         bf16: bool | None = False,
         optimize: bool = False,
         compile: bool = False,
+        int8: bool | None = False,
     ) -> None:
         super().__init__()
         if compile and not optimize:
             raise ValueError("compile=True needs optimize=True (it compiles the optimised network)")
+        if int8 and (not optimize or compile or bf16):
+            raise ValueError(
+                f"int8=True runs the optimised float network's FEN in int8: it needs optimize=True, compile=False and "
+                f"bf16 False or None, got optimize={optimize}, compile={compile}, bf16={bf16}"
+            )
         if weights is None:
             rdn = RDN(
                 mchan=4 if mchan is None else mchan,
@@ -205,8 +219,25 @@ class RDNDescriptor(nn.Module):
             _refuse_mismatch(weights, "lattice", lattice, rdn.config["lattice"])
         self.config = rdn.config
         self.weights_sha256 = _digest(rdn)
-        self.bf16 = resolve_bf16(bf16)
+        if int8 is None:  # int8 where nothing else was asked and bf16 is not native
+            int8 = bf16 is None and not native_bf16() and optimize and not compile and int8_supported()
+            int8 = int8 and int8_calibration(self.weights_sha256) is not None
+        self.bf16 = False if int8 else resolve_bf16(bf16)
+        self.int8 = bool(int8)
         self.rdn = optimize_for_inference(rdn, compile=compile) if optimize else rdn
+        if int8:
+            self.rdn.fen.quantize(self._int8_ranges(weights))
+
+    def _int8_ranges(self, weights: str | Path | None) -> tuple[tuple[float, float], ...]:
+        ranges = int8_calibration(self.weights_sha256)
+        if ranges is None:
+            which = "an untrained network" if weights is None else f"the weights {weights}"
+            raise ValueError(
+                f"no int8 calibration ships for {which} (sha256 {self.weights_sha256[:12]}...): "
+                "measure their ranges with rdn_kornia.models.int8.calibrate_int8(rdn.fen, images) and pass them to "
+                "rdn.fen.quantize(ranges) of the optimised network"
+            )
+        return ranges
 
     def _autocast(self, device: torch.device):
         if not self.bf16:
@@ -276,7 +307,7 @@ class RDNFeature(LocalFeature):
             :data:`MAX_KEYPOINTS`); ``None`` keeps every grid point.
         mchan: FEN width multiplier of an untrained network.
         pool_sizes: HFFM's pooling cell sizes of an untrained network.
-        lattice, bf16, optimize, compile: see :class:`RDNDescriptor`.
+        lattice, bf16, optimize, compile, int8: see :class:`RDNDescriptor`.
 
     Example:
         >>> import kornia.feature as KF
@@ -298,8 +329,11 @@ class RDNFeature(LocalFeature):
         bf16: bool | None = False,
         optimize: bool = False,
         compile: bool = False,
+        int8: bool | None = False,
     ) -> None:
-        descriptor = RDNDescriptor(weights, mchan, pool_sizes, lattice, bf16=bf16, optimize=optimize, compile=compile)
+        descriptor = RDNDescriptor(
+            weights, mchan, pool_sizes, lattice, bf16=bf16, optimize=optimize, compile=compile, int8=int8
+        )
         super().__init__(DenseGridDetector(stride, border, max_keypoints), descriptor)
 
     @classmethod
@@ -309,6 +343,7 @@ class RDNFeature(LocalFeature):
         optimize: bool = True,
         bf16: bool | None = None,
         compile: bool = False,
+        int8: bool | None = None,
         **detector_kwargs,
     ) -> RDNFeature:
         """RDN with the shipped weights (default), or those of a local checkpoint file, in eval mode.
@@ -323,14 +358,16 @@ class RDNFeature(LocalFeature):
                 faster; ``True`` is refused at the first call on a CPU without bfloat16 convolutions; ``False`` gives
                 float32 descriptors on every machine (see :class:`RDNDescriptor`).
             compile: with ``optimize``, also compile FEN.
+            int8: FEN in int8 (see :class:`RDNDescriptor`); by default where ``bf16`` is left unset and
+                the CPU has no native bf16 (then int8 is the faster), on x86; ``False`` keeps float32 there.
             detector_kwargs: ``stride``, ``border``, ``max_keypoints`` of the grid.
         """
-        return cls(weights, optimize=optimize, bf16=bf16, compile=compile, **detector_kwargs).eval()
+        return cls(weights, optimize=optimize, bf16=bf16, compile=compile, int8=int8, **detector_kwargs).eval()
 
     @property
     def settings(self) -> dict:
         """What the features depend on, JSON-ready and the same on every torch build: weights digest, network,
-        grid and bf16 (hloc export stores it so that a resumed run never mixes features)."""
+        grid, bf16 and int8 (hloc export stores it so that a resumed run never mixes features)."""
         return {
             "weights_sha256": self.descriptor.weights_sha256,
             "rdn": self.descriptor.config,
@@ -338,21 +375,29 @@ class RDNFeature(LocalFeature):
             "border": self.detector.border,
             "max_keypoints": self.detector.max_keypoints,
             "bf16": self.descriptor.bf16,
+            "int8": self.descriptor.int8,
         }
 
 
 def build_rdn_feature(
-    weights: str | Path = DEFAULT_WEIGHTS, random_init: int | None = None, bf16: bool | None = None, **detector_kwargs
+    weights: str | Path = DEFAULT_WEIGHTS,
+    random_init: int | None = None,
+    bf16: bool | None = None,
+    int8: bool | None = None,
+    **detector_kwargs,
 ) -> RDNFeature:
     """:meth:`RDNFeature.from_pretrained` of ``weights``, or with ``random_init=mchan`` an untrained network of that
-    width, seeded so that every run and process builds the same one, in eval mode.
+    width, seeded so that every run and process builds the same one, in eval mode (an untrained one never in int8:
+    it has no calibration).
 
     Example:
         >>> torch.equal(*(build_rdn_feature(random_init=1).descriptor.rdn.fen.ops[0].weight for _ in range(2)))
         True
     """
     if random_init is None:
-        return RDNFeature.from_pretrained(weights, bf16=bf16, **detector_kwargs)
+        return RDNFeature.from_pretrained(weights, bf16=bf16, int8=int8, **detector_kwargs)
+    if int8:
+        raise ValueError("int8=True needs the int8 calibration of trained weights; an untrained network has none")
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         return RDNFeature(mchan=random_init, bf16=bf16, **detector_kwargs).eval()

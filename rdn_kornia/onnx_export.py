@@ -23,7 +23,7 @@ What stays in Python (or in the host application):
   memory grows with ``H * W``;
 - FEN only on the stride-4 grid (:meth:`~rdn_kornia.models.FEN.lattice`): the graph runs FEN at every pixel; for a
   lattice model (``RDN(lattice=True)``) it pools FEN's stride-4 samples, so the descriptors are the same;
-- bfloat16: the graph computes in float32 whatever the descriptor's ``bf16`` flag;
+- bfloat16 and int8: the graph computes in float32 whatever the descriptor's ``bf16`` and ``int8`` flags;
 - matching (e.g. kornia's ``DescriptorMatcher("mnn")``, :func:`rdn_kornia.matching.descriptor_matcher`) and any
   refinement or geometric verification.
 
@@ -176,6 +176,7 @@ class _PointDescriber(nn.Module):
         super().__init__()
         self.rdn = optimize_for_inference(rdn).cpu()
         self.rdn.fen.tile_size = None
+        self.rdn.fen.quantize(None)  # the graph in float32: oneDNN's int8 kernels are not ONNX operators
 
     def forward(self, image: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
         d_low = self.rdn.fen(image)

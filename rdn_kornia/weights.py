@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import pickle
 from pathlib import Path
 
@@ -13,7 +14,9 @@ from .models import RDN
 __all__ = [
     "DEFAULT_WEIGHTS",
     "PRETRAINED",
+    "INT8_CALIBRATION",
     "export_checkpoint",
+    "int8_calibration",
     "load_rdn",
     "read_checkpoint",
     "resolve_weights",
@@ -42,6 +45,8 @@ PRETRAINED: dict[str, Path] = {
 #: to 45 degrees, scales 0.5-2 and strong perspective (``conf/rdn_realphoto_wide_m2.yaml``, from the ``"realphoto"``
 #: weights)
 DEFAULT_WEIGHTS = "realphoto_wide_m2"
+#: FEN's int8 activation ranges of the shipped weights, by their digest (``scripts/calibrate_int8.py``)
+INT8_CALIBRATION = _PRETRAINED_DIR / "int8_calibration.json"
 _ZIP_MAGIC, _PICKLE_MAGIC = b"PK\x03\x04", b"\x80"
 
 
@@ -162,6 +167,15 @@ def load_rdn(weights: str | Path = DEFAULT_WEIGHTS) -> RDN:
 def weights_record(weights: str | Path = DEFAULT_WEIGHTS) -> dict:
     """How a weights file (default: the shipped one) was made: config, commit, steps, time, benchmark numbers."""
     return read_checkpoint(resolve_weights(weights)).get("metadata", {})
+
+
+def int8_calibration(weights_sha256: str) -> tuple[tuple[float, float], ...] | None:
+    """The shipped int8 activation ranges (:meth:`FEN.quantize <rdn_kornia.models.FEN.quantize>`) of the weights
+    with this digest (:attr:`RDNDescriptor.weights_sha256 <rdn_kornia.RDNDescriptor>`), or ``None`` if none ship."""
+    if not INT8_CALIBRATION.is_file():
+        return None
+    entry = json.loads(INT8_CALIBRATION.read_text())["weights"].get(weights_sha256)
+    return None if entry is None else tuple((low, high) for low, high in entry["ranges"])
 
 
 def export_checkpoint(checkpoint: str | Path, output: str | Path, metadata: dict, overwrite: bool = False) -> Path:

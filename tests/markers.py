@@ -2,7 +2,7 @@
 
 import pytest
 
-from rdn_kornia.cpu import bf16_kernels, compile_supported
+from rdn_kornia.cpu import bf16_kernels, compile_supported, int8_supported
 
 #: bfloat16 convolutions exist only on CPUs with oneDNN's bf16 kernels; elsewhere the refusal is tested instead
 needs_bf16 = pytest.mark.skipif(
@@ -13,3 +13,6 @@ needs_bf16 = pytest.mark.skipif(
 needs_compile = pytest.mark.skipif(
     not compile_supported(), reason="compile=True is refused under ATEN_CPU_CAPABILITY below this CPU's AVX-512"
 )
+
+#: oneDNN's int8 convolutions exist on x86-64 builds of torch with oneDNN; elsewhere the refusal is tested instead
+needs_int8 = pytest.mark.skipif(not int8_supported(), reason="no oneDNN int8 convolutions here (x86-64 and oneDNN)")

@@ -7,7 +7,15 @@ import rdn_kornia.cpu
 import rdn_kornia.feature
 from rdn_kornia import RDNFeature
 from rdn_kornia.cli import main
-from rdn_kornia.cpu import Bf16Unsupported, CompileUnsupported, bf16_kernels, compile_supported, cpu_report, onednn_isa
+from rdn_kornia.cpu import (
+    Bf16Unsupported,
+    CompileUnsupported,
+    bf16_kernels,
+    compile_supported,
+    cpu_report,
+    int8_supported,
+    onednn_isa,
+)
 from rdn_kornia.models import RDN, optimize_for_inference
 
 
@@ -22,14 +30,15 @@ def _without_bf16(monkeypatch) -> None:
     monkeypatch.setattr(rdn_kornia.cpu, "bf16_kernels", lambda: False)
 
 
-def test_without_native_bf16_the_default_is_float32_and_equals_bf16_false(monkeypatch, image):
+def test_without_native_bf16_the_default_is_int8_where_onednn_has_it_else_float32(monkeypatch, image):
     _without_bf16(monkeypatch)
     feature = RDNFeature.from_pretrained()
     assert feature.descriptor.bf16 is False and feature.settings["bf16"] is False
+    assert feature.descriptor.int8 is int8_supported() and feature.settings["int8"] is int8_supported()
     with torch.no_grad():
         descriptors = feature(image)[2]
-        float32 = RDNFeature.from_pretrained(bf16=False)(image)[2]
-    assert descriptors.dtype == torch.float32 and torch.equal(descriptors, float32)
+        same = RDNFeature.from_pretrained(bf16=False, int8=int8_supported())(image)[2]
+    assert descriptors.dtype == torch.float32 and torch.equal(descriptors, same)
 
 
 def test_bf16_true_without_bf16_kernels_is_refused_at_the_first_call_by_name(monkeypatch, image):

@@ -13,6 +13,8 @@ from rdn_kornia.models import RDN
 from rdn_kornia.onnx_export import export_onnx
 from rdn_kornia.weights import load_rdn
 
+from .markers import needs_int8
+
 ort = pytest.importorskip("onnxruntime")
 pytest.importorskip("onnxscript")
 
@@ -59,6 +61,12 @@ def _assert_parity(rdn, session, size, kind):
 @pytest.mark.parametrize("kind", ["grid", "subpixel"])
 def test_onnxruntime_descriptors_equal_pytorch(shipped, size, kind):
     _assert_parity(*shipped, size, kind)
+
+
+@needs_int8
+def test_an_int8_feature_exports_its_float32_network(tmp_path):
+    path = export_onnx(RDNFeature.from_pretrained(int8=True), tmp_path / "int8.onnx", *SIZES[0])
+    _assert_parity(load_rdn().eval(), _session(path), SIZES[0], "grid")
 
 
 @pytest.mark.slow

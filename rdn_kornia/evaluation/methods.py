@@ -152,6 +152,7 @@ def build_feature(
     stride: int = GRID_STRIDE,
     max_keypoints: int | None = None,
     bf16: bool | None = None,
+    int8: bool | None = None,
 ) -> nn.Module:
     """Build one of :data:`METHODS` in eval mode.
 
@@ -167,6 +168,8 @@ def build_feature(
             :class:`~rdn_kornia.matcher.RDNMatcher`) and :data:`~rdn_kornia.feature.MAX_KEYPOINTS` for the other
             grid methods (matched by brute force).
         bf16: RDN under bfloat16 autocast (RDN methods only); ``None``: where the CPU has native bf16.
+        int8: RDN's FEN in int8 (RDN methods only, trained weights; see :class:`~rdn_kornia.RDNDescriptor`);
+            ``None``: where ``bf16`` is ``None`` and the CPU has no native bf16.
 
     Raises:
         ValueError: an unknown method, or weights for a method that takes none.
@@ -176,9 +179,9 @@ def build_feature(
         grid_max_keypoints = MATCHER_MAX_KEYPOINTS if method == "rdn" else MAX_KEYPOINTS
     if method in RDN_METHODS:
         untrained = mchan if random_init else None
-        return build_rdn_feature(weights, untrained, bf16, stride=stride, max_keypoints=grid_max_keypoints)
-    if weights != DEFAULT_WEIGHTS or random_init:
-        raise ValueError(f"method {method!r} takes no weights; weights and random_init are for {RDN_METHODS}")
+        return build_rdn_feature(weights, untrained, bf16, int8, stride=stride, max_keypoints=grid_max_keypoints)
+    if weights != DEFAULT_WEIGHTS or random_init or int8:
+        raise ValueError(f"method {method!r} takes no weights; weights, random_init and int8 are for {RDN_METHODS}")
     if method == "xfeat":
         return XFeatFeature(BASELINE_KEYPOINTS if max_keypoints is None else max_keypoints)
     if method == "kornia_sift":

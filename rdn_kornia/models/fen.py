@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import torch
@@ -108,6 +108,8 @@ class FEN(nn.Module):
         self.register_buffer("rgb_mean", torch.tensor(_RGB_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("rgb_std", torch.tensor(_RGB_STD).view(1, 3, 1, 1), persistent=False)
         self._compiled: dict[int, Callable] = {}  # step -> compiled net (compile)
+        self.int8_ranges: tuple[tuple[float, float], ...] | None = None  # quantize
+        self._int8_layers: dict[int, list] = {}  # step -> the packed int8 convolutions of int8_ranges
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         return self._evaluate(image, 1)
@@ -129,14 +131,53 @@ class FEN(nn.Module):
         """``torch.compile`` (same arguments) the networks that every entry point runs, tile by tile: the
         full-resolution one (``forward``, :meth:`region`) and the lattice one (:meth:`lattice`).
         ``nn.Module.compile`` would wrap ``forward`` only, which a lattice model's inference never calls."""
+        if self.int8_ranges is not None:
+            raise ValueError(
+                "FEN is int8 (quantize): int8 and compile are either-or; quantize(None) goes back to float"
+            )
         self._compiled = {
             1: torch.compile(self._describe, *args, **kwargs),
             LATTICE_STRIDE: torch.compile(self._describe_lattice, *args, **kwargs),
         }
 
+    def quantize(self, ranges: Sequence[Sequence[float]] | None) -> None:
+        """Run FEN in int8 at inference (eval mode, without gradients, on the CPU): every convolution after the first
+        on oneDNN's int8 kernels, in every entry point, from activation ranges that
+        :func:`~rdn_kornia.models.int8.calibrate_int8` measured (:mod:`rdn_kornia.models.int8`).
+
+        The weights must be folded (:func:`~rdn_kornia.models.optimize_for_inference`); they are packed now, so a
+        later change of them needs another call. ``None`` goes back to float.
+
+        Raises:
+            Int8Unsupported: this machine has no oneDNN int8 convolutions.
+            ValueError: BatchNorm not folded, not one range a convolution but the last, or a compiled FEN.
+        """
+        from .int8 import pack
+
+        if self._compiled:
+            raise ValueError("FEN is compiled: int8 and compile are either-or (build a FEN without compile)")
+        if ranges is None:
+            self.int8_ranges, self._int8_layers = None, {}
+            return
+        ranges = tuple((float(low), float(high)) for low, high in ranges)
+        self._int8_layers = {step: pack(self, ranges, step == LATTICE_STRIDE) for step in (1, LATTICE_STRIDE)}
+        self.int8_ranges = ranges
+
+    def _int8(self, image: torch.Tensor, step: int) -> torch.Tensor:
+        """FEN in int8 on the lattice of ``step``, not yet normalised."""
+        from .int8 import pack, run
+
+        if step not in self._int8_layers:  # a copy: packed again from its own weights
+            self._int8_layers[step] = pack(self, self.int8_ranges, step == LATTICE_STRIDE)
+        return run(self._int8_layers[step], (image - self.rgb_mean) / self.rgb_std)
+
+    def _runs_int8(self) -> bool:
+        return self.int8_ranges is not None and not self.training and not torch.is_grad_enabled()
+
     def __getstate__(self) -> dict:
-        """A copy or a pickle runs eager, as after ``nn.Module.compile``: the compiled nets are bound to this FEN."""
-        return {**super().__getstate__(), "_compiled": {}}
+        """A copy or a pickle runs eager, as after ``nn.Module.compile``: the compiled nets are bound to this FEN.
+        An int8 FEN stays int8: it packs its own weights again at its first call."""
+        return {**super().__getstate__(), "_compiled": {}, "_int8_layers": {}}
 
     def _evaluate(self, image: torch.Tensor, step: int, box: tuple[int, int, int, int] | None = None) -> torch.Tensor:
         if image.shape[1] == 1:
@@ -149,6 +190,8 @@ class FEN(nn.Module):
         return self._describe_tiled(image, net, step, box or (0, height, 0, width), tile or max(height, width))
 
     def _describe(self, image: torch.Tensor) -> torch.Tensor:
+        if self._runs_int8():
+            return _normalize(self._int8(image, 1))
         return _normalize(self.ops((image - self.rgb_mean) / self.rgb_std))
 
     def _describe_lattice(self, image: torch.Tensor) -> torch.Tensor:
@@ -156,12 +199,25 @@ class FEN(nn.Module):
         rows, columns = _lattice_count(height, LATTICE_STRIDE), _lattice_count(width, LATTICE_STRIDE)
         if rows == 0 or columns == 0:
             return image.new_zeros(batch, self.dim, rows, columns)
+        if self._runs_int8():
+            return _normalize(self._int8(image, LATTICE_STRIDE))
+        *_, features = self.lattice_layers(image)
+        return _normalize(features)
+
+    def lattice_layers(self, image: torch.Tensor) -> Iterator[torch.Tensor]:
+        """Each convolution's output on the lattice (after its BatchNorm and ReLU), float, the last before the
+        normalisation: what :meth:`lattice` computes, layer by layer (int8 calibration reads them)."""
+        rows, columns = _lattice_count(image.shape[-2], LATTICE_STRIDE), _lattice_count(image.shape[-1], LATTICE_STRIDE)
         features = (image - self.rgb_mean) / self.rgb_std
         convs = iter(_LATTICE_CONVS)
+        first = True
         for module in self.ops:
             if not isinstance(module, nn.Conv2d):
                 features = module(features)
                 continue
+            if not first:  # the previous convolution's output, after the modules that follow it
+                yield features
+            first = False
             stride, padding, dilation, crop = next(convs)
             if isinstance(module, ConvReLU):
                 features = module.convolve(features, stride, padding, dilation)
@@ -170,7 +226,7 @@ class FEN(nn.Module):
             if crop:  # a contiguous map: the next convs run faster on it than on the strided view
                 layout = torch.channels_last if is_channels_last(features) else torch.contiguous_format
                 features = features[..., 1 : rows + 1, 1 : columns + 1].contiguous(memory_format=layout)
-        return _normalize(features)
+        yield features
 
     def _describe_tiled(
         self, image: torch.Tensor, net: Callable, step: int, box: tuple[int, int, int, int], tile: int
