@@ -18,8 +18,8 @@ Configurations, all on the same image (scikit-image's ``astronaut`` resized to e
 
 - the shipped default, ``RDNFeature.from_pretrained()`` with the library's defaults and no process-wide setting
   (its width, BatchNorm folded, channels-last, the default grid, bfloat16 autocast where the CPU has native bf16):
-  the reference row; the same with ``bf16=False`` (float32: what a CPU without native bf16 runs); each
-  ``--weights`` with ``int8=True`` (FEN's lattice on oneDNN's int8 kernels; x86 only); the same with
+  the reference row; the same with ``bf16=False`` (float32; a CPU without native bf16 runs int8 FEN by default on x86); each
+  ``--weights`` with ``int8=True`` (FEN on oneDNN's int8 kernels; x86 only); the same with
   ``compile=True`` (FEN compiled by inductor with frozen weights: its compilation is part of the first call, so of
   its peak memory, not of its time);
 - the shipped default in a process that first calls ``rdn_kornia.memory.keep_freed_memory()``, as the
@@ -106,7 +106,7 @@ class Case:
     weights: str = DEFAULT_WEIGHTS  # the shipped rows' weights by name (rdn_kornia.weights.PRETRAINED)
     huge_pages: bool = False  # run with THP_MEM_ALLOC_ENABLE=1
     bf16: bool | None = None  # the shipped rows' bf16 (None: from_pretrained's default, native bf16 only)
-    int8: bool = False  # the shipped rows' int8 (FEN's lattice on oneDNN's int8 kernels)
+    int8: bool = False  # the shipped rows' int8 (FEN on oneDNN's int8 kernels)
 
     @property
     def label(self) -> str:

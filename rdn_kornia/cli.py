@@ -167,13 +167,18 @@ class FeatureOptions:
     def weights_label(self) -> str:
         return f"untrained (random, mchan {self.random_init})" if self.random_init else str(self.weights)
 
+    @property
+    def _int8(self) -> bool | None:
+        """``int8``, off where the network runs on another device than the CPU (int8 is the CPU's)."""
+        return self.int8 if torch.device(self.device).type == "cpu" else False
+
     def build(self, method: str = "rdn", grid_cap: int = MAX_KEYPOINTS) -> torch.nn.Module:
         """The feature of ``method`` (see :data:`~rdn_kornia.evaluation.methods.METHODS`) in eval mode; ``rdn``'s grid
         is capped at ``grid_cap`` keypoints where the options set no ``max_keypoints`` (the other methods take
         :func:`~rdn_kornia.evaluation.methods.build_feature`'s defaults)."""
         if method == "rdn":  # without the evaluation package, which the feature does not need
             grid = {"stride": self.stride, "max_keypoints": self.max_keypoints or grid_cap}
-            return build_rdn_feature(self.weights, self.random_init, self.bf16, self.int8, **grid).to(self.device)
+            return build_rdn_feature(self.weights, self.random_init, self.bf16, self._int8, **grid).to(self.device)
         from .evaluation.methods import RDN_METHODS, build_feature
 
         rdn = method in RDN_METHODS
@@ -185,7 +190,7 @@ class FeatureOptions:
             stride=self.stride,
             max_keypoints=self.max_keypoints,
             bf16=self.bf16 if rdn else False,
-            int8=self.int8 if rdn else False,
+            int8=self._int8 if rdn else False,
         )
         return feature.to(self.device)
 

@@ -35,7 +35,7 @@ class Bf16Unsupported(ValueError):
     """``bf16=True`` on a CPU without oneDNN's bfloat16 convolutions."""
 
 
-class Int8Unsupported(RuntimeError):
+class Int8Unsupported(ValueError):
     """int8 asked for where torch has no oneDNN int8 convolutions (:func:`int8_supported`)."""
 
 
@@ -188,5 +188,5 @@ def require_int8_support() -> None:
         raise Int8Unsupported(
             f"int8 needs oneDNN's int8 convolutions (an x86-64 CPU and a torch built with oneDNN); this machine is "
             f"{platform.machine()!r} with quantized engines {torch.backends.quantized.supported_engines}: use float32 "
-            "(int8=False)"
+            "(int8=False, or fen.quantize(None) for a FEN quantized elsewhere)"
         )

@@ -167,13 +167,13 @@ class RDNDescriptor(nn.Module):
             channels-last memory (:func:`~rdn_kornia.models.optimize_for_inference`): the same descriptors, faster.
         compile: with ``optimize``, also compile FEN with inductor (seconds per new image size).
         int8: with ``optimize``, run FEN in int8 on oneDNN (:meth:`~rdn_kornia.models.FEN.quantize`), with the
-            activation ranges shipped for these weights (:func:`~rdn_kornia.weights.int8_calibration`): faster than
-            float32 on every x86 CPU; descriptors differ from float32 ones by rounding. Not with ``bf16`` or
+            activation ranges shipped for these weights (:func:`~rdn_kornia.weights.int8_calibration`), on images on
+            the CPU (float32 on other devices); descriptors differ from float32 ones by rounding. Not with ``bf16`` or
             ``compile``; refused with :class:`~rdn_kornia.cpu.Int8Unsupported` where oneDNN has no int8
             convolutions (e.g. ARM). ``None`` (the default of :meth:`RDNFeature.from_pretrained`): on where ``bf16``
             is ``None`` and resolves to off (no native bf16), oneDNN has int8 convolutions, ``optimize`` is on without
-            ``compile`` and a calibration ships for the weights; :attr:`int8` holds the choice made. Training runs
-            float32 either way.
+            ``compile`` and a calibration ships for the weights; :attr:`int8` tells whether FEN is quantized. Training
+            runs float32 either way.
 
     Shape:
         - Input: image :math:`(B, 3, H, W)` RGB or :math:`(B, 1, H, W)` grey in [0, 1], LAFs :math:`(B, N, 2, 3)`.
@@ -223,10 +223,14 @@ class RDNDescriptor(nn.Module):
             int8 = bf16 is None and not native_bf16() and optimize and not compile and int8_supported()
             int8 = int8 and int8_calibration(self.weights_sha256) is not None
         self.bf16 = False if int8 else resolve_bf16(bf16)
-        self.int8 = bool(int8)
         self.rdn = optimize_for_inference(rdn, compile=compile) if optimize else rdn
         if int8:
             self.rdn.fen.quantize(self._int8_ranges(weights))
+
+    @property
+    def int8(self) -> bool:
+        """Whether FEN runs in int8 (:meth:`~rdn_kornia.models.FEN.quantize`), as chosen here or quantized since."""
+        return self.rdn.fen.int8_ranges is not None
 
     def _int8_ranges(self, weights: str | Path | None) -> tuple[tuple[float, float], ...]:
         ranges = int8_calibration(self.weights_sha256)
@@ -359,7 +363,7 @@ class RDNFeature(LocalFeature):
                 float32 descriptors on every machine (see :class:`RDNDescriptor`).
             compile: with ``optimize``, also compile FEN.
             int8: FEN in int8 (see :class:`RDNDescriptor`); by default where ``bf16`` is left unset and
-                the CPU has no native bf16 (then int8 is the faster), on x86; ``False`` keeps float32 there.
+                the CPU has no native bf16, on x86; ``False`` keeps float32 there.
             detector_kwargs: ``stride``, ``border``, ``max_keypoints`` of the grid.
         """
         return cls(weights, optimize=optimize, bf16=bf16, compile=compile, int8=int8, **detector_kwargs).eval()

@@ -6,7 +6,7 @@ For each shipped model (or those of ``--weights``), :func:`rdn_kornia.models.int
 optimised float32 network on the corpus's train-split training photos (``split_evenly``'s train part: never the
 validation photos that chose checkpoints, never a test or reserved image), each shrunk to ``--max-size``, and the
 ranges go to ``rdn_kornia/pretrained/int8_calibration.json`` by the weights' digest, with the photos and the
-quantile. Weights already there are kept unless named in ``--weights``; their entries are replaced.
+quantile of each entry. Weights already there are kept unless named in ``--weights``; their entries are replaced.
 """
 
 from __future__ import annotations
@@ -38,16 +38,17 @@ def main() -> None:
     photos = train[::step][: args.images]
     images = [read_image(path, args.max_size) for path in photos]
     calibration = json.loads(INT8_CALIBRATION.read_text()) if INT8_CALIBRATION.is_file() else {"weights": {}}
-    calibration.update(
-        quantile=args.quantile,
-        max_size=args.max_size,
-        photos=[path.name for path in photos],
-        recipe=f"python scripts/calibrate_int8.py <corpus> --images {args.images} --max-size {args.max_size}",
-    )
+    how = {
+        "quantile": args.quantile,
+        "max_size": args.max_size,
+        "photos": [path.name for path in photos],
+        "recipe": f"python scripts/calibrate_int8.py <corpus> --weights <name> --images {args.images} "
+        f"--max-size {args.max_size} --quantile {args.quantile}",
+    }
     for name in args.weights or list(PRETRAINED):
         descriptor = RDNFeature.from_pretrained(name, bf16=False).descriptor
         ranges = calibrate_int8(descriptor.rdn.fen, images, args.quantile)
-        calibration["weights"][descriptor.weights_sha256] = {"name": name, "ranges": [list(r) for r in ranges]}
+        calibration["weights"][descriptor.weights_sha256] = {"name": name, "ranges": [list(r) for r in ranges], **how}
         print(f"{name}: {', '.join(f'[{low:.2f}, {high:.2f}]' for low, high in ranges)}")
     with atomic_output(INT8_CALIBRATION) as temporary:
         temporary.write_text(json.dumps(calibration, indent=1) + "\n")

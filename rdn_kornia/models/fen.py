@@ -49,6 +49,8 @@ class FEN(nn.Module):
     :meth:`lattice` evaluates the same net only on the stride-4 grid (the à trous equivalence: R2D2's strided
     L2-Net with these weights), equal there to :meth:`forward`; :meth:`region` evaluates a window of pixels.
 
+    :meth:`quantize` runs both nets in int8 at inference (:mod:`rdn_kornia.models.int8`).
+
     In eval mode an image larger than ``tile_size`` is processed in tiles that overlap by half the receptive field
     (25 px, 28 px for the lattice), which bounds the activation memory by the tile and gives the same output as the
     whole image at once.
@@ -141,8 +143,8 @@ class FEN(nn.Module):
         }
 
     def quantize(self, ranges: Sequence[Sequence[float]] | None) -> None:
-        """Run FEN in int8 at inference (eval mode, without gradients, on the CPU): every convolution after the first
-        on oneDNN's int8 kernels, in every entry point, from activation ranges that
+        """Run FEN in int8 at inference (eval mode, without gradients, images on the CPU; float32 otherwise): every
+        convolution after the first on oneDNN's int8 kernels, in every entry point, from activation ranges that
         :func:`~rdn_kornia.models.int8.calibrate_int8` measured (:mod:`rdn_kornia.models.int8`).
 
         The weights must be folded (:func:`~rdn_kornia.models.optimize_for_inference`); they are packed now, so a
@@ -154,11 +156,11 @@ class FEN(nn.Module):
         """
         from .int8 import pack
 
-        if self._compiled:
-            raise ValueError("FEN is compiled: int8 and compile are either-or (build a FEN without compile)")
         if ranges is None:
             self.int8_ranges, self._int8_layers = None, {}
             return
+        if self._compiled:
+            raise ValueError("FEN is compiled: int8 and compile are either-or (build a FEN without compile)")
         ranges = tuple((float(low), float(high)) for low, high in ranges)
         self._int8_layers = {step: pack(self, ranges, step == LATTICE_STRIDE) for step in (1, LATTICE_STRIDE)}
         self.int8_ranges = ranges
@@ -171,8 +173,10 @@ class FEN(nn.Module):
             self._int8_layers[step] = pack(self, self.int8_ranges, step == LATTICE_STRIDE)
         return run(self._int8_layers[step], (image - self.rgb_mean) / self.rgb_std)
 
-    def _runs_int8(self) -> bool:
-        return self.int8_ranges is not None and not self.training and not torch.is_grad_enabled()
+    def _runs_int8(self, image: torch.Tensor) -> bool:
+        """Whether ``image`` goes through the int8 net: quantized, in eval mode, without gradients, on the CPU."""
+        quantized = self.int8_ranges is not None and image.device.type == "cpu"
+        return quantized and not self.training and not torch.is_grad_enabled()
 
     def __getstate__(self) -> dict:
         """A copy or a pickle runs eager, as after ``nn.Module.compile``: the compiled nets are bound to this FEN.
@@ -190,7 +194,7 @@ class FEN(nn.Module):
         return self._describe_tiled(image, net, step, box or (0, height, 0, width), tile or max(height, width))
 
     def _describe(self, image: torch.Tensor) -> torch.Tensor:
-        if self._runs_int8():
+        if self._runs_int8(image):
             return _normalize(self._int8(image, 1))
         return _normalize(self.ops((image - self.rgb_mean) / self.rgb_std))
 
@@ -199,14 +203,15 @@ class FEN(nn.Module):
         rows, columns = _lattice_count(height, LATTICE_STRIDE), _lattice_count(width, LATTICE_STRIDE)
         if rows == 0 or columns == 0:
             return image.new_zeros(batch, self.dim, rows, columns)
-        if self._runs_int8():
+        if self._runs_int8(image):
             return _normalize(self._int8(image, LATTICE_STRIDE))
         *_, features = self.lattice_layers(image)
         return _normalize(features)
 
     def lattice_layers(self, image: torch.Tensor) -> Iterator[torch.Tensor]:
-        """Each convolution's output on the lattice (after its BatchNorm and ReLU), float, the last before the
-        normalisation: what :meth:`lattice` computes, layer by layer (int8 calibration reads them)."""
+        r"""Each convolution's output on its lattice (after its BatchNorm and ReLU) in float, :math:`(B, C_i, H_i,
+        W_i)`, the last :math:`(B, dim, H_g, W_g)` before the normalisation: what :meth:`lattice` computes, layer
+        by layer (int8 calibration reads them)."""
         rows, columns = _lattice_count(image.shape[-2], LATTICE_STRIDE), _lattice_count(image.shape[-1], LATTICE_STRIDE)
         features = (image - self.rgb_mean) / self.rgb_std
         convs = iter(_LATTICE_CONVS)

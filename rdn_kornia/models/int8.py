@@ -7,7 +7,7 @@ them and ``ONEDNN_MAX_CPU_ISA`` allows):
 
 - weights: symmetric, one scale per output channel, on 7 bits (its largest absolute weight maps to 63): without
   VNNI (AVX2, AVX-512 before Cascade Lake) oneDNN sums pairs of ``uint8 x int8`` products in 16 bits, which 7-bit
-  weights never saturate, so every x86 CPU gives the same descriptors;
+  weights never saturate, so no x86 CPU loses precision there;
 - activations: ``uint8`` with one scale and zero point per layer, from the range that :func:`calibrate_int8`
   measured on images (the ``quantile`` and ``1 - quantile`` of the layer's outputs, widened to hold 0), so the zero
   padding of every convolution stays an exact 0;
@@ -139,14 +139,17 @@ def pack(fen: FEN, ranges: Sequence[tuple[float, float]], lattice: bool) -> list
         Int8Unsupported: see :func:`~rdn_kornia.cpu.require_int8_support`.
         ValueError: BatchNorm not folded, or not one range a convolution but the last.
     """
-    require_int8_support()
     convs = _convolutions(fen)
     if len(ranges) != len(convs) - 1:
         raise ValueError(
             f"int8 needs one activation range per convolution but the last: {len(convs) - 1}, got {len(ranges)}"
         )
-    if not convs[0][1]:
-        raise ValueError("int8 needs a ReLU after FEN's first convolution (its rounding into uint8 relies on it)")
+    if not convs[0][1] or ranges[0][0] < 0:
+        raise ValueError(
+            "int8 needs a ReLU after FEN's first convolution and its range to start at 0 (its rounding into uint8 "
+            f"relies on both), got the range {tuple(ranges[0])}"
+        )
+    require_int8_support()
     quantizations = [_quantization(low, high) for low, high in ranges]
     first, _ = convs[0]
     scale = quantizations[0][0]
@@ -179,13 +182,12 @@ def pack(fen: FEN, ranges: Sequence[tuple[float, float]], lattice: bool) -> list
         packed = torch.ops.onednn.qconv_prepack(
             weight_int8, weight_scales, input_scale, input_zero_point, *pairs, 1, None
         )
-        bias = torch.zeros(conv.out_channels) if conv.bias is None else conv.bias.float()
         layers.append(
             _Layer(
                 packed,
                 weight_scales,
                 torch.zeros(conv.out_channels, dtype=torch.long),
-                bias,
+                conv.bias.float(),
                 *pairs,
                 crop,
                 input_scale,

@@ -1,4 +1,6 @@
 import copy
+import io
+import json
 import platform
 
 import pytest
@@ -10,7 +12,7 @@ from rdn_kornia.cpu import Int8Unsupported, int8_supported
 from rdn_kornia.feature import RDNDescriptor
 from rdn_kornia.models import RDN, optimize_for_inference
 from rdn_kornia.models.int8 import calibrate_int8
-from rdn_kornia.weights import PRETRAINED, int8_calibration
+from rdn_kornia.weights import INT8_CALIBRATION, PRETRAINED, int8_calibration
 
 from ..markers import needs_int8
 from .test_fusion import trained_like
@@ -38,6 +40,8 @@ def test_calibration_ships_for_every_shipped_model_and_matches_its_weights():
         descriptor = RDNDescriptor(name)
         ranges = int8_calibration(descriptor.weights_sha256)  # by digest: retrained weights need a new calibration
         assert ranges is not None, f"{name}: run scripts/calibrate_int8.py"
+        entries = json.loads(INT8_CALIBRATION.read_text())["weights"]
+        assert entries[descriptor.weights_sha256]["name"] == name
         assert len(ranges) == 8  # FEN's 9 convolutions but the last
         assert all(low <= 0 < high for low, high in ranges)
         assert all(low == 0 for low, _ in ranges[:6])  # ReLU outputs
@@ -75,16 +79,25 @@ def test_own_weights_calibrated_and_quantized(photo):
         rdn.fen.quantize(ranges)
         int8 = rdn.fen.lattice(image)
         copied = copy.deepcopy(rdn).fen.lattice(image)  # packs its own weights again
+        buffer = io.BytesIO()
+        torch.save(rdn, buffer)
+        buffer.seek(0)
+        pickled = torch.load(buffer, weights_only=False).fen.lattice(image)
         with torch.enable_grad():
             trained = rdn.fen.lattice(image)  # gradients need the float network
+        rdn.fen.train()
+        in_training_mode = rdn.fen.lattice(image)
+        rdn.fen.eval()
+        assert not rdn.fen._runs_int8(image.to("meta"))  # another device than the CPU runs float32
         rdn.fen.quantize(None)
         back = rdn.fen.lattice(image)
     assert torch.equal(F.normalize(layers[-1], dim=1), float32)
     assert exact == tuple((float(layer.min()), float(layer.max())) for layer in layers[:-1])
     assert cosines(float32.movedim(1, -1), int8.movedim(1, -1)).mean() > 0.99
     assert not torch.equal(float32, int8)
-    assert torch.equal(copied, int8)
+    assert torch.equal(copied, int8) and torch.equal(pickled, int8)
     assert torch.equal(trained, float32)
+    assert torch.equal(in_training_mode, float32)  # training mode: float (the folded net has no BatchNorm left)
     assert torch.equal(back, float32)
 
 
@@ -125,7 +138,7 @@ def test_int8_is_the_default_only_where_bf16_is_not_native(monkeypatch):
     assert not RDNFeature.from_pretrained().descriptor.bf16
     assert not RDNFeature.from_pretrained(bf16=False).descriptor.int8  # float32 asked for
     assert not RDNFeature.from_pretrained(compile=False, optimize=False).descriptor.int8
-    assert not RDNFeature(mchan=1, lattice=True, optimize=True, int8=None).descriptor.int8  # no calibration
+    assert not RDNFeature(mchan=1, lattice=True, optimize=True, bf16=None, int8=None).descriptor.int8  # no calibration
     monkeypatch.setattr("rdn_kornia.feature.native_bf16", lambda: True)
     assert not RDNFeature.from_pretrained().descriptor.int8
 
