@@ -17,10 +17,9 @@ peak RSS minus that baseline. That call is the warm-up; the time is the median o
 Configurations, all on the same image (scikit-image's ``astronaut`` resized to each size, contiguous NCHW):
 
 - the shipped default, ``RDNFeature.from_pretrained()`` with the library's defaults and no process-wide setting
-  (its width, BatchNorm folded, channels-last, the default grid, bfloat16 autocast where the CPU has native bf16):
-  the reference row; the same with ``bf16=False`` (float32; a CPU without native bf16 runs int8 FEN by default on x86); each
-  ``--weights`` with ``int8=True`` (FEN on oneDNN's int8 kernels; x86 only); the same with
-  ``compile=True`` (FEN compiled by inductor with frozen weights: its compilation is part of the first call, so of
+  (its width, BatchNorm folded, channels-last, the default grid, bfloat16 autocast where the CPU has native bf16,
+  else int8 FEN on x86): the reference row; the same with ``bf16=False`` (float32); each ``--weights`` with
+  ``int8=True`` (FEN on oneDNN's int8 kernels; x86 only); the same with ``compile=True`` (FEN compiled by inductor with frozen weights: its compilation is part of the first call, so of
   its peak memory, not of its time);
 - the shipped default in a process that first calls ``rdn_kornia.memory.keep_freed_memory()``, as the
   ``rdn-kornia`` command does: glibc keeps freed memory for the next call instead of every large tensor being fresh
