@@ -19,8 +19,8 @@ Configurations, all on the same image (scikit-image's ``astronaut`` resized to e
 - the shipped default, ``RDNFeature.from_pretrained()`` with the library's defaults and no process-wide setting
   (its width, BatchNorm folded, channels-last, the default grid, bfloat16 autocast where the CPU has native bf16,
   else int8 FEN on x86): the reference row; the same with ``bf16=False`` (float32); each ``--weights`` with
-  ``int8=True`` (FEN on oneDNN's int8 kernels; x86 only); the same with ``compile=True`` (FEN compiled by inductor with frozen weights: its compilation is part of the first call, so of
-  its peak memory, not of its time);
+  ``int8=True`` (FEN on oneDNN's int8 kernels; x86 only); the same with ``compile=True`` (FEN compiled by inductor
+  with frozen weights: its compilation is part of the first call, so of its peak memory, not of its time);
 - the shipped default in a process that first calls ``rdn_kornia.memory.keep_freed_memory()``, as the
   ``rdn-kornia`` command does: glibc keeps freed memory for the next call instead of every large tensor being fresh
   memory from the kernel, paged in 4 kB at a time on first touch; and the shipped default with
