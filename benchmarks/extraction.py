@@ -105,7 +105,7 @@ class Case:
     weights: str = DEFAULT_WEIGHTS  # the shipped rows' weights by name (rdn_kornia.weights.PRETRAINED)
     huge_pages: bool = False  # run with THP_MEM_ALLOC_ENABLE=1
     bf16: bool | None = None  # the shipped rows' bf16 (None: from_pretrained's default, native bf16 only)
-    int8: bool = False  # the shipped rows' int8 (FEN on oneDNN's int8 kernels)
+    int8: bool | None = None  # the shipped rows' int8 (None: from_pretrained's default, where bf16 is not native)
 
     @property
     def label(self) -> str:
