@@ -219,21 +219,24 @@ class RDNDescriptor(nn.Module):
             _refuse_mismatch(weights, "lattice", lattice, rdn.config["lattice"])
         self.config = rdn.config
         self.weights_sha256 = _digest(rdn)
+        ranges = int8_calibration(self.weights_sha256) if int8 is not False else None
         if int8 is None:  # int8 where nothing else was asked and bf16 is not native
             int8 = bf16 is None and not native_bf16() and optimize and not compile and int8_supported()
-            int8 = int8 and int8_calibration(self.weights_sha256) is not None
+            int8 = int8 and ranges is not None
         self.bf16 = False if int8 else resolve_bf16(bf16)
         self.rdn = optimize_for_inference(rdn, compile=compile) if optimize else rdn
         if int8:
-            self.rdn.fen.quantize(self._int8_ranges(weights))
+            self.rdn.fen.quantize(self._int8_ranges(weights, ranges))
 
     @property
     def int8(self) -> bool:
         """Whether FEN runs in int8 (:meth:`~rdn_kornia.models.FEN.quantize`), as chosen here or quantized since."""
         return self.rdn.fen.int8_ranges is not None
 
-    def _int8_ranges(self, weights: str | Path | None) -> tuple[tuple[float, float], ...]:
-        ranges = int8_calibration(self.weights_sha256)
+    def _int8_ranges(
+        self, weights: str | Path | None, ranges: tuple[tuple[float, float], ...] | None
+    ) -> tuple[tuple[float, float], ...]:
+        """The shipped ``ranges`` of these weights, refused with the way to calibrate where none ship."""
         if ranges is None:
             which = "an untrained network" if weights is None else f"the weights {weights}"
             raise ValueError(

@@ -171,7 +171,7 @@ class FEN(nn.Module):
 
         if step not in self._int8_layers:  # a copy: packed again from its own weights
             self._int8_layers[step] = pack(self, self.int8_ranges, step == LATTICE_STRIDE)
-        return run(self._int8_layers[step], (image - self.rgb_mean) / self.rgb_std)
+        return run(self._int8_layers[step], self._standardize(image))
 
     def _runs_int8(self, image: torch.Tensor) -> bool:
         """Whether ``image`` goes through the int8 net: quantized, in eval mode, without gradients, on the CPU."""
@@ -193,10 +193,14 @@ class FEN(nn.Module):
             return net(image)
         return self._describe_tiled(image, net, step, box or (0, height, 0, width), tile or max(height, width))
 
+    def _standardize(self, image: torch.Tensor) -> torch.Tensor:
+        """The image in ImageNet's statistics, as R2D2 reads it."""
+        return (image - self.rgb_mean) / self.rgb_std
+
     def _describe(self, image: torch.Tensor) -> torch.Tensor:
         if self._runs_int8(image):
             return _normalize(self._int8(image, 1))
-        return _normalize(self.ops((image - self.rgb_mean) / self.rgb_std))
+        return _normalize(self.ops(self._standardize(image)))
 
     def _describe_lattice(self, image: torch.Tensor) -> torch.Tensor:
         batch, _, height, width = image.shape
@@ -213,7 +217,7 @@ class FEN(nn.Module):
         W_i)`, the last :math:`(B, dim, H_g, W_g)` before the normalisation: what :meth:`lattice` computes, layer
         by layer (int8 calibration reads them)."""
         rows, columns = _lattice_count(image.shape[-2], LATTICE_STRIDE), _lattice_count(image.shape[-1], LATTICE_STRIDE)
-        features = (image - self.rgb_mean) / self.rgb_std
+        features = self._standardize(image)
         convs = iter(_LATTICE_CONVS)
         first = True
         for module in self.ops:

@@ -196,7 +196,7 @@ def pack(fen: FEN, ranges: Sequence[tuple[float, float]], lattice: bool) -> list
                 output_zero_point,
                 torch.float32 if last else None,
                 "relu" if relu else "none",
-            )  # fmt: skip
+            )
         )
     return layers
 
