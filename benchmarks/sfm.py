@@ -6,6 +6,8 @@
         --rdn-options "" "--max-residual 2" "--no-both-ways "       # RDN variants: options of rdn-kornia sfm
     python benchmarks/sfm.py --scenes data/posebench/scenes --split validation --runs 1 \
         --xfeat-options "" "--mapping-share none"                  # XFeat variants, the same way
+    python benchmarks/sfm.py --scenes data/posebench/scenes --split validation --runs 1 --features rdn-grid \
+        --rdn-options "--max-keypoints 8000"       # RDN's grid features matched as a detector's, at most 8,000
 
 Each scene is a folder of ``rdn-kornia posebench``'s output (``<scene>/sfm/images``, ``<scene>/quality.json`` for its
 split). Every run is the command as a user types it, in a fresh process, into ``--output/<scene>/<features>-<run>``
@@ -55,7 +57,7 @@ def main() -> None:
     parser.add_argument("--scenes", type=Path, required=True, help="rdn-kornia posebench's scenes/ folder")
     parser.add_argument("--split", choices=("validation", "test"), help="the scenes of this split")
     parser.add_argument("--names", nargs="+", help="these scenes (default: all of --split)")
-    parser.add_argument("--features", nargs="+", choices=("rdn", "xfeat"), default=["rdn", "xfeat"])
+    parser.add_argument("--features", nargs="+", choices=("rdn", "rdn-grid", "xfeat"), default=["rdn", "xfeat"])
     parser.add_argument("--runs", type=int, default=3, help="runs per scene and features (default 3)")
     parser.add_argument("--output", type=Path, default=Path("out/sfm"), help="runs go to OUTPUT/<scene>/<features>-N")
     parser.add_argument("--json", type=Path, help="also write every run's summary here")
@@ -63,8 +65,8 @@ def main() -> None:
         "--rdn-options",
         nargs="+",
         default=[""],
-        help="rdn: one variant per value, each a string of rdn-kornia sfm options (default: one, its defaults; a "
-        "lone flag needs a space, '--no-both-ways ', or the form --rdn-options=--no-both-ways)",
+        help="rdn and rdn-grid: one variant per value, each a string of rdn-kornia sfm options (default: one, its "
+        "defaults; a lone flag needs a space, '--no-both-ways ', or the form --rdn-options=--no-both-ways)",
     )
     parser.add_argument(
         "--xfeat-options",
@@ -89,7 +91,7 @@ def main() -> None:
         variants = [
             (features, options)
             for features in args.features
-            for options in (args.rdn_options if features == "rdn" else args.xfeat_options)
+            for options in (args.xfeat_options if features == "xfeat" else args.rdn_options)
         ]
         for features, options in variants:
             label = f"{features}, {options}" if options else features

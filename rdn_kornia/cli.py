@@ -591,10 +591,11 @@ def _sfm_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--output", type=Path, required=True, help="a new folder (a non-empty one is refused)")
     parser.add_argument(
         "--features",
-        choices=("rdn", "xfeat"),
+        choices=("rdn", "rdn-grid", "xfeat"),
         default="rdn",
-        help="rdn: RDNMatcher's sub-pixel matches merged into tracks (default); xfeat: XFeat's features matched by "
-        "--matcher",
+        help="rdn: RDNMatcher's sub-pixel matches merged into tracks (default); rdn-grid: RDN's grid features (at "
+        "most --max-keypoints, the best-scored where the weights have a matchability head) and xfeat: XFeat's "
+        "features, both matched by --matcher",
     )
     parser.add_argument("--pairs", type=Path, help="text file of 'name0 name1' lines (default: all pairs)")
     parser.add_argument(
@@ -636,8 +637,9 @@ def _sfm_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _sfm_matcher(features: str, options: FeatureOptions, args: argparse.Namespace) -> tuple[torch.nn.Module, dict]:
-    """The matcher of ``features`` as the SfM commands run it, and its settings: ``"rdn"``, RDNMatcher; ``"xfeat"``,
-    XFeat's features matched by ``--matcher`` / ``--threshold``."""
+    """The matcher of ``features`` as the SfM commands run it, and its settings: ``"rdn"``, RDNMatcher;
+    ``"rdn-grid"`` (RDNFeature, capped at :data:`~rdn_kornia.sfm.SFM_MAX_KEYPOINTS` unless ``--max-keypoints``) and
+    ``"xfeat"``, features matched by ``--matcher`` / ``--threshold``."""
     from kornia.feature import LocalFeatureMatcher
 
     from .sfm import SFM_MAX_KEYPOINTS
@@ -645,8 +647,11 @@ def _sfm_matcher(features: str, options: FeatureOptions, args: argparse.Namespac
     if features == "rdn":
         matcher = _pair_matcher(options, args, SFM_MAX_KEYPOINTS)
         return matcher, {"weights": options.weights_label, **matcher.settings}
-    matcher = LocalFeatureMatcher(options.build("xfeat"), descriptor_matcher(args.matcher, args.threshold))
+    feature = options.build("rdn" if features == "rdn-grid" else "xfeat", SFM_MAX_KEYPOINTS)
+    matcher = LocalFeatureMatcher(feature, descriptor_matcher(args.matcher, args.threshold))
     coarse = {"mode": args.matcher, "threshold": matcher.matcher.th}
+    if features == "rdn-grid":
+        return matcher, {"weights": options.weights_label, **feature.settings, "matcher": coarse}
     return matcher, {"max_keypoints": options.max_keypoints, "matcher": coarse}
 
 

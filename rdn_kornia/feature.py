@@ -103,9 +103,12 @@ class DenseGridDetector(nn.Module):
         half = LATTICE_STRIDE // 2
         return (stride // 2 - half) // LATTICE_STRIDE * LATTICE_STRIDE + half
 
-    def keypoints(self, height: int, width: int, device: torch.device | None = None) -> torch.Tensor:
-        """The grid ``(x, y)`` of an image of ``height`` x ``width``, :math:`(N, 2)`."""
-        stride = self.effective_stride(height, width)
+    def keypoints(
+        self, height: int, width: int, device: torch.device | None = None, widen: bool = True
+    ) -> torch.Tensor:
+        """The grid ``(x, y)`` of an image of ``height`` x ``width``, :math:`(N, 2)`; without ``widen`` at
+        ``stride`` whatever ``max_keypoints`` says."""
+        stride = self.effective_stride(height, width) if widen else self.stride
         points = grid_points(height, width, stride, device=device, offset=self.offset(stride))
         if self.border > 0:
             inside = (points >= self.border).all(-1)
@@ -113,11 +116,24 @@ class DenseGridDetector(nn.Module):
             points = points[inside]
         return points
 
-    def lafs(self, centres: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    def lafs(self, centres: torch.Tensor, height: int, width: int, widen: bool = True) -> torch.Tensor:
         """LAFs :math:`(B, N, 2, 3)` at points :math:`(B, N, 2)` of an image of ``height`` x ``width``: the grid's
-        stride as scale, orientation 0."""
-        scale = centres.new_full((*centres.shape[:2], 1, 1), float(self.effective_stride(height, width)))
+        stride as scale (without ``widen``, ``stride`` itself), orientation 0."""
+        stride = self.effective_stride(height, width) if widen else self.stride
+        scale = centres.new_full((*centres.shape[:2], 1, 1), float(stride))
         return laf_from_center_scale_ori(centres, scale, centres.new_zeros(*centres.shape[:2], 1))
+
+    @staticmethod
+    def keep(points: torch.Tensor, mask: torch.Tensor | None, image: torch.Tensor) -> torch.Tensor | None:
+        """Where ``mask`` :math:`(B, 1, H, W)` of ``image`` :math:`(B, C, H, W)` is non-zero at ``points``
+        :math:`(N, 2)`, :math:`(B, N)` bool (``None`` without a mask)."""
+        if mask is None:
+            return None
+        batch, _, height, width = image.shape
+        if mask.shape[0] != batch or mask.shape[-2:] != (height, width) or mask.numel() != batch * height * width:
+            raise ValueError(f"mask must have shape ({batch}, 1, {height}, {width}), got {tuple(mask.shape)}")
+        index = points[:, 1].long() * width + points[:, 0].long()
+        return mask.reshape(batch, -1)[:, index] > 0
 
     def forward(self, image: torch.Tensor, mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         if not isinstance(image, torch.Tensor):
@@ -129,10 +145,7 @@ class DenseGridDetector(nn.Module):
         lafs = self.lafs(points.unsqueeze(0).expand(batch, -1, -1), height, width)
         responses = points.new_ones(batch, len(points))
         if mask is not None:
-            if mask.shape[0] != batch or mask.shape[-2:] != (height, width) or mask.numel() != batch * height * width:
-                raise ValueError(f"mask must have shape ({batch}, 1, {height}, {width}), got {tuple(mask.shape)}")
-            index = points[:, 1].long() * width + points[:, 0].long()
-            keep = mask.reshape(batch, -1)[:, index] > 0
+            keep = self.keep(points, mask, image)
             lafs = lafs * keep[..., None, None]
             responses = responses * keep
         return lafs, responses
@@ -270,6 +283,22 @@ class RDNDescriptor(nn.Module):
         with self._autocast(points.device):
             return self.rdn.describe(maps, points.float(), name=name).to(points.dtype)
 
+    @property
+    def has_matchability(self) -> bool:
+        """Whether the weights carry a matchability head (:meth:`matchability`)."""
+        return self.rdn.matchability is not None
+
+    def matchability(self, maps: RDNMaps, points: torch.Tensor, name: str = "points") -> torch.Tensor:
+        """The matchability head's probabilities :math:`(B, N)` in [0, 1] at ``points`` :math:`(B, N, 2)` (their
+        nearest pixels) from :meth:`encode`'s maps: how likely each point's descriptor finds its true match
+        (:meth:`RDN.matchability_at <rdn_kornia.models.RDN.matchability_at>`), in the points' float dtype.
+
+        Raises:
+            ValueError: the weights have no matchability head (:attr:`has_matchability`).
+        """
+        with self._autocast(points.device):
+            return self.rdn.matchability_at(maps, points.float(), name).to(points.dtype)
+
     def forward(self, image: torch.Tensor, lafs: torch.Tensor) -> torch.Tensor:
         check_image_layout(image)
         KORNIA_CHECK_LAF(lafs)
@@ -305,13 +334,18 @@ def _digest(rdn: RDN) -> str:
 class RDNFeature(LocalFeature):
     r"""RDN on a uniform grid as one kornia ``LocalFeature``: ``lafs, responses, descriptors = feature(image)``.
 
+    With weights that carry a matchability head (:attr:`RDNDescriptor.has_matchability`) the responses are its
+    probabilities, and where the grid at ``stride`` has more than ``max_keypoints`` points the best-scored ones are
+    kept, best first, instead of a wider grid. Without one, the responses are 1 and the grid widens.
+
     Args:
         weights: ``None`` (untrained), a shipped name (``"realphoto_wide_m2"``) or a checkpoint path (see
             :class:`RDNDescriptor`); :meth:`from_pretrained` is the usual way to load weights.
         stride: grid spacing in pixels (default :data:`GRID_STRIDE`).
         border: grid points closer than this to the edge are dropped.
-        max_keypoints: an upper bound on the keypoints per image, the grid is widened evenly above it (default
-            :data:`MAX_KEYPOINTS`); ``None`` keeps every grid point.
+        max_keypoints: an upper bound on the keypoints per image (default :data:`MAX_KEYPOINTS`): above it the
+            best-scored grid points are kept, or the grid is widened evenly without a matchability head; ``None``
+            keeps every grid point.
         mchan: FEN width multiplier of an untrained network.
         pool_sizes: HFFM's pooling cell sizes of an untrained network.
         lattice, bf16, optimize, compile, int8: see :class:`RDNDescriptor`.
@@ -342,6 +376,35 @@ class RDNFeature(LocalFeature):
             weights, mchan, pool_sizes, lattice, bf16=bf16, optimize=optimize, compile=compile, int8=int8
         )
         super().__init__(DenseGridDetector(stride, border, max_keypoints), descriptor)
+
+    def forward(
+        self, img: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """LAFs :math:`(B, N, 2, 3)`, responses :math:`(B, N)` and descriptors :math:`(B, N, 256)` of an image
+        :math:`(B, C, H, W)`; where ``mask`` :math:`(B, 1, H, W)` is 0 a slot holds a zero LAF and response 0."""
+        if not self.descriptor.has_matchability:
+            return super().forward(img, mask)
+        check_image_layout(img)
+        batch, _, height, width = img.shape
+        points = self.detector.keypoints(height, width, img.device, widen=False).to(coordinate_dtype(img.dtype))
+        if len(points) == 0:  # the detector's empty grid
+            return super().forward(img, mask)
+        keep = self.detector.keep(points, mask, img)
+        points = points.unsqueeze(0).expand(batch, -1, -1)
+        maps = self.descriptor.encode(img)
+        responses = self.descriptor.matchability(maps, points, "grid points")
+        if keep is not None:
+            responses = responses * keep
+        limit = self.detector.max_keypoints
+        if limit is not None and points.shape[1] > limit:
+            responses, best = responses.topk(limit, dim=1)
+            points = torch.gather(points, 1, best.unsqueeze(-1).expand(-1, -1, 2))
+            keep = None if keep is None else torch.gather(keep, 1, best)
+        descriptors = self.descriptor.describe(maps, points, "grid points").to(img.dtype)
+        lafs = self.detector.lafs(points, height, width, widen=False)
+        if keep is not None:
+            lafs = lafs * keep[..., None, None]
+        return lafs, responses.to(img.dtype), descriptors
 
     @classmethod
     def from_pretrained(

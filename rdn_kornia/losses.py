@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import torch
 from torch import nn
 
@@ -67,7 +69,49 @@ class TripletMarginRankingLoss(nn.Module):
         grid: torch.Tensor,
         valid: torch.Tensor,
     ) -> torch.Tensor:
-        losses = []
+        terms = self._terms(anchors, positives, candidates0, candidates1, points0, points1, grid, valid)
+        losses = [torch.relu(self.margin + positive - negative).mean() for _, positive, negative in terms]
+        if not losses:
+            return (anchors.sum() + positives.sum()) * 0.0
+        return torch.stack(losses).mean()
+
+    def matchable(
+        self,
+        anchors: torch.Tensor,
+        positives: torch.Tensor,
+        candidates0: torch.Tensor,
+        candidates1: torch.Tensor,
+        points0: torch.Tensor,
+        points1: torch.Tensor,
+        grid: torch.Tensor,
+        valid: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Which correspondences are matchable: the positive nearer than the hardest negative of both images.
+
+        Same arguments as :meth:`forward`. Returns two :math:`(B, M)` bool masks: matchable, and where that is
+        defined (valid correspondences of the pairs that count).
+        """
+        matchable, counted = torch.zeros_like(valid, dtype=torch.bool), torch.zeros_like(valid, dtype=torch.bool)
+        with torch.no_grad():
+            terms = self._terms(anchors, positives, candidates0, candidates1, points0, points1, grid, valid)
+            for b, positive, negative in terms:
+                counted[b] = valid[b]
+                matchable[b, valid[b]] = positive < negative
+        return matchable, counted
+
+    def _terms(
+        self,
+        anchors: torch.Tensor,
+        positives: torch.Tensor,
+        candidates0: torch.Tensor,
+        candidates1: torch.Tensor,
+        points0: torch.Tensor,
+        points1: torch.Tensor,
+        grid: torch.Tensor,
+        valid: torch.Tensor,
+    ) -> Iterator[tuple[int, torch.Tensor, torch.Tensor]]:
+        """Per pair that counts: its index, ``d(a, p)`` and the hardest negative's distance of its valid
+        correspondences :math:`(K,)`."""
         for b in range(anchors.shape[0]):
             keep = valid[b]
             if int(keep.sum()) < self.min_correspondences:
@@ -76,10 +120,7 @@ class TripletMarginRankingLoss(nn.Module):
             positive_distance = 2.0 - 2.0 * (anchor * positive).sum(-1)
             negative1 = self._hardest_negative(anchor, candidates1[b], grid, points1[b][keep])
             negative0 = self._hardest_negative(positive, candidates0[b], grid, points0[b][keep])
-            losses.append(torch.relu(self.margin + positive_distance - torch.minimum(negative0, negative1)).mean())
-        if not losses:
-            return (anchors.sum() + positives.sum()) * 0.0
-        return torch.stack(losses).mean()
+            yield b, positive_distance, torch.minimum(negative0, negative1)
 
     def _hardest_negative(
         self, queries: torch.Tensor, candidates: torch.Tensor, grid: torch.Tensor, exclude_around: torch.Tensor

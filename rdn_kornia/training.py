@@ -16,13 +16,14 @@ import sys
 import threading
 import warnings
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Any, NamedTuple, NoReturn
 
 import jsonargparse
 import lightning as L
 import torch
+import torch.nn.functional as F
 from kornia.feature import match_mnn
 from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, ProgressBar, TQDMProgressBar
 from lightning.pytorch.cli import LightningCLI, LRSchedulerTypeTuple, instantiate_class
@@ -30,6 +31,7 @@ from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from lightning.pytorch.utilities.rank_zero import rank_zero_info
+from torchmetrics.classification import BinaryAveragePrecision
 
 from .data.datamodule import PairDataModule
 from .evaluation.metrics import MatchingPrecision
@@ -69,6 +71,16 @@ class StepOutput(NamedTuple):
     candidates1: torch.Tensor
     grid: torch.Tensor
     distill: torch.Tensor | None = None
+    matchability: MatchabilityTerms | None = None
+
+
+class MatchabilityTerms(NamedTuple):
+    """The matchability head's loss, and its probabilities and targets :math:`(K,)` at the correspondences that count
+    (both images')."""
+
+    loss: torch.Tensor
+    probabilities: torch.Tensor
+    targets: torch.Tensor
 
 
 class RDNTraining(L.LightningModule):
@@ -77,7 +89,9 @@ class RDNTraining(L.LightningModule):
     Batches follow the pair contract of :mod:`rdn_kornia.data`: ``image0``, ``image1`` :math:`(B, 3, S, S)`,
     ``points0``, ``points1`` :math:`(B, M, 2)` and ``valid`` :math:`(B, M)`. Logged: ``train/loss``, ``val/loss``
     and ``val/precision`` (mutual-NN matching of the loss grids, a match being correct within
-    ``precision_threshold`` pixels; ``test/...`` likewise).
+    ``precision_threshold`` pixels; ``test/...`` likewise); with ``matchability`` also ``train/matchability``,
+    ``val/matchability`` (the head's binary cross-entropy), ``val/matchability_ap`` (its average precision) and
+    ``val/matchable`` (the share of matchable correspondences, the AP of a head that knows nothing).
 
     Args:
         mchan: FEN width multiplier (4 = R2D2 and the paper).
@@ -96,6 +110,14 @@ class RDNTraining(L.LightningModule):
         distill_weight: the weight of the distillation term, the mean ``1 - cos`` between this model's and the
             teacher's descriptors at every point the triplet loss reads (both images), added to the triplet loss.
         freeze_fen: train HFFM only; FEN also keeps its BatchNorm statistics.
+        matchability: add RDN's matchability head (:class:`~rdn_kornia.models.matchability.MatchabilityHead`),
+            trained with binary cross-entropy to tell, at each correspondence of both images, whether it is
+            matchable: its positive nearer than the hardest negative of either image
+            (:meth:`TripletMarginRankingLoss.matchable <rdn_kornia.losses.TripletMarginRankingLoss.matchable>`).
+            ``init_weights`` without a head start it afresh.
+        matchability_weight: the weight of that cross-entropy in the loss.
+        freeze_descriptor: train the matchability head only: FEN and HFFM are frozen in eval mode (their
+            descriptors those of ``init_weights``) and run without autograd.
         margin: the triplet margin.
         safe_radius: negatives closer than this many loss-grid cells to the true match are ignored.
         loss_stride: the spacing of anchors and negative candidates in pixels.
@@ -122,6 +144,9 @@ class RDNTraining(L.LightningModule):
         teacher_weights: str | None = None,
         distill_weight: float = 1.0,
         freeze_fen: bool = False,
+        matchability: bool = False,
+        matchability_weight: float = 1.0,
+        freeze_descriptor: bool = False,
         margin: float = 1.0,
         safe_radius: int = 4,
         loss_stride: int = 8,
@@ -137,9 +162,18 @@ class RDNTraining(L.LightningModule):
             raise ValueError(f"precision_threshold must be > 0 pixels, got {precision_threshold}")
         if not distill_weight >= 0:
             raise ValueError(f"distill_weight must be >= 0, got {distill_weight}")
+        if not matchability_weight > 0:
+            raise ValueError(f"matchability_weight must be > 0, got {matchability_weight}")
+        if freeze_descriptor and not (matchability and init_weights):
+            raise ValueError(
+                "freeze_descriptor=True trains the matchability head alone: it needs matchability=True and the "
+                "init_weights whose descriptors it scores"
+            )
         _check_optimizer(optimizer or ADAM, lr_scheduler or STEP_LR)
         self.save_hyperparameters()
-        self.rdn = RDN(mchan=mchan, pool_sizes=tuple(pool_sizes), lattice=lattice, fusion_dim=fusion_dim)
+        self.rdn = RDN(
+            mchan=mchan, pool_sizes=tuple(pool_sizes), lattice=lattice, fusion_dim=fusion_dim, matchability=matchability
+        )
         if init_weights is not None:
             self._start_from(init_weights)
         if r2d2_weights is not None:
@@ -148,6 +182,9 @@ class RDNTraining(L.LightningModule):
             if r2d2_weights is None:
                 warnings.warn("freeze_fen=True without r2d2_weights freezes a randomly initialised FEN", stacklevel=2)
             self.rdn.fen.requires_grad_(False).eval()  # Lightning keeps the modes it finds when fit starts
+        if freeze_descriptor:
+            self.rdn.fen.requires_grad_(False).eval()
+            self.rdn.hffm.requires_grad_(False).eval()
         # a plain attribute, not a submodule: the teacher stays out of the state dict and the optimizer
         self.__dict__["teacher"] = (
             None if teacher_weights is None else load_rdn(teacher_weights).eval().requires_grad_(False)
@@ -155,6 +192,7 @@ class RDNTraining(L.LightningModule):
         self.loss = TripletMarginRankingLoss(margin, safe_radius, loss_stride, min_correspondences)
         self.val_precision = MatchingPrecision(precision_threshold)
         self.test_precision = MatchingPrecision(precision_threshold)
+        self.val_matchability_ap = BinaryAveragePrecision() if matchability else None
 
     def _start_from(self, init_weights: str) -> None:
         """Load ``init_weights`` into the network; a narrower FEN is widened to this ``mchan`` (:func:`widen_fen`)."""
@@ -169,8 +207,10 @@ class RDNTraining(L.LightningModule):
             )
         if wider:
             widen_fen(start.fen, self.rdn.fen)
-        # what is not loaded from the weights: a widened FEN (set above), a fusion of another width (left as built)
+        # not loaded from the weights: a widened FEN (set above), a fusion of another width, a matchability head they
+        # lack (both left as built)
         fresh = (("fen.",) if wider else ()) + (("hffm.fusion.",) if start.fusion_dim != self.rdn.fusion_dim else ())
+        fresh += ("matchability.",) if start.matchability is None else ()
         state = {key: value for key, value in start.state_dict().items() if not key.startswith(fresh)}
         missing, _ = self.rdn.load_state_dict(state, strict=False)
         expected = {key for key in missing if key.startswith(fresh)}
@@ -179,8 +219,10 @@ class RDNTraining(L.LightningModule):
 
     def train(self, mode: bool = True) -> RDNTraining:
         super().train(mode)
-        if self.hparams.freeze_fen:
+        if self.hparams.freeze_fen or self.hparams.freeze_descriptor:
             self.rdn.fen.eval()  # a frozen FEN keeps the BatchNorm statistics it was trained with
+        if self.hparams.freeze_descriptor:
+            self.rdn.hffm.eval()
         return self
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
@@ -200,15 +242,33 @@ class RDNTraining(L.LightningModule):
         grid = grid.expand(batch_size, -1, -1)
         images = torch.cat([image0, image1])
         points = torch.cat([torch.cat([points0, grid], 1), torch.cat([points1, grid], 1)])
-        descriptors = self.rdn.at_points(images, points)
+        with torch.no_grad() if self.hparams.freeze_descriptor else nullcontext():
+            descriptors = self.rdn.at_points(images, points)
         descriptors0, descriptors1 = descriptors.chunk(2)
         anchors, candidates0 = descriptors0[:, :num_points], descriptors0[:, num_points:]
         positives, candidates1 = descriptors1[:, :num_points], descriptors1[:, num_points:]
-        loss = self.loss(anchors, positives, candidates0, candidates1, points0, points1, grid[0], valid)
-        if self.teacher is None:
-            return StepOutput(loss, anchors, candidates1, grid[0])
-        distill = self._distillation(images, points, descriptors)
-        return StepOutput(loss + self.hparams.distill_weight * distill, anchors, candidates1, grid[0], distill)
+        terms = (anchors, positives, candidates0, candidates1, points0, points1, grid[0], valid)
+        loss = self.loss(*terms)
+        step = StepOutput(loss, anchors, candidates1, grid[0])
+        if self.rdn.matchability is not None:
+            matchability = self._matchability(descriptors, num_points, *self.loss.matchable(*terms))
+            step = step._replace(loss=step.loss + self.hparams.matchability_weight * matchability.loss)
+            step = step._replace(matchability=matchability)
+        if self.teacher is not None:
+            distill = self._distillation(images, points, descriptors)
+            step = step._replace(loss=step.loss + self.hparams.distill_weight * distill, distill=distill)
+        return step
+
+    def _matchability(
+        self, descriptors: torch.Tensor, num_points: int, matchable: torch.Tensor, counted: torch.Tensor
+    ) -> MatchabilityTerms:
+        """The head's terms at the correspondences (the first ``num_points`` of each image's ``descriptors``
+        :math:`(2B, N, 256)`): both images' points share their correspondence's target."""
+        d_low = F.normalize(descriptors[:, :num_points, : descriptors.shape[-1] // 2], dim=-1)  # FEN's half, unit
+        logits = self.rdn.matchability.logits(d_low)[torch.cat([counted, counted])]
+        targets = torch.cat([matchable, matchable])[torch.cat([counted, counted])].float()
+        loss = F.binary_cross_entropy_with_logits(logits, targets) if len(targets) else logits.sum() * 0.0
+        return MatchabilityTerms(loss, torch.sigmoid(logits.detach()), targets)
 
     def _distillation(self, images: torch.Tensor, points: torch.Tensor, descriptors: torch.Tensor) -> torch.Tensor:
         """The mean ``1 - cos`` between ``descriptors`` :math:`(B, N, D)` and the teacher's at ``points``."""
@@ -222,15 +282,24 @@ class RDNTraining(L.LightningModule):
         self.log("train/loss", step.loss, prog_bar=True, batch_size=batch["image0"].shape[0])
         if step.distill is not None:
             self.log("train/distill", step.distill, batch_size=batch["image0"].shape[0])
+        if step.matchability is not None:
+            self.log("train/matchability", step.matchability.loss, batch_size=batch["image0"].shape[0])
         return step.loss
 
     def _evaluate(self, batch: dict[str, torch.Tensor], stage: str, precision: MatchingPrecision) -> None:
         """Loss and mutual-NN matching precision of the anchors against image 1's grid, logged as ``stage/...``."""
-        loss, anchors, candidates1, grid, distill = self._step(batch)
+        loss, anchors, candidates1, grid, distill, matchability = self._step(batch)
         batch_size = batch["image0"].shape[0]
         self.log(f"{stage}/loss", loss, prog_bar=True, batch_size=batch_size, sync_dist=True)
         if distill is not None:
             self.log(f"{stage}/distill", distill, batch_size=batch_size, sync_dist=True)
+        if matchability is not None and len(matchability.targets):
+            count = len(matchability.targets)
+            self.log(f"{stage}/matchability", matchability.loss, batch_size=count, sync_dist=True)
+            self.log(f"{stage}/matchable", matchability.targets.mean(), batch_size=count, sync_dist=True)
+            if stage == "val":
+                self.val_matchability_ap.update(matchability.probabilities, matchability.targets.long())
+                self.log("val/matchability_ap", self.val_matchability_ap)
         for b, pairs in enumerate(self._matches(anchors, candidates1)):
             pairs = pairs[batch["valid"][b, pairs[:, 0]]]  # only matches whose anchor has a ground truth
             precision.update(grid[pairs[:, 1]], batch["points1"][b, pairs[:, 0]])

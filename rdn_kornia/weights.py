@@ -136,7 +136,7 @@ def load_rdn(weights: str | Path = DEFAULT_WEIGHTS) -> RDN:
         hparams = checkpoint.get("hyper_parameters", {})
         config = {
             key: hparams[key]
-            for key in ("mchan", "pool_sizes", "lattice", "fusion_dim", "offset_head")
+            for key in ("mchan", "pool_sizes", "lattice", "fusion_dim", "matchability", "offset_head")
             if key in hparams
         }
         state = {
@@ -151,6 +151,7 @@ def load_rdn(weights: str | Path = DEFAULT_WEIGHTS) -> RDN:
         pool_sizes=tuple(config.get("pool_sizes", (64, 32, 16, 8))),
         lattice=bool(config.get("lattice", False)),  # files without the key pool every pixel
         fusion_dim=int(config.get("fusion_dim", 128)),  # and those without this one fuse at 128 channels
+        matchability=bool(config.get("matchability", False)),
     )
     try:
         result = rdn.load_state_dict(state, strict=False)

@@ -176,3 +176,51 @@ def test_float64_images_are_described_in_float32_and_returned_as_float64(feature
         double = feature(image.double())[2]
     assert double.dtype == torch.float64
     assert torch.allclose(double.float(), single)
+
+
+@pytest.fixture(scope="module")
+def scored_weights(tmp_path_factory):
+    """An untrained lattice network with a matchability head whose probabilities spread over (0, 1)."""
+    from rdn_kornia.models import RDN
+    from rdn_kornia.weights import save_rdn
+
+    torch.manual_seed(0)
+    rdn = RDN(mchan=1, lattice=True, matchability=True)
+    with torch.no_grad():
+        rdn.matchability[-1].weight.mul_(200.0)
+    return save_rdn(rdn, tmp_path_factory.mktemp("weights") / "scored.pt")
+
+
+def test_with_a_matchability_head_the_cap_keeps_the_best_scored_grid_points(scored_weights):
+    image = torch.rand(2, 3, 64, 96)
+    capped = RDNFeature(scored_weights, max_keypoints=100).eval()
+    everything = RDNFeature(scored_weights, max_keypoints=None).eval()
+    with torch.no_grad():
+        lafs, responses, descriptors = capped(image)
+        all_lafs, all_responses, all_descriptors = everything(image)
+    assert lafs.shape == (2, 100, 2, 3) and all_lafs.shape == (2, 16 * 24, 2, 3)  # the stride-4 grid, not widened
+    assert bool((responses.diff(dim=1) <= 0).all())  # best first
+    assert responses.min() > 0 and all_responses.max() < 1 and all_responses.std() > 0.01
+    for b in range(2):
+        best = all_responses[b].topk(100).indices
+        torch.testing.assert_close(responses[b], all_responses[b, best])
+        torch.testing.assert_close(KF.get_laf_center(lafs)[b], KF.get_laf_center(all_lafs)[b, best])
+        torch.testing.assert_close(descriptors[b], all_descriptors[b, best], atol=1e-5, rtol=0)
+    assert torch.allclose(KF.get_laf_scale(lafs), torch.full((2, 100, 1, 1), 4.0))
+
+
+def test_with_a_matchability_head_the_mask_zeroes_the_masked_slots_and_scores(scored_weights):
+    image, mask = torch.rand(1, 3, 32, 48), torch.ones(1, 1, 32, 48)
+    mask[..., :, :24] = 0
+    feature = RDNFeature(scored_weights, max_keypoints=None).eval()
+    with torch.no_grad():
+        lafs, responses, _ = feature(image, mask)
+    filled = KF.laf_is_filled(lafs)[0]
+    assert int(filled.sum()) == 8 * 6 and bool((responses[0] > 0).eq(filled).all())
+    assert bool((KF.get_laf_center(lafs)[0, filled, 0] >= 24).all())
+
+
+def test_without_a_matchability_head_the_responses_are_one_and_the_grid_widens(feature):
+    lafs, responses, _ = RDNFeature(mchan=1, max_keypoints=100).eval()(torch.rand(1, 3, 64, 96))
+    assert lafs.shape[1] <= 100 and bool((responses == 1).all())
+    assert KF.get_laf_scale(lafs)[0, 0].item() > GRID_STRIDE

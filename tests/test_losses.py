@@ -101,3 +101,39 @@ def test_pairs_without_enough_correspondences_contribute_nothing():
     empty = loss_fn()(maps0, maps1, points0.expand(2, -1, -1), points1.expand(2, -1, -1), valid)
     empty.backward()
     assert empty == 0.0 and torch.isfinite(maps0.grad).all()
+
+
+def dense_matchable(maps0, maps1, points0, points1, valid, **kwargs):
+    grid = grid_points(*maps0.shape[-2:], STRIDE)
+    grid_b = grid[None].expand(maps0.shape[0], -1, -1)
+    return loss_fn(**kwargs).matchable(
+        sample_descriptors(maps0, points0),
+        sample_descriptors(maps1, points1),
+        sample_descriptors(maps0, grid_b),
+        sample_descriptors(maps1, grid_b),
+        points0,
+        points1,
+        grid,
+        valid,
+    )
+
+
+def test_matchable_is_false_where_a_negative_is_as_near_as_the_positive():
+    maps0, maps1 = cell_coded_maps(), cell_coded_maps()
+    maps1[:, :, 60, 60] = maps0[:, :, 4, 4]  # the far corner cell of image 1 now looks like anchor 0
+    points0, points1, valid = identity_correspondences()
+    valid[0, 63] = False
+    matchable, counted = dense_matchable(maps0, maps1, points0, points1, valid)
+    assert torch.equal(counted, valid)
+    assert not matchable[0, 0] and not matchable[0, 63]  # a tie, and an invalid correspondence
+    assert matchable[0, 1:63].all()
+
+
+def test_matchable_is_defined_only_for_the_pairs_that_count():
+    maps = cell_coded_maps().expand(2, -1, -1, -1)
+    points0, points1, valid = identity_correspondences()
+    valid = valid.expand(2, -1).clone()
+    valid[1, 10:] = False  # pair 1 keeps 10 < 16 correspondences
+    matchable, counted = dense_matchable(maps, maps, points0.expand(2, -1, -1), points1.expand(2, -1, -1), valid)
+    assert counted[0].all() and not counted[1].any()
+    assert matchable[0].all() and not matchable[1].any()

@@ -59,6 +59,9 @@ def test_r2d2_initialisation(tmp_path, r2d2_state_dict):
         ({"min_correspondences": 0}, "min_correspondences"),
         ({"precision_threshold": 0.0}, "precision_threshold"),
         ({"distill_weight": -1.0}, "distill_weight"),
+        ({"matchability": True, "matchability_weight": 0.0}, "matchability_weight"),
+        ({"freeze_descriptor": True, "init_weights": "realphoto_m1", "lattice": True}, "matchability=True"),
+        ({"freeze_descriptor": True, "matchability": True}, "init_weights"),
         ({"pool_sizes": (64, 0)}, "pool_sizes"),
         ({"optimizer": {"class_path": "torch.optim.Adam", "init_args": {"lr": 0.0}}}, "lr"),
         ({"optimizer": {"class_path": "torch.optim.Adam", "init_args": {"lr": 1e-3, "betas": (2.0, 0.9)}}}, "Adam"),
@@ -135,3 +138,38 @@ def test_distillation_brings_the_student_towards_the_teacher(photo, tmp_path):
     with torch.no_grad():
         after = module.train()._step(batch).distill
     assert after < 0.7 * before
+
+
+def test_freeze_descriptor_trains_the_matchability_head_alone_from_the_weights_descriptors(photo, tmp_path):
+    from rdn_kornia.weights import load_rdn
+
+    torch.manual_seed(0)
+    module = RDNTraining(
+        mchan=1, lattice=True, init_weights="realphoto_m1", matchability=True, freeze_descriptor=True,
+        min_correspondences=8, safe_radius=1, optimizer={"class_path": "torch.optim.Adam", "init_args": {"lr": 0.05}},
+    )  # fmt: skip
+    shipped = load_rdn("realphoto_m1").state_dict()
+    head = {key: value.clone() for key, value in module.rdn.matchability.state_dict().items()}
+    pair = one_pair(photo, 64)
+    with torch.no_grad():
+        before = module._step(next(iter(pair))).matchability.loss
+    trainer(tmp_path, max_steps=10, limit_val_batches=0).fit(module, pair)
+    state = module.rdn.state_dict()
+    assert all(torch.equal(state[key], value) for key, value in shipped.items())  # BatchNorm statistics too
+    assert not all(torch.equal(value, head[key]) for key, value in module.rdn.matchability.state_dict().items())
+    with torch.no_grad():
+        step = module._step(next(iter(pair)))
+    assert step.matchability.loss < 0.8 * before  # the head learns the pair's matchable points
+    assert 0 < step.matchability.targets.mean() < 1 and len(step.matchability.targets) == len(
+        step.matchability.probabilities
+    )
+
+
+def test_the_matchability_targets_are_the_losss_matchable_correspondences(photo):
+    module = RDNTraining(mchan=1, lattice=True, matchability=True, min_correspondences=8).eval()
+    batch = next(iter(one_pair(photo, 64)))
+    with torch.no_grad():
+        step = module._step(batch)
+    valid = batch["valid"]
+    assert len(step.matchability.targets) == 2 * int(valid.sum())  # both images' points, the valid ones
+    assert step.loss > step.matchability.loss > 0  # the triplet loss plus the head's

@@ -12,6 +12,7 @@ from torch import nn
 from ..checks import check_image, check_image_layout, check_points
 from .fen import FEN, LATTICE_STRIDE, is_channels_last
 from .hffm import HFFM, sample_upsampled, size_tensor
+from .matchability import MatchabilityHead
 
 __all__ = ["RDN", "RDNMaps", "sample_descriptors"]
 
@@ -126,6 +127,8 @@ class RDN(nn.Module):
         lattice: pool the stride-4 grid samples of FEN's output only; images need a side of at least 3 px.
         fusion_dim: the width of HFFM's pointwise fusion between its two layers (``HFFM(hidden_dim=...)``), which
             sets the cost per described point.
+        matchability: add a :class:`~rdn_kornia.models.matchability.MatchabilityHead`, read by
+            :meth:`matchability_at`.
 
     Each public method checks its image and points once (:func:`~rdn_kornia.checks.check_image`); ``name`` is the
     image's or the points' name in the errors, for callers that pass theirs on.
@@ -150,10 +153,12 @@ class RDN(nn.Module):
         tile_size: int | None = 1024,
         lattice: bool = False,
         fusion_dim: int = 128,
+        matchability: bool = False,
     ) -> None:
         super().__init__()
         self.fen = FEN(mchan=mchan, dim=128, tile_size=tile_size)
         self.hffm = HFFM(in_dim=128, pool_sizes=pool_sizes, out_dim=128, lattice=lattice, hidden_dim=fusion_dim)
+        self.matchability = MatchabilityHead(128) if matchability else None
 
     @property
     def lattice(self) -> bool:
@@ -162,13 +167,14 @@ class RDN(nn.Module):
 
     @property
     def config(self) -> dict:
-        """The constructor arguments, stored beside the weights."""
-        return {
+        """The constructor arguments, stored beside the weights (``matchability`` only where there is a head)."""
+        config = {
             "mchan": self.fen.mchan,
             "pool_sizes": list(self.hffm.pool_sizes),
             "lattice": self.lattice,
             "fusion_dim": self.fusion_dim,
         }
+        return config if self.matchability is None else {**config, "matchability": True}
 
     @property
     def fusion_dim(self) -> int:
@@ -282,6 +288,23 @@ class RDN(nn.Module):
             return descriptors
         descriptors = descriptors.reshape(batch, num_points, num_used, self.descriptor_dim)
         return F.normalize((descriptors * weights.unsqueeze(-1)).sum(dim=2), dim=-1)
+
+    def matchability_at(self, maps: RDNMaps, points: torch.Tensor, name: str = "points") -> torch.Tensor:
+        """The matchability head's probabilities :math:`(B, N)` at the pixels nearest ``points`` :math:`(B, N, 2)`
+        (``(x, y)``, clamped into the image), from :meth:`encode`'s maps.
+
+        Raises:
+            ValueError: the network has no matchability head.
+        """
+        if self.matchability is None:
+            raise ValueError("this RDN has no matchability head: its weights were trained without one")
+        check_points(points, maps.pooled[0].shape[0], name)
+        if points.shape[1] == 0:
+            return points.new_zeros(points.shape[:2])
+        height, width = maps.size
+        pixels = torch.minimum(points.round().clamp(min=0), size_tensor(points, width - 1, height - 1)).long()
+        d_low = self._d_low_at(maps, pixels)
+        return torch.sigmoid(self.matchability.logits(d_low).float())
 
     def _head(
         self, maps: RDNMaps, d_low: torch.Tensor, pixels: torch.Tensor, out: torch.Tensor | None = None

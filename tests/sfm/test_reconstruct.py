@@ -18,6 +18,7 @@ from rdn_kornia.matcher import MatcherConfig
 from rdn_kornia.sfm import (
     DENSE_TRANSITIVITY,
     SFM_MAPPING_SHARE,
+    SFM_MAX_KEYPOINTS,
     SFM_MAX_RESIDUAL,
     SFM_UNCHECKED_BELOW,
     STAGES,
@@ -170,6 +171,17 @@ def test_sfm_with_xfeat_on_the_same_mapper(scene, tmp_path, monkeypatch):
     assert main(argv) == 0
     _check_model(tmp_path / "shared", centres, min_track_length=2.0)
     assert len(triangulated) == 1 and triangulated[0][0][-1] == 1  # a detector's keypoints: COLMAP's transitivity
+
+
+@pytest.mark.slow
+def test_sfm_with_rdns_grid_features_matched_as_a_detectors(scene, tmp_path):
+    images, centres = scene
+    output = tmp_path / "sfm-grid"
+    argv = ["sfm", "--image-dir", str(images), "--output", str(output), "--features", "rdn-grid", "--no-progress"]
+    assert main(argv) == 0
+    summary = _check_model(output, centres, min_track_length=2.0)
+    assert summary["settings"]["features"] == "rdn-grid" and summary["settings"]["max_keypoints"] == SFM_MAX_KEYPOINTS
+    assert summary["settings"]["matcher"]["mode"] == "mnn"
 
 
 def test_database_keypoints_are_in_colmap_pixels(tmp_path):
