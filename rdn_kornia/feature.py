@@ -8,7 +8,7 @@ from pathlib import Path
 
 import torch
 from kornia.core.check import KORNIA_CHECK_LAF
-from kornia.feature import LocalFeature, get_laf_center, laf_from_center_scale_ori
+from kornia.feature import LocalFeature, get_laf_center, laf_from_center_scale_ori, scale_laf
 from torch import nn
 
 from .checks import check_image_layout
@@ -32,8 +32,9 @@ __all__ = [
 #: :class:`RDNFeature`'s grid spacing: the largest stride whose worst quantisation error, ``stride / sqrt(2)`` = 2.8 px,
 #: stays within the 3-px correctness threshold (README, "Why stride 4").
 GRID_STRIDE = 4
-#: :class:`RDNFeature`'s cap on keypoints per image (the grid widens evenly above it): mutual-NN matching of two
-#: images then needs at most ``20000**2`` float32 distances. A 480 x 640 image keeps its full stride-4 grid.
+#: :class:`RDNFeature`'s cap on keypoints per image (above it the grid widens evenly, or a matchability head keeps the
+#: best-scored points): mutual-NN matching of two images then needs at most ``20000**2`` float32 distances. A 480 x 640
+#: image keeps its full stride-4 grid.
 MAX_KEYPOINTS = 20_000
 
 
@@ -401,10 +402,17 @@ class RDNFeature(LocalFeature):
             points = torch.gather(points, 1, best.unsqueeze(-1).expand(-1, -1, 2))
             keep = None if keep is None else torch.gather(keep, 1, best)
         descriptors = self.descriptor.describe(maps, points, "grid points").to(img.dtype)
-        lafs = self.detector.lafs(points, height, width, widen=False)
+        lafs = scale_laf(self.detector.lafs(points, height, width, widen=False), self.scaling_coef)
         if keep is not None:
             lafs = lafs * keep[..., None, None]
-        return lafs, responses.to(img.dtype), descriptors
+        return lafs, responses, descriptors
+
+    def spacing(self, height: int, width: int) -> int:
+        """The stride of the grid the keypoints of an image of ``height`` x ``width`` come from: ``stride`` where
+        a matchability head picks them (:attr:`RDNDescriptor.has_matchability`), else the widened one."""
+        if self.descriptor.has_matchability:
+            return self.detector.stride
+        return self.detector.effective_stride(height, width)
 
     @classmethod
     def from_pretrained(

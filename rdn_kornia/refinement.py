@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 from .checks import check_image, check_image_layout, check_points
-from .feature import GRID_STRIDE, DenseGridDetector, RDNDescriptor
+from .feature import GRID_STRIDE, RDNDescriptor, RDNFeature
 from .geometry import coordinate_dtype, neighbourhood
 from .models import RDNMaps
 
@@ -26,8 +26,9 @@ class GridMatchRefiner(nn.Module):
             :class:`~rdn_kornia.RDNFeature`).
         radius: the half-side of the search window in pixels (about half the grid stride; the default is half of
             :data:`~rdn_kornia.feature.GRID_STRIDE`).
-        detector: the grid detector of image 1; when given, the radius is half the stride it used for image 1's
-            size (wider where ``max_keypoints`` thinned the grid), and ``radius`` is ignored.
+        feature: the :class:`~rdn_kornia.RDNFeature` that gave image 1's points; when given, the radius is half
+            the stride of the grid they come from (:meth:`RDNFeature.spacing <rdn_kornia.RDNFeature.spacing>`:
+            wider where ``max_keypoints`` widened the grid), and ``radius`` is ignored.
         chunk_size: matches scored at once, which bounds the memory to ``chunk_size * (2 radius + 1)^2``
             descriptors.
 
@@ -47,7 +48,7 @@ class GridMatchRefiner(nn.Module):
         descriptor: RDNDescriptor,
         radius: int = GRID_STRIDE // 2,
         chunk_size: int = 256,
-        detector: DenseGridDetector | None = None,
+        feature: RDNFeature | None = None,
     ) -> None:
         super().__init__()
         if radius < 1:
@@ -57,13 +58,13 @@ class GridMatchRefiner(nn.Module):
         self.descriptor = descriptor
         self.radius = radius
         self.chunk_size = chunk_size
-        self.detector = detector
+        self.feature = feature
 
     def radius_for(self, height: int, width: int) -> int:
         """The window's half-side for an image 1 of ``height`` x ``width``."""
-        if self.detector is None:
+        if self.feature is None:
             return self.radius
-        return max(1, self.detector.effective_stride(height, width) // 2)
+        return max(1, self.feature.spacing(height, width) // 2)
 
     @torch.inference_mode()
     def forward(

@@ -116,8 +116,13 @@ class RDNTraining(L.LightningModule):
             (:meth:`TripletMarginRankingLoss.matchable <rdn_kornia.losses.TripletMarginRankingLoss.matchable>`).
             ``init_weights`` without a head start it afresh.
         matchability_weight: the weight of that cross-entropy in the loss.
-        freeze_descriptor: train the matchability head only: FEN and HFFM are frozen in eval mode (their
-            descriptors those of ``init_weights``) and run without autograd.
+        freeze_descriptor: train the matchability head only: FEN and HFFM are those of ``init_weights`` (which must
+            hold this model's whole network but the head: the same ``mchan``, ``fusion_dim`` and ``lattice``), frozen
+            in eval mode and run without autograd. Without it the head's loss also trains FEN.
+
+    The head reads FEN's half of the descriptor at each correspondence (bilinear at its sub-pixel position,
+    normalised), where :meth:`RDN.matchability_at <rdn_kornia.models.RDN.matchability_at>` reads ``d_low`` at the
+    nearest pixel: the same vector at grid points, an interpolation of it between them.
         margin: the triplet margin.
         safe_radius: negatives closer than this many loss-grid cells to the true match are ignored.
         loss_stride: the spacing of anchors and negative candidates in pixels.
@@ -175,7 +180,13 @@ class RDNTraining(L.LightningModule):
             mchan=mchan, pool_sizes=tuple(pool_sizes), lattice=lattice, fusion_dim=fusion_dim, matchability=matchability
         )
         if init_weights is not None:
-            self._start_from(init_weights)
+            fresh = self._start_from(init_weights)
+            if freeze_descriptor and (set(fresh) - {"matchability."} or load_rdn(init_weights).lattice != lattice):
+                raise ValueError(
+                    f"freeze_descriptor=True keeps the descriptor of init_weights {init_weights}, but this model "
+                    f"differs from them ({self.rdn.config} against {load_rdn(init_weights).config}): give their "
+                    "mchan, fusion_dim and lattice"
+                )
         if r2d2_weights is not None:
             load_r2d2_weights(self.rdn.fen, r2d2_weights)
         if freeze_fen:
@@ -194,8 +205,9 @@ class RDNTraining(L.LightningModule):
         self.test_precision = MatchingPrecision(precision_threshold)
         self.val_matchability_ap = BinaryAveragePrecision() if matchability else None
 
-    def _start_from(self, init_weights: str) -> None:
-        """Load ``init_weights`` into the network; a narrower FEN is widened to this ``mchan`` (:func:`widen_fen`)."""
+    def _start_from(self, init_weights: str) -> tuple[str, ...]:
+        """Load ``init_weights`` into the network; a narrower FEN is widened to this ``mchan`` (:func:`widen_fen`).
+        Returns the prefixes of the parameters not loaded from them."""
         start = load_rdn(init_weights)
         wider = start.config["mchan"] != self.rdn.config["mchan"]
         if start.config["pool_sizes"] != self.rdn.config["pool_sizes"] or (
@@ -216,6 +228,7 @@ class RDNTraining(L.LightningModule):
         expected = {key for key in missing if key.startswith(fresh)}
         if set(missing) - expected:
             raise ValueError(f"init_weights {init_weights} lack {sorted(set(missing) - expected)}")
+        return fresh
 
     def train(self, mode: bool = True) -> RDNTraining:
         super().train(mode)
@@ -282,8 +295,8 @@ class RDNTraining(L.LightningModule):
         self.log("train/loss", step.loss, prog_bar=True, batch_size=batch["image0"].shape[0])
         if step.distill is not None:
             self.log("train/distill", step.distill, batch_size=batch["image0"].shape[0])
-        if step.matchability is not None:
-            self.log("train/matchability", step.matchability.loss, batch_size=batch["image0"].shape[0])
+        if step.matchability is not None and len(step.matchability.targets):
+            self.log("train/matchability", step.matchability.loss, batch_size=len(step.matchability.targets))
         return step.loss
 
     def _evaluate(self, batch: dict[str, torch.Tensor], stage: str, precision: MatchingPrecision) -> None:

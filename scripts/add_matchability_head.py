@@ -36,6 +36,8 @@ def main() -> None:
         raise SystemExit(f"the shipped weights {args.name} already have a matchability head")
     if trained.matchability is None:
         raise SystemExit(f"{args.checkpoint} has no matchability head")
+    if {key: value for key, value in trained.config.items() if key != "matchability"} != shipped.config:
+        raise SystemExit(f"{args.checkpoint} holds {trained.config}, the shipped {args.name} {shipped.config}")
     state = trained.state_dict()
     changed = [key for key, value in shipped.state_dict().items() if not torch.equal(state[key], value)]
     if changed:
@@ -43,14 +45,17 @@ def main() -> None:
 
     checkpoint = read_checkpoint(args.checkpoint, "Lightning checkpoint")
     timer = checkpoint.get("callbacks", {}).get("Timer", {}).get("time_elapsed", {})
-    monitor = next((value for key, value in checkpoint.get("callbacks", {}).items() if "ModelCheckpoint" in key), {})
+    callbacks = checkpoint.get("callbacks", {})
+    monitor = next((value for key, value in callbacks.items() if "Checkpoint" in key and "monitor" in value), {})
     record = weights_record(args.name)
     record["matchability"] = {
         "recipe": args.recipe,
         "checkpoint": args.checkpoint.name,
         "steps": checkpoint.get("global_step"),
         "train_seconds": round(float(timer.get("train", 0.0)), 1),
-        "val/matchability_ap": None if monitor.get("best_model_score") is None else float(monitor["best_model_score"]),
+        monitor.get("monitor", "score"): None
+        if monitor.get("best_model_score") is None
+        else float(monitor["best_model_score"]),
         "note": args.note,
     }
     path = save_rdn(trained, PRETRAINED[args.name], record, overwrite=True)

@@ -207,20 +207,22 @@ def test_with_a_matchability_head_the_cap_keeps_the_best_scored_grid_points(scor
         torch.testing.assert_close(KF.get_laf_center(lafs)[b], KF.get_laf_center(all_lafs)[b, best])
         torch.testing.assert_close(descriptors[b], all_descriptors[b, best], atol=1e-5, rtol=0)
     assert torch.allclose(KF.get_laf_scale(lafs), torch.full((2, 100, 1, 1), 4.0))
+    assert capped.spacing(64, 96) == 4 and RDNFeature(mchan=1, max_keypoints=100).spacing(64, 96) > 4
 
 
-def test_with_a_matchability_head_the_mask_zeroes_the_masked_slots_and_scores(scored_weights):
+@pytest.mark.parametrize(("cap", "kept"), [(None, 8 * 6), (40, 40)])
+def test_with_a_matchability_head_the_mask_zeroes_the_masked_slots_and_scores(scored_weights, cap, kept):
     image, mask = torch.rand(1, 3, 32, 48), torch.ones(1, 1, 32, 48)
     mask[..., :, :24] = 0
-    feature = RDNFeature(scored_weights, max_keypoints=None).eval()
+    feature = RDNFeature(scored_weights, max_keypoints=cap).eval()
     with torch.no_grad():
         lafs, responses, _ = feature(image, mask)
     filled = KF.laf_is_filled(lafs)[0]
-    assert int(filled.sum()) == 8 * 6 and bool((responses[0] > 0).eq(filled).all())
+    assert int(filled.sum()) == kept and bool((responses[0] > 0).eq(filled).all())  # the cap keeps unmasked ones
     assert bool((KF.get_laf_center(lafs)[0, filled, 0] >= 24).all())
 
 
-def test_without_a_matchability_head_the_responses_are_one_and_the_grid_widens(feature):
+def test_without_a_matchability_head_the_responses_are_one_and_the_grid_widens():
     lafs, responses, _ = RDNFeature(mchan=1, max_keypoints=100).eval()(torch.rand(1, 3, 64, 96))
     assert lafs.shape[1] <= 100 and bool((responses == 1).all())
     assert KF.get_laf_scale(lafs)[0, 0].item() > GRID_STRIDE

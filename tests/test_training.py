@@ -165,11 +165,37 @@ def test_freeze_descriptor_trains_the_matchability_head_alone_from_the_weights_d
     )
 
 
-def test_the_matchability_targets_are_the_losss_matchable_correspondences(photo):
+def test_the_matchability_targets_are_the_losss_matchable_correspondences(photo, tmp_path):
+    from rdn_kornia.geometry import grid_points
+
     module = RDNTraining(mchan=1, lattice=True, matchability=True, min_correspondences=8).eval()
-    batch = next(iter(one_pair(photo, 64)))
+    pair = one_pair(photo, 64)
+    batch = next(iter(pair))
     with torch.no_grad():
         step = module._step(batch)
-    valid = batch["valid"]
-    assert len(step.matchability.targets) == 2 * int(valid.sum())  # both images' points, the valid ones
-    assert step.loss > step.matchability.loss > 0  # the triplet loss plus the head's
+        grid = grid_points(64, 64, module.hparams.loss_stride)
+        images = torch.cat([batch["image0"], batch["image1"]])
+        points = torch.cat([torch.cat([batch["points0"], grid[None]], 1), torch.cat([batch["points1"], grid[None]], 1)])
+        descriptors0, descriptors1 = module.rdn.at_points(images, points).chunk(2)
+        m = batch["points0"].shape[1]
+        matchable, counted = module.loss.matchable(
+            descriptors0[:, :m], descriptors1[:, :m], descriptors0[:, m:], descriptors1[:, m:],
+            batch["points0"], batch["points1"], grid, batch["valid"],
+        )  # fmt: skip
+    assert torch.equal(counted, batch["valid"])
+    torch.testing.assert_close(step.matchability.targets, torch.cat([matchable[counted]] * 2).float())
+    assert 0 < step.matchability.targets.mean() < 1
+    metrics = trainer(tmp_path).validate(module, pair, verbose=False)[0]  # the AP that chooses the checkpoint
+    assert 0 < metrics["val/matchability_ap"] <= 1 and metrics["val/matchable"] == pytest.approx(
+        float(step.matchability.targets.mean()), abs=1e-6
+    )
+
+
+def test_freeze_descriptor_refuses_weights_that_do_not_hold_the_whole_descriptor():
+    with pytest.raises(ValueError, match="freeze_descriptor=True keeps the descriptor"):
+        RDNTraining(
+            mchan=1, lattice=True, fusion_dim=64, init_weights="realphoto_m1", matchability=True,
+            freeze_descriptor=True,
+        )  # fmt: skip
+    with pytest.raises(ValueError, match="freeze_descriptor=True keeps the descriptor"):
+        RDNTraining(mchan=1, lattice=False, init_weights="realphoto_m1", matchability=True, freeze_descriptor=True)

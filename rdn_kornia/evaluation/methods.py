@@ -206,4 +206,4 @@ def build_refiner(method: str, feature: nn.Module) -> GridMatchRefiner | None:
     """The match refiner of ``method`` (``rdn_refined``: a window of half the grid stride used), else ``None``."""
     if method != "rdn_refined":
         return None
-    return GridMatchRefiner(feature.descriptor, detector=feature.detector)
+    return GridMatchRefiner(feature.descriptor, feature=feature)

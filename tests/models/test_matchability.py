@@ -11,7 +11,7 @@ from rdn_kornia.weights import load_rdn, save_rdn
 def network(lattice: bool = True) -> RDN:
     torch.manual_seed(0)
     rdn = RDN(mchan=1, lattice=lattice, matchability=True).eval()
-    with torch.no_grad():  # a last bias that spreads the probabilities over (0, 1)
+    with torch.no_grad():  # a last layer that spreads the logits
         rdn.matchability[-1].weight.mul_(200.0)
     return rdn
 
