@@ -86,7 +86,7 @@ BASELINES = ("disk", "kornia-sift", "opencv-sift")
 MATCHERS = ("match-mnn", "match-smnn")
 SMNN_THRESHOLD = 0.9
 XFEAT_TOP_K = 8000  # the keypoint budget of XFeat in issues 13-15 and of evaluation's baselines
-DEFAULT_GRID = DenseGridDetector(GRID_STRIDE, max_keypoints=MAX_KEYPOINTS)  # RDNFeature's grid
+DEFAULT_GRID = DenseGridDetector(GRID_STRIDE, max_keypoints=MAX_KEYPOINTS)  # RDNFeature's grid without a head
 
 
 @dataclass(frozen=True)
@@ -304,7 +304,10 @@ def report_extraction(size: tuple[int, int], args: argparse.Namespace, missing: 
     pairs = (("RDN shipped, compile=True", refused), ("XFeat", missing["xfeat"]), ("OpenCV SIFT", missing["cv2"]))
     skipped = [(label, why) for label, why in pairs if why]
     stride = DEFAULT_GRID.effective_stride(height, width)
-    print(f"\n### Extraction at {height}x{width} ({grid_size(height, width)} grid keypoints, stride {stride})\n")
+    print(
+        f"\n### Extraction at {height}x{width} (the grid widened: {grid_size(height, width)} keypoints, stride "
+        f"{stride}; weights with a matchability head keep the best stride-4 points instead: the keypoints column)\n"
+    )
     print("\n".join(extraction_table(rows, rows[0], skipped)))
     return rows
 
