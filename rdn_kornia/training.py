@@ -103,7 +103,8 @@ class RDNTraining(L.LightningModule):
             fine-tuning; their ``pool_sizes`` must be this model's and ``mchan`` this model's or a divisor of it (a
             narrower FEN is widened to compute the same function, :func:`~rdn_kornia.models.fen.widen_fen`);
             ``lattice`` may differ (the same parameters, another pooling); with another ``fusion_dim`` the fusion
-            starts afresh and the rest from the weights.
+            starts afresh and the rest from the weights; their matchability head is dropped without
+            ``matchability``.
         r2d2_weights: an R2D2 checkpoint to initialise FEN from (the paper's recipe).
         teacher_weights: RDN weights (as ``init_weights``) whose descriptors this model also learns to reproduce:
             distillation, e.g. into a narrower FEN. The teacher is frozen in eval mode and never saved with the model.

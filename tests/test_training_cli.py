@@ -165,9 +165,14 @@ def check_settings_land(cli: RDNLightningCLI, settings: dict, name: str) -> None
         assert cli.model.hparams[key] == value, f"{name}: model.{key}"
     network = {"mchan": model.get("mchan", 4), "pool_sizes": list(model.get("pool_sizes", (64, 32, 16, 8)))}
     network |= {"lattice": model.get("lattice", False), "fusion_dim": model.get("fusion_dim", 128)}
+    network |= {"matchability": True} if model.get("matchability") else {}
     assert cli.model.rdn.config == network, name
     frozen = [not p.requires_grad for p in cli.model.rdn.fen.parameters()]
-    assert all(frozen) if model.get("freeze_fen") else not any(frozen), f"{name}: model.freeze_fen"
+    frozen_fen = model.get("freeze_fen") or model.get("freeze_descriptor")
+    assert all(frozen) if frozen_fen else not any(frozen), f"{name}: model.freeze_fen / freeze_descriptor"
+    if model.get("freeze_descriptor"):
+        assert not any(p.requires_grad for p in cli.model.rdn.hffm.parameters()), f"{name}: model.freeze_descriptor"
+        assert all(p.requires_grad for p in cli.model.rdn.matchability.parameters()), f"{name}: the head trains"
     module, data_class = data["class_path"].rsplit(".", 1)
     assert type(cli.datamodule) is getattr(importlib.import_module(module), data_class), name
     for key, value in data["init_args"].items():
@@ -205,6 +210,7 @@ def test_every_config_runs_fast_dev_run(config, tmp_path, monkeypatch):
         start, state = weights.state_dict(), network.state_dict()
         # a fusion of another width starts afresh; the branches still start from the weights
         fresh = ("fen.", "hffm.fusion.") if weights.fusion_dim != network.fusion_dim else ("fen.",)
+        fresh += () if network.matchability is not None else ("matchability.",)  # a head they hold is dropped
         hffm = [key for key in start if not key.startswith(fresh)]
         assert hffm and all(torch.equal(state[key], start[key]) for key in hffm), config.name
     runs = recorded_runs(monkeypatch)
