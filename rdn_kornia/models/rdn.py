@@ -303,8 +303,16 @@ class RDN(nn.Module):
             return points.new_zeros(points.shape[:2])
         height, width = maps.size
         pixels = torch.minimum(points.round().clamp(min=0), size_tensor(points, width - 1, height - 1)).long()
-        d_low = self._d_low_at(maps, pixels)
-        return torch.sigmoid(self.matchability.logits(d_low).float())
+        x, y = pixels.unbind(-1)
+        on_grid = x.remainder(LATTICE_STRIDE).eq(LATTICE_STRIDE // 2) & y.remainder(LATTICE_STRIDE).eq(
+            LATTICE_STRIDE // 2
+        )
+        many = 4 * points.shape[1] >= (0 if maps.lattice is None else maps.lattice[0, 0].numel())
+        if maps.lattice is not None and many and bool(on_grid.all()):  # the head over the lattice map, no gather
+            logits = self.matchability(maps.lattice).flatten(1)
+            index = (y // LATTICE_STRIDE) * maps.lattice.shape[-1] + x // LATTICE_STRIDE
+            return torch.sigmoid(torch.gather(logits, 1, index).float())
+        return torch.sigmoid(self.matchability.logits(self._d_low_at(maps, pixels)).float())
 
     def _head(
         self, maps: RDNMaps, d_low: torch.Tensor, pixels: torch.Tensor, out: torch.Tensor | None = None

@@ -46,6 +46,18 @@ def test_probabilities_at_grid_and_sub_pixel_points_are_the_heads_on_fens_map(la
     assert probabilities.logit().max() - probabilities.logit().min() > 1.0  # not one constant
 
 
+def test_every_lattice_point_at_once_reads_the_head_over_the_lattice_map():
+    from rdn_kornia.geometry import grid_points
+
+    rdn = network()
+    image = torch.rand(2, 3, 40, 56)
+    points = grid_points(40, 56, 4)[None].expand(2, -1, -1)  # pixels 4 j + 2, FEN's lattice
+    with torch.no_grad():
+        maps = rdn.encode(image)
+        assert maps.lattice is not None
+        torch.testing.assert_close(rdn.matchability_at(maps, points), expected(rdn, image, points), atol=1e-5, rtol=0)
+
+
 def test_points_outside_take_the_nearest_pixel_inside():
     rdn = network()
     image = torch.rand(1, 3, 40, 56)
