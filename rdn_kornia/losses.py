@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import torch
 from torch import nn
 
@@ -69,13 +67,10 @@ class TripletMarginRankingLoss(nn.Module):
         grid: torch.Tensor,
         valid: torch.Tensor,
     ) -> torch.Tensor:
-        terms = self._terms(anchors, positives, candidates0, candidates1, points0, points1, grid, valid)
-        losses = [torch.relu(self.margin + positive - negative).mean() for _, positive, negative in terms]
-        if not losses:
-            return (anchors.sum() + positives.sum()) * 0.0
-        return torch.stack(losses).mean()
+        terms = self.pair_terms(anchors, positives, candidates0, candidates1, points0, points1, grid, valid)
+        return self.reduce(terms, anchors, positives)
 
-    def matchable(
+    def pair_terms(
         self,
         anchors: torch.Tensor,
         positives: torch.Tensor,
@@ -85,33 +80,10 @@ class TripletMarginRankingLoss(nn.Module):
         points1: torch.Tensor,
         grid: torch.Tensor,
         valid: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Which correspondences are matchable: the positive nearer than the hardest negative of both images.
-
-        Same arguments as :meth:`forward`. Returns two :math:`(B, M)` bool masks: matchable, and where that is
-        defined (valid correspondences of the pairs that count).
-        """
-        matchable, counted = torch.zeros_like(valid, dtype=torch.bool), torch.zeros_like(valid, dtype=torch.bool)
-        with torch.no_grad():
-            terms = self._terms(anchors, positives, candidates0, candidates1, points0, points1, grid, valid)
-            for b, positive, negative in terms:
-                counted[b] = valid[b]
-                matchable[b, valid[b]] = positive < negative
-        return matchable, counted
-
-    def _terms(
-        self,
-        anchors: torch.Tensor,
-        positives: torch.Tensor,
-        candidates0: torch.Tensor,
-        candidates1: torch.Tensor,
-        points0: torch.Tensor,
-        points1: torch.Tensor,
-        grid: torch.Tensor,
-        valid: torch.Tensor,
-    ) -> Iterator[tuple[int, torch.Tensor, torch.Tensor]]:
-        """Per pair that counts: its index, ``d(a, p)`` and the hardest negative's distance of its valid
-        correspondences :math:`(K,)`."""
+    ) -> list[tuple[int, torch.Tensor, torch.Tensor]]:
+        """Per pair that counts (same arguments as :meth:`forward`): its index, ``d(a, p)`` and the hardest
+        negative's distance of its valid correspondences :math:`(K,)`, for :meth:`reduce` and :meth:`matchable`."""
+        terms = []
         for b in range(anchors.shape[0]):
             keep = valid[b]
             if int(keep.sum()) < self.min_correspondences:
@@ -120,7 +92,38 @@ class TripletMarginRankingLoss(nn.Module):
             positive_distance = 2.0 - 2.0 * (anchor * positive).sum(-1)
             negative1 = self._hardest_negative(anchor, candidates1[b], grid, points1[b][keep])
             negative0 = self._hardest_negative(positive, candidates0[b], grid, points0[b][keep])
-            yield b, positive_distance, torch.minimum(negative0, negative1)
+            terms.append((b, positive_distance, torch.minimum(negative0, negative1)))
+        return terms
+
+    def reduce(
+        self, terms: list[tuple[int, torch.Tensor, torch.Tensor]], anchors: torch.Tensor, positives: torch.Tensor
+    ) -> torch.Tensor:
+        """The loss of :meth:`pair_terms`: the mean over pairs of their mean hinge; without any pair a zero that
+        still back-propagates to ``anchors`` and ``positives``."""
+        losses = [torch.relu(self.margin + positive - negative).mean() for _, positive, negative in terms]
+        if not losses:
+            return (anchors.sum() + positives.sum()) * 0.0
+        return torch.stack(losses).mean()
+
+    @staticmethod
+    def matchable(
+        terms: list[tuple[int, torch.Tensor, torch.Tensor]], valid: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Which correspondences are matchable: the positive nearer than the hardest negative of both images.
+
+        Args:
+            terms: :meth:`pair_terms` of the correspondences.
+            valid: their :math:`(B, M)` mask, as given to :meth:`pair_terms`.
+
+        Returns:
+            two :math:`(B, M)` bool masks: matchable, and where that is defined (valid correspondences of the pairs
+            that count).
+        """
+        matchable, counted = torch.zeros_like(valid, dtype=torch.bool), torch.zeros_like(valid, dtype=torch.bool)
+        for b, positive, negative in terms:
+            counted[b] = valid[b]
+            matchable[b, valid[b]] = (positive < negative).detach()
+        return matchable, counted
 
     def _hardest_negative(
         self, queries: torch.Tensor, candidates: torch.Tensor, grid: torch.Tensor, exclude_around: torch.Tensor

@@ -181,12 +181,12 @@ class RDNTraining(L.LightningModule):
             mchan=mchan, pool_sizes=tuple(pool_sizes), lattice=lattice, fusion_dim=fusion_dim, matchability=matchability
         )
         if init_weights is not None:
-            fresh = self._start_from(init_weights)
-            if freeze_descriptor and (set(fresh) - {"matchability."} or load_rdn(init_weights).lattice != lattice):
+            start, fresh = self._start_from(init_weights)
+            if freeze_descriptor and (set(fresh) - {"matchability."} or start.lattice != lattice):
                 raise ValueError(
                     f"freeze_descriptor=True keeps the descriptor of init_weights {init_weights}, but this model "
-                    f"differs from them ({self.rdn.config} against {load_rdn(init_weights).config}): give their "
-                    "mchan, fusion_dim and lattice"
+                    f"differs from them ({self.rdn.config} against {start.config}): give their mchan, fusion_dim "
+                    "and lattice"
                 )
         if r2d2_weights is not None:
             load_r2d2_weights(self.rdn.fen, r2d2_weights)
@@ -206,9 +206,9 @@ class RDNTraining(L.LightningModule):
         self.test_precision = MatchingPrecision(precision_threshold)
         self.val_matchability_ap = BinaryAveragePrecision() if matchability else None
 
-    def _start_from(self, init_weights: str) -> tuple[str, ...]:
+    def _start_from(self, init_weights: str) -> tuple[RDN, tuple[str, ...]]:
         """Load ``init_weights`` into the network; a narrower FEN is widened to this ``mchan`` (:func:`widen_fen`).
-        Returns the prefixes of the parameters not loaded from them."""
+        Returns the network read from them and the prefixes of the parameters not loaded from it."""
         start = load_rdn(init_weights)
         wider = start.config["mchan"] != self.rdn.config["mchan"]
         if start.config["pool_sizes"] != self.rdn.config["pool_sizes"] or (
@@ -229,7 +229,7 @@ class RDNTraining(L.LightningModule):
         expected = {key for key in missing if key.startswith(fresh)}
         if set(missing) - expected:
             raise ValueError(f"init_weights {init_weights} lack {sorted(set(missing) - expected)}")
-        return fresh
+        return start, fresh
 
     def train(self, mode: bool = True) -> RDNTraining:
         super().train(mode)
@@ -261,11 +261,10 @@ class RDNTraining(L.LightningModule):
         descriptors0, descriptors1 = descriptors.chunk(2)
         anchors, candidates0 = descriptors0[:, :num_points], descriptors0[:, num_points:]
         positives, candidates1 = descriptors1[:, :num_points], descriptors1[:, num_points:]
-        terms = (anchors, positives, candidates0, candidates1, points0, points1, grid[0], valid)
-        loss = self.loss(*terms)
-        step = StepOutput(loss, anchors, candidates1, grid[0])
+        terms = self.loss.pair_terms(anchors, positives, candidates0, candidates1, points0, points1, grid[0], valid)
+        step = StepOutput(self.loss.reduce(terms, anchors, positives), anchors, candidates1, grid[0])
         if self.rdn.matchability is not None:
-            matchability = self._matchability(descriptors, num_points, *self.loss.matchable(*terms))
+            matchability = self._matchability(descriptors, num_points, *self.loss.matchable(terms, valid))
             step = step._replace(loss=step.loss + self.hparams.matchability_weight * matchability.loss)
             step = step._replace(matchability=matchability)
         if self.teacher is not None:
@@ -279,8 +278,9 @@ class RDNTraining(L.LightningModule):
         """The head's terms at the correspondences (the first ``num_points`` of each image's ``descriptors``
         :math:`(2B, N, 256)`): both images' points share their correspondence's target."""
         d_low = F.normalize(descriptors[:, :num_points, : descriptors.shape[-1] // 2], dim=-1)  # FEN's half, unit
-        logits = self.rdn.matchability.logits(d_low)[torch.cat([counted, counted])]
-        targets = torch.cat([matchable, matchable])[torch.cat([counted, counted])].float()
+        counted = torch.cat([counted, counted])
+        logits = self.rdn.matchability.logits(d_low)[counted]
+        targets = torch.cat([matchable, matchable])[counted].float()
         loss = F.binary_cross_entropy_with_logits(logits, targets) if len(targets) else logits.sum() * 0.0
         return MatchabilityTerms(loss, torch.sigmoid(logits.detach()), targets)
 

@@ -25,18 +25,16 @@ class DenseLoss(TripletMarginRankingLoss):
     """The loss on dense maps: anchors, positives and grid candidates sampled bilinearly from them."""
 
     def forward(self, maps0, maps1, points0, points1, valid):
+        return super().forward(*self.inputs(maps0, maps1, points0, points1, valid))
+
+    @staticmethod
+    def inputs(maps0, maps1, points0, points1, valid):
+        """The loss's arguments: descriptors sampled at the points and at the loss grid, then the points."""
         grid = grid_points(*maps0.shape[-2:], STRIDE)
         grid_b = grid[None].expand(maps0.shape[0], -1, -1)
-        return super().forward(
-            sample_descriptors(maps0, points0),
-            sample_descriptors(maps1, points1),
-            sample_descriptors(maps0, grid_b),
-            sample_descriptors(maps1, grid_b),
-            points0,
-            points1,
-            grid,
-            valid,
-        )
+        descriptors = [sample_descriptors(maps, at) for maps, at in ((maps0, points0), (maps1, points1))]
+        candidates = [sample_descriptors(maps, grid_b) for maps in (maps0, maps1)]
+        return *descriptors, *candidates, points0, points1, grid, valid
 
 
 def loss_fn(**kwargs) -> DenseLoss:
@@ -104,18 +102,8 @@ def test_pairs_without_enough_correspondences_contribute_nothing():
 
 
 def dense_matchable(maps0, maps1, points0, points1, valid, **kwargs):
-    grid = grid_points(*maps0.shape[-2:], STRIDE)
-    grid_b = grid[None].expand(maps0.shape[0], -1, -1)
-    return loss_fn(**kwargs).matchable(
-        sample_descriptors(maps0, points0),
-        sample_descriptors(maps1, points1),
-        sample_descriptors(maps0, grid_b),
-        sample_descriptors(maps1, grid_b),
-        points0,
-        points1,
-        grid,
-        valid,
-    )
+    loss = loss_fn(**kwargs)
+    return loss.matchable(loss.pair_terms(*loss.inputs(maps0, maps1, points0, points1, valid)), valid)
 
 
 def test_matchable_is_false_where_a_negative_is_as_near_as_the_positive():

@@ -178,10 +178,11 @@ def test_the_matchability_targets_are_the_losss_matchable_correspondences(photo,
         points = torch.cat([torch.cat([batch["points0"], grid[None]], 1), torch.cat([batch["points1"], grid[None]], 1)])
         descriptors0, descriptors1 = module.rdn.at_points(images, points).chunk(2)
         m = batch["points0"].shape[1]
-        matchable, counted = module.loss.matchable(
+        terms = module.loss.pair_terms(
             descriptors0[:, :m], descriptors1[:, :m], descriptors0[:, m:], descriptors1[:, m:],
             batch["points0"], batch["points1"], grid, batch["valid"],
         )  # fmt: skip
+        matchable, counted = module.loss.matchable(terms, batch["valid"])
     assert torch.equal(counted, batch["valid"])
     torch.testing.assert_close(step.matchability.targets, torch.cat([matchable[counted]] * 2).float())
     assert 0 < step.matchability.targets.mean() < 1

@@ -49,6 +49,15 @@ def _gather_pixels(feature_map: torch.Tensor, index: torch.Tensor) -> torch.Tens
     return torch.gather(feature_map.flatten(2), 2, index.unsqueeze(1).expand(-1, channels, -1)).transpose(1, 2)
 
 
+def _lattice_index(pixels: torch.Tensor, lattice_width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which integer pixels :math:`(B, K, 2)` lie on FEN's stride-4 lattice (pixels ``4 j + 2``), and their
+    row-major index into a lattice map ``lattice_width`` wide (meaningful where on it), both :math:`(B, K)`."""
+    x, y = pixels.unbind(-1)
+    half = LATTICE_STRIDE // 2
+    on_grid = x.remainder(LATTICE_STRIDE).eq(half) & y.remainder(LATTICE_STRIDE).eq(half)
+    return on_grid, (y // LATTICE_STRIDE) * lattice_width + x // LATTICE_STRIDE
+
+
 def _unit_halves(d_low: torch.Tensor, fused: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
     """RDN's descriptor ``L2(concat(L2(d_low), L2(fused)))`` :math:`(..., 256)` from FEN's and the fusion's outputs
     :math:`(..., 128)`, in float32 even under bfloat16 autocast (whose 8-bit mantissa leaves norms off by 1e-3).
@@ -303,15 +312,11 @@ class RDN(nn.Module):
             return points.new_zeros(points.shape[:2])
         height, width = maps.size
         pixels = torch.minimum(points.round().clamp(min=0), size_tensor(points, width - 1, height - 1)).long()
-        x, y = pixels.unbind(-1)
-        on_grid = x.remainder(LATTICE_STRIDE).eq(LATTICE_STRIDE // 2) & y.remainder(LATTICE_STRIDE).eq(
-            LATTICE_STRIDE // 2
-        )
-        many = 4 * points.shape[1] >= (0 if maps.lattice is None else maps.lattice[0, 0].numel())
-        if maps.lattice is not None and many and bool(on_grid.all()):  # the head over the lattice map, no gather
-            logits = self.matchability(maps.lattice).flatten(1)
-            index = (y // LATTICE_STRIDE) * maps.lattice.shape[-1] + x // LATTICE_STRIDE
-            return torch.sigmoid(torch.gather(logits, 1, index).float())
+        if maps.lattice is not None and 4 * points.shape[1] >= maps.lattice[0, 0].numel():
+            on_grid, index = _lattice_index(pixels, maps.lattice.shape[-1])
+            if bool(on_grid.all()):  # most of the lattice: the head over the lattice map, no gather of d_low
+                logits = self.matchability(maps.lattice).flatten(1)
+                return torch.sigmoid(torch.gather(logits, 1, index).float())
         return torch.sigmoid(self.matchability.logits(self._d_low_at(maps, pixels)).float())
 
     def _head(
@@ -333,10 +338,7 @@ class RDN(nn.Module):
         x, y = pixels.unbind(-1)
         if maps.d_low is not None:
             return _gather_pixels(maps.d_low, y * maps.d_low.shape[-1] + x)
-        on_grid = x.remainder(LATTICE_STRIDE).eq(LATTICE_STRIDE // 2) & y.remainder(LATTICE_STRIDE).eq(
-            LATTICE_STRIDE // 2
-        )
-        index = (y // LATTICE_STRIDE) * maps.lattice.shape[-1] + x // LATTICE_STRIDE
+        on_grid, index = _lattice_index(pixels, maps.lattice.shape[-1])
         d_low = _gather_pixels(maps.lattice, index.where(on_grid, 0))
         if bool(on_grid.all()):
             return d_low
