@@ -1,11 +1,15 @@
 r"""ONNX export of the RDN descriptor network: descriptors at given keypoints, for onnxruntime and other runtimes.
 
-The graph has two inputs and one output, the same values as :meth:`~rdn_kornia.models.RDN.at_points`:
+The graph has two inputs and one output, the same values as :meth:`~rdn_kornia.models.RDN.at_points`, and a
+second output for weights that carry a matchability head (the shipped default does):
 
 - ``image``: :math:`(1, 3, H, W)` float32 RGB in [0, 1];
 - ``keypoints``: :math:`(1, N, 2)` float32 ``(x, y)`` in pixels, kornia's convention (the top-left pixel centre is
   ``(0, 0)``); points outside the image take the border value;
-- ``descriptors``: :math:`(1, N, 256)` float32, unit length.
+- ``descriptors``: :math:`(1, N, 256)` float32, unit length;
+- ``scores``: :math:`(1, N)` float32, the head's matchability probabilities at the pixels nearest the keypoints
+  (:meth:`~rdn_kornia.models.RDN.matchability_at`: what :class:`~rdn_kornia.RDNFeature` returns as responses and
+  ranks its grid by; keeping the best under a budget stays in Python).
 
 ``H``, ``W`` and ``N`` are dynamic axes (``dynamic=False`` fixes ``H`` and ``W``). BatchNorm is folded into the
 convolutions, so the graph is inference only. Every keypoint is interpolated from its 4 bilinear neighbours (the
@@ -43,7 +47,7 @@ Example (needs the ``onnx`` extra: ``onnx``, ``onnxscript``, ``onnxruntime``)::
     def describe(image):  # (1, 3, H, W) in [0, 1] -> keypoints (N, 2), descriptors (N, 256)
         keypoints = grid_points(*image.shape[-2:], stride=4)
         inputs = {"image": image.numpy(), "keypoints": keypoints[None].numpy()}
-        (descriptors,) = session.run(["descriptors"], inputs)
+        descriptors, scores = session.run(["descriptors", "scores"], inputs)
         return keypoints, torch.from_numpy(descriptors[0])
 
     (points0, descs0), (points1, descs1) = describe(image0), describe(image1)
@@ -74,7 +78,8 @@ from .models.fen import LATTICE_STRIDE
 __all__ = ["INPUT_NAMES", "OUTPUT_NAMES", "export_onnx"]
 
 INPUT_NAMES = ("image", "keypoints")
-OUTPUT_NAMES = ("descriptors",)
+#: the outputs of weights with a matchability head; without one, the first only
+OUTPUT_NAMES = ("descriptors", "scores")
 _REQUIRED = ("onnx", "onnxscript")
 _MIN_OPSET = 18  # torch.onnx's exporter writes no lower opset (and GridSample needs 16)
 
@@ -89,7 +94,8 @@ def export_onnx(
     opset: int | None = None,
     overwrite: bool = False,
 ) -> Path:
-    """Write the ONNX graph ``(image, keypoints) -> descriptors`` of an RDN network to ``path`` (see the module).
+    """Write the ONNX graph ``(image, keypoints) -> descriptors`` (and ``scores`` where the network has a
+    matchability head) of an RDN network to ``path`` (see the module).
 
     Args:
         descriptor_or_feature: an :class:`~rdn_kornia.RDNFeature` (or another kornia ``LocalFeature`` around an
@@ -130,7 +136,7 @@ def export_onnx(
             _PointDescriber(rdn).eval(),
             (image, keypoints),
             input_names=list(INPUT_NAMES),
-            output_names=list(OUTPUT_NAMES),
+            output_names=list(OUTPUT_NAMES if rdn.matchability is not None else OUTPUT_NAMES[:1]),
             opset_version=opset,
             dynamic_shapes=shapes,
             dynamo=True,
@@ -167,7 +173,8 @@ def _find_rdn(module: nn.Module) -> RDN:
 
 
 class _PointDescriber(nn.Module):
-    """:meth:`RDN.at_points` as one static graph: no tiling, pooling without data-dependent shapes, 4 neighbours.
+    """:meth:`RDN.at_points` as one static graph: no tiling, pooling without data-dependent shapes, 4 neighbours;
+    with a matchability head also :meth:`RDN.matchability_at` at the points.
 
     Holds a BatchNorm-folded copy of ``rdn``.
     """
@@ -178,7 +185,7 @@ class _PointDescriber(nn.Module):
         self.rdn.fen.tile_size = None
         self.rdn.fen.quantize(None)  # the graph in float32: oneDNN's int8 kernels are not ONNX operators
 
-    def forward(self, image: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
+    def forward(self, image: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         d_low = self.rdn.fen(image)
         # HFFM's cells pooled directly (its pool() reuses finer cell sums, which ties the sizes in ways the exporter
         # cannot solve); the same means. A lattice model pools the stride-4 grid samples of the dense FEN.
@@ -196,5 +203,8 @@ class _PointDescriber(nn.Module):
                 cells.append(F.pad(means, (0, columns, 0, rows), mode="replicate"))  # a sample-less last cell
         else:
             cells = [F.avg_pool2d(d_low, size, size, ceil_mode=True) for size in hffm.pool_sizes]
-        pooled = tuple(branch(means) for means, branch in zip(cells, hffm.branches))
-        return self.rdn.describe(RDNMaps(d_low, pooled), keypoints, all_neighbours=True)
+        maps = RDNMaps(d_low, tuple(branch(means) for means, branch in zip(cells, hffm.branches)))
+        descriptors = self.rdn.describe(maps, keypoints, all_neighbours=True)
+        if self.rdn.matchability is None:
+            return descriptors
+        return descriptors, self.rdn.matchability_at(maps, keypoints)

@@ -1,5 +1,5 @@
-"""ONNX export: onnxruntime's descriptors equal PyTorch's at grid and sub-pixel points, at two image sizes, for
-models that pool every pixel and lattice models."""
+"""ONNX export: onnxruntime's descriptors (and matchability scores) equal PyTorch's at grid and sub-pixel points, at
+two image sizes, for models that pool every pixel and lattice models."""
 
 import json
 
@@ -52,9 +52,16 @@ def _assert_parity(rdn, session, size, kind):
     points = _points(*size, kind)
     with torch.no_grad():
         expected = rdn.at_points(image, points)
-    (descriptors,) = session.run(["descriptors"], {"image": image.numpy(), "keypoints": points.numpy()})
+    outputs = session.run(None, {"image": image.numpy(), "keypoints": points.numpy()})
+    assert len(outputs) == (1 if rdn.matchability is None else 2)
+    descriptors = outputs[0]
     assert descriptors.shape == (1, points.shape[1], 256)
     assert (torch.from_numpy(descriptors) - expected).abs().max() < 1e-4
+    if rdn.matchability is not None:
+        with torch.no_grad():
+            scores = rdn.matchability_at(rdn.encode(image), points)
+        assert outputs[1].shape == (1, points.shape[1]) and scores.std() > 0.01  # scores that vary over the points
+        assert (torch.from_numpy(outputs[1]) - scores).abs().max() < 1e-4
 
 
 @pytest.mark.parametrize("size", SIZES)
@@ -104,7 +111,10 @@ def test_graph_axes_and_names(shipped):
     session = shipped[1]
     inputs = {node.name: node.shape for node in session.get_inputs()}
     assert inputs == {"image": [1, 3, "height", "width"], "keypoints": [1, "num_keypoints", 2]}
-    assert [(node.name, node.shape) for node in session.get_outputs()] == [("descriptors", [1, "num_keypoints", 256])]
+    assert [(node.name, node.shape) for node in session.get_outputs()] == [
+        ("descriptors", [1, "num_keypoints", 256]),
+        ("scores", [1, "num_keypoints"]),
+    ]
     assert json.loads(session.get_modelmeta().custom_metadata_map["rdn_kornia.config"]) == load_rdn().config
 
 

@@ -40,6 +40,27 @@ def sample_upsampled(
     return [F.grid_sample(cells, grid, mode="bilinear", padding_mode="border", align_corners=False) for cells in pooled]
 
 
+def lattice_interpolation(cells: int, size: int, count: int, device: torch.device) -> tuple[torch.Tensor, ...]:
+    """Along one axis, bilinear upsampling of ``cells`` samples to ``size`` pixels (``align_corners=False``, border
+    values, as :func:`sample_upsampled`) read at the stride-4 lattice's pixels ``4 j + 2``, ``j < count``: each
+    pixel's two source indices and the second's weight, :math:`(count,)` each."""
+    pixels = torch.arange(count, device=device, dtype=torch.float32) * LATTICE_STRIDE + LATTICE_STRIDE // 2
+    source = ((pixels + 0.5) * (cells / size) - 0.5).clamp(0, cells - 1)
+    first = source.floor()
+    return first.long(), (first + 1).clamp(max=cells - 1).long(), source - first
+
+
+def interpolate_axis(
+    values: torch.Tensor, dim: int, first: torch.Tensor, second: torch.Tensor, weight: torch.Tensor
+) -> torch.Tensor:
+    """``values`` at indices ``first`` of ``dim``, moved toward those at ``second`` by ``weight`` (all :math:`(K,)`):
+    one axis of a separable bilinear interpolation (:func:`lattice_interpolation`)."""
+    shape = [1] * values.ndim
+    shape[dim] = -1
+    start = values.index_select(dim, first)
+    return start.lerp_(values.index_select(dim, second), weight.view(shape))
+
+
 def cell_means(image: torch.Tensor, sizes: tuple[int, ...]) -> dict[int, torch.Tensor]:
     r"""Averages over ``k x k`` cells anchored at the origin, for each ``k`` in ``sizes`` (a last partial cell
     averages what it covers), :math:`(B, C, \lceil H / k \rceil, \lceil W / k \rceil)`.

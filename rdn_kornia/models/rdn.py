@@ -10,8 +10,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..checks import check_image, check_image_layout, check_points
+from ..geometry import grid_points, grid_shape
 from .fen import FEN, LATTICE_STRIDE, is_channels_last
-from .hffm import HFFM, sample_upsampled, size_tensor
+from .hffm import HFFM, interpolate_axis, lattice_interpolation, sample_upsampled, size_tensor
 from .matchability import MatchabilityHead
 
 __all__ = ["RDN", "RDNMaps", "sample_descriptors"]
@@ -121,7 +122,10 @@ class RDN(nn.Module):
     Two paths give the same descriptors: :meth:`forward` builds the dense map; :meth:`encode` runs FEN and HFFM's
     pooling once and :meth:`describe` evaluates the pointwise head only at the pixels around each point that carry
     interpolation weight (on the CPU one at an integer grid point, four at a sub-pixel point; on other devices always
-    four, which needs no sync), so it never materialises the :math:`H \times W \times 256` map.
+    four, which needs no sync), so it never materialises the :math:`H \times W \times 256` map. At the whole
+    stride-4 grid in its order (``grid_points(H, W, 4)``: the default grid of :class:`~rdn_kornia.RDNFeature`
+    and :class:`~rdn_kornia.RDNMatcher`), at inference on the CPU, it runs the head over blocks of the lattice's rows,
+    with the branches upsampled onto the lattice one axis at a time, instead of gathering pixels.
     :meth:`at_points` is both in one call. At a point all equal :func:`sample_descriptors` of the dense map.
 
     With ``lattice`` HFFM pools FEN's output at the stride-4 grid points only (``grid_points(H, W, 4)``, pixels
@@ -267,6 +271,8 @@ class RDN(nn.Module):
         batch, num_points = points.shape[:2]
         if num_points == 0:
             return maps.pooled[0].new_zeros(batch, 0, self.descriptor_dim)
+        if not all_neighbours and self._whole_lattice(maps, points) and not self._head_grad(self._lattice_map(maps)):
+            return self._describe_lattice(maps)
         height, width = maps.size
         # the 4 integer neighbours of each point, clamped as grid_sample's border padding does
         limit = size_tensor(points, width - 1, height - 1)
@@ -285,8 +291,7 @@ class RDN(nn.Module):
         neighbours = neighbours.reshape(batch, num_used * num_points, 2)
 
         d_low = self._d_low_at(maps, neighbours.long())  # (B, K, 128); exact beyond float32's 2^24
-        head_grad = any(parameter.requires_grad for parameter in self.hffm.parameters())
-        if all_neighbours or (torch.is_grad_enabled() and (d_low.requires_grad or head_grad)):  # export, autograd
+        if all_neighbours or self._head_grad(d_low):  # export, autograd
             descriptors = self._head(maps, d_low, neighbours)
         else:  # in chunks of pixels written into one buffer: their temporaries stay small enough to be reused
             descriptors = d_low.new_empty(*d_low.shape[:2], self.descriptor_dim, dtype=torch.float32)
@@ -297,6 +302,62 @@ class RDN(nn.Module):
             return descriptors
         descriptors = descriptors.reshape(batch, num_points, num_used, self.descriptor_dim)
         return F.normalize((descriptors * weights.unsqueeze(-1)).sum(dim=2), dim=-1)
+
+    def _head_grad(self, d_low: torch.Tensor) -> bool:
+        """Whether the head's output at FEN's descriptors ``d_low`` needs autograd."""
+        head_grad = any(parameter.requires_grad for parameter in self.hffm.parameters())
+        return torch.is_grad_enabled() and (d_low.requires_grad or head_grad)
+
+    def _lattice_map(self, maps: RDNMaps) -> torch.Tensor:
+        """FEN at the stride-4 grid :math:`(B, 128, H_g, W_g)`: the lattice map, or the dense one's grid pixels."""
+        if maps.lattice is not None:
+            return maps.lattice
+        half = LATTICE_STRIDE // 2
+        return maps.d_low[..., half::LATTICE_STRIDE, half::LATTICE_STRIDE]
+
+    @staticmethod
+    def _whole_lattice(maps: RDNMaps, points: torch.Tensor) -> bool:
+        """Whether ``points`` :math:`(B, N, 2)` are ``grid_points(H, W, 4)`` in its order for every image, on the CPU
+        (elsewhere the test would wait for the device)."""
+        height, width = maps.size
+        rows, columns = grid_shape(height, width, LATTICE_STRIDE)
+        if points.device.type != "cpu" or points.shape[1] != rows * columns:
+            return False
+        return bool(points.eq(grid_points(height, width, LATTICE_STRIDE, points.device, points.dtype)).all())
+
+    def _describe_lattice(self, maps: RDNMaps) -> torch.Tensor:
+        """:meth:`describe` at every point of ``grid_points(H, W, 4)``, in its order, :math:`(B, H_g W_g, 256)`: the
+        pooled branches upsampled onto the lattice one axis at a time (the values of :func:`sample_upsampled` there)
+        and the head run over blocks of lattice rows, read and written in place instead of gathered."""
+        lattice = self._lattice_map(maps)
+        batch, channels, rows, columns = lattice.shape
+        height, width = maps.size
+        # each branch upsampled along x once; along y block by block
+        branches = [
+            interpolate_axis(cells, 3, *lattice_interpolation(cells.shape[-1], width, columns, cells.device))
+            for cells in maps.pooled
+        ]
+        along_y = [lattice_interpolation(cells.shape[-2], height, rows, cells.device) for cells in maps.pooled]
+        width_in = channels + sum(values.shape[1] for values in branches)
+        descriptors = lattice.new_empty(batch, rows * columns, self.descriptor_dim, dtype=torch.float32)
+        step = max(1, _HEAD_CHUNK // columns)
+        for top in range(0, rows, step):
+            block = slice(top, min(top + step, rows))
+            # (B, rows, columns, C): a channels-last map for the head, rows of pixels for the halves
+            features = lattice.new_empty(batch, block.stop - top, columns, width_in, dtype=torch.float32)
+            features[..., :channels] = lattice[:, :, block].permute(0, 2, 3, 1)
+            start = channels
+            for values, (first, second, weight) in zip(branches, along_y):
+                upsampled = interpolate_axis(values, 2, first[block], second[block], weight[block])
+                features[..., start : start + values.shape[1]] = upsampled.permute(0, 2, 3, 1)
+                start += values.shape[1]
+            fused = self.hffm.fusion(features.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+            _unit_halves(
+                features[..., :channels].flatten(1, 2),
+                fused.flatten(1, 2),
+                out=descriptors[:, top * columns : block.stop * columns],
+            )
+        return descriptors
 
     def matchability_at(self, maps: RDNMaps, points: torch.Tensor, name: str = "points") -> torch.Tensor:
         """The matchability head's probabilities :math:`(B, N)` at the pixels nearest ``points`` :math:`(B, N, 2)`

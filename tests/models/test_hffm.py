@@ -3,7 +3,7 @@ import torch
 import torch.nn.functional as F
 
 from rdn_kornia.models import HFFM
-from rdn_kornia.models.hffm import cell_means, sample_upsampled
+from rdn_kornia.models.hffm import cell_means, interpolate_axis, lattice_interpolation, sample_upsampled
 
 
 @pytest.mark.parametrize("size", [(1, 1), (7, 5), (63, 64), (65, 100), (130, 70)])
@@ -46,6 +46,18 @@ def test_upsampled_samples_equal_interpolation():
     for cells, sampled in zip(pooled, samples):
         dense = F.interpolate(cells, (height, width), mode="bilinear", align_corners=False)
         assert torch.allclose(sampled[..., 0], dense.flatten(2), atol=1e-6)
+
+
+@pytest.mark.parametrize("size", [(3, 3), (29, 37), (70, 130)])
+def test_separable_upsampling_on_the_lattice_equals_interpolation(size):
+    """Upsampled along x, then along y, at the stride-4 lattice's pixels: the bilinear upsampling's values there."""
+    height, width = size
+    rows, columns = (height + 1) // 4, (width + 1) // 4  # pixels 4 j + 2 inside the image
+    for cells in [torch.rand(2, 3, -(-height // 8), -(-width // 8)), torch.rand(2, 3, 1, 1), torch.rand(2, 3, 5, 2)]:
+        along_x = interpolate_axis(cells, 3, *lattice_interpolation(cells.shape[-1], width, columns, cells.device))
+        upsampled = interpolate_axis(along_x, 2, *lattice_interpolation(cells.shape[-2], height, rows, cells.device))
+        dense = F.interpolate(cells, (height, width), mode="bilinear", align_corners=False)
+        torch.testing.assert_close(upsampled, dense[..., 2::4, 2::4], atol=1e-6, rtol=0)
 
 
 def test_context_reaches_beyond_the_local_window():

@@ -61,6 +61,38 @@ def test_the_head_in_chunks_equals_one_pass(rdn, monkeypatch, points_per_pixel):
     torch.testing.assert_close(with_grad.detach(), one_pass, atol=1e-6, rtol=0)
 
 
+@pytest.mark.parametrize("lattice", [False, True])
+@pytest.mark.parametrize("dense", [False, True])
+@pytest.mark.parametrize("size", [(40, 56), (67, 33)])
+def test_the_whole_stride_4_grid_equals_the_same_points_otherwise(lattice, dense, size, monkeypatch):
+    """grid_points(H, W, 4) in its order take the head over lattice rows in blocks (the last one short): the values
+    of the same points described one by one (another order), of the dense map, and with autograd."""
+    import rdn_kornia.models.rdn as rdn_module
+    from rdn_kornia.geometry import grid_points
+
+    torch.manual_seed(0)
+    rdn = RDN(mchan=1, lattice=lattice).eval()
+    image = torch.rand(2, 3, *size)
+    points = grid_points(*size, 4).expand(2, -1, -1)
+    order = torch.randperm(points.shape[1])
+    monkeypatch.setattr(rdn_module, "_HEAD_CHUNK", 40)  # blocks of 3 rows at width 56, 5 at width 33
+    calls = []
+    whole_lattice = RDN._describe_lattice
+    monkeypatch.setattr(RDN, "_describe_lattice", lambda self, maps: calls.append(1) or whole_lattice(self, maps))
+    with torch.no_grad():
+        maps = rdn.encode(image, dense=dense)
+        grid = rdn.describe(maps, points)
+        shuffled = rdn.describe(maps, points[:, order])
+        expected = sample_descriptors(rdn(image), points)
+    assert len(calls) == 1  # the grid in its order, not the shuffled points
+    torch.testing.assert_close(grid[:, order], shuffled, atol=1e-6, rtol=0)
+    torch.testing.assert_close(grid, expected, atol=1e-5, rtol=0)
+    with_grad = rdn.describe(rdn.encode(image.requires_grad_()), points)
+    with_grad.sum().backward()
+    assert image.grad is not None and image.grad.abs().sum() > 0
+    torch.testing.assert_close(with_grad.detach(), grid, atol=1e-5, rtol=0)
+
+
 def test_subpixel_descriptor_differs_from_nearest_pixel(rdn):
     image = torch.rand(1, 3, 32, 32)
     with torch.no_grad():
