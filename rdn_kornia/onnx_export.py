@@ -1,7 +1,8 @@
 r"""ONNX export of the RDN descriptor network: descriptors at given keypoints, for onnxruntime and other runtimes.
 
-The graph has two inputs and one output, the same values as :meth:`~rdn_kornia.models.RDN.at_points`, and a
-second output for weights that carry a matchability head (the shipped default does):
+The graph has two inputs and one or two outputs: the descriptors, the same values as
+:meth:`~rdn_kornia.models.RDN.at_points`, and for weights that carry a matchability head (the shipped default does)
+their scores:
 
 - ``image``: :math:`(1, 3, H, W)` float32 RGB in [0, 1];
 - ``keypoints``: :math:`(1, N, 2)` float32 ``(x, y)`` in pixels, kornia's convention (the top-left pixel centre is
@@ -47,7 +48,7 @@ Example (needs the ``onnx`` extra: ``onnx``, ``onnxscript``, ``onnxruntime``)::
     def describe(image):  # (1, 3, H, W) in [0, 1] -> keypoints (N, 2), descriptors (N, 256)
         keypoints = grid_points(*image.shape[-2:], stride=4)
         inputs = {"image": image.numpy(), "keypoints": keypoints[None].numpy()}
-        descriptors, scores = session.run(["descriptors", "scores"], inputs)
+        (descriptors,) = session.run(["descriptors"], inputs)  # and "scores", where the weights have a head
         return keypoints, torch.from_numpy(descriptors[0])
 
     (points0, descs0), (points1, descs1) = describe(image0), describe(image1)
@@ -73,13 +74,14 @@ from torch import nn
 from .feature import RDNDescriptor
 from .files import atomic_output, refuse_existing
 from .models import RDN, RDNMaps, optimize_for_inference
-from .models.fen import LATTICE_STRIDE
+from .models.fen import LATTICE_STRIDE, lattice_samples
 
-__all__ = ["INPUT_NAMES", "OUTPUT_NAMES", "export_onnx"]
+__all__ = ["INPUT_NAMES", "OUTPUT_NAMES", "SCORES_NAME", "export_onnx"]
 
 INPUT_NAMES = ("image", "keypoints")
-#: the outputs of weights with a matchability head; without one, the first only
-OUTPUT_NAMES = ("descriptors", "scores")
+OUTPUT_NAMES = ("descriptors",)
+#: the second output, of weights with a matchability head only
+SCORES_NAME = "scores"
 _REQUIRED = ("onnx", "onnxscript")
 _MIN_OPSET = 18  # torch.onnx's exporter writes no lower opset (and GridSample needs 16)
 
@@ -136,7 +138,7 @@ def export_onnx(
             _PointDescriber(rdn).eval(),
             (image, keypoints),
             input_names=list(INPUT_NAMES),
-            output_names=list(OUTPUT_NAMES if rdn.matchability is not None else OUTPUT_NAMES[:1]),
+            output_names=[*OUTPUT_NAMES, *([SCORES_NAME] if rdn.matchability is not None else [])],
             opset_version=opset,
             dynamic_shapes=shapes,
             dynamo=True,
@@ -192,7 +194,7 @@ class _PointDescriber(nn.Module):
         hffm = self.rdn.hffm
         if hffm.lattice:
             height, width = image.shape[-2:]
-            samples = d_low[..., LATTICE_STRIDE // 2 :: LATTICE_STRIDE, LATTICE_STRIDE // 2 :: LATTICE_STRIDE]
+            samples = lattice_samples(d_low)
             cells = []
             for size in hffm.pool_sizes:
                 means = F.avg_pool2d(samples, size // LATTICE_STRIDE, size // LATTICE_STRIDE, ceil_mode=True)

@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["FEN", "LATTICE_STRIDE", "ConvReLU", "load_r2d2_weights", "widen_fen"]
+__all__ = ["FEN", "LATTICE_STRIDE", "ConvReLU", "lattice_samples", "load_r2d2_weights", "widen_fen"]
 
 # ImageNet statistics, as R2D2 normalises its input.
 _RGB_MEAN = (0.485, 0.456, 0.406)
@@ -309,6 +309,13 @@ class ConvReLU(nn.Conv2d):
         return torch.ops.mkldnn._convolution_pointwise(
             features.to(dtype), self.weight.to(dtype), bias, *pairs, self.groups, "relu", [], ""
         )
+
+
+def lattice_samples(dense: torch.Tensor) -> torch.Tensor:
+    """A map's pixels on the stride-4 lattice (``4 i + 2``), :math:`(..., H_g, W_g)` of :math:`(..., H, W)`: a view,
+    in the order of ``grid_points(H, W, 4)`` and :meth:`FEN.lattice`."""
+    half = LATTICE_STRIDE // 2
+    return dense[..., half::LATTICE_STRIDE, half::LATTICE_STRIDE]
 
 
 def is_channels_last(tensor: torch.Tensor) -> bool:

@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..geometry import to_pixel_corner
-from .fen import LATTICE_STRIDE
+from .fen import LATTICE_STRIDE, lattice_samples
 
 __all__ = ["HFFM", "cell_means", "lattice_cell_means", "sample_upsampled", "size_tensor"]
 
@@ -42,8 +42,9 @@ def sample_upsampled(
 
 def lattice_interpolation(cells: int, size: int, count: int, device: torch.device) -> tuple[torch.Tensor, ...]:
     """Along one axis, bilinear upsampling of ``cells`` samples to ``size`` pixels (``align_corners=False``, border
-    values, as :func:`sample_upsampled`) read at the stride-4 lattice's pixels ``4 j + 2``, ``j < count``: each
-    pixel's two source indices and the second's weight, :math:`(count,)` each."""
+    values: the source coordinate ``(x + 0.5) cells / size - 0.5`` clamped into ``[0, cells - 1]``, which
+    :func:`sample_upsampled` leaves to ``grid_sample``) read at the stride-4 lattice's pixels ``4 j + 2``,
+    ``j < count``: each pixel's two source indices and the second's weight, :math:`(count,)` each."""
     pixels = torch.arange(count, device=device, dtype=torch.float32) * LATTICE_STRIDE + LATTICE_STRIDE // 2
     source = ((pixels + 0.5) * (cells / size) - 0.5).clamp(0, cells - 1)
     first = source.floor()
@@ -177,8 +178,7 @@ class HFFM(nn.Module):
         """Branch maps at pooled resolution, :math:`(B, branch\\_dim, \\lceil H / k \\rceil, \\lceil W / k \\rceil)`,
         of the dense :math:`(B, in\\_dim, H, W)`."""
         if self.lattice:
-            grid = LATTICE_STRIDE // 2
-            return self.pool_lattice(d_low[..., grid::LATTICE_STRIDE, grid::LATTICE_STRIDE], *d_low.shape[-2:])
+            return self.pool_lattice(lattice_samples(d_low), *d_low.shape[-2:])
         return self._branches(cell_means(d_low, self.pool_sizes))
 
     def pool_lattice(self, samples: torch.Tensor, height: int, width: int) -> list[torch.Tensor]:

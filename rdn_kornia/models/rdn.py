@@ -11,7 +11,7 @@ from torch import nn
 
 from ..checks import check_image, check_image_layout, check_points
 from ..geometry import grid_points, grid_shape
-from .fen import FEN, LATTICE_STRIDE, is_channels_last
+from .fen import FEN, LATTICE_STRIDE, is_channels_last, lattice_samples
 from .hffm import HFFM, interpolate_axis, lattice_interpolation, sample_upsampled, size_tensor
 from .matchability import MatchabilityHead
 
@@ -125,7 +125,8 @@ class RDN(nn.Module):
     four, which needs no sync), so it never materialises the :math:`H \times W \times 256` map. At the whole
     stride-4 grid in its order (``grid_points(H, W, 4)``: the default grid of :class:`~rdn_kornia.RDNFeature`
     and :class:`~rdn_kornia.RDNMatcher`), at inference on the CPU, it runs the head over blocks of the lattice's rows,
-    with the branches upsampled onto the lattice one axis at a time, instead of gathering pixels.
+    with the branches upsampled onto the lattice one axis at a time, instead of gathering pixels: the same values to
+    float32 rounding (1e-6), and under bfloat16 autocast to its rounding (1e-3).
     :meth:`at_points` is both in one call. At a point all equal :func:`sample_descriptors` of the dense map.
 
     With ``lattice`` HFFM pools FEN's output at the stride-4 grid points only (``grid_points(H, W, 4)``, pixels
@@ -271,7 +272,8 @@ class RDN(nn.Module):
         batch, num_points = points.shape[:2]
         if num_points == 0:
             return maps.pooled[0].new_zeros(batch, 0, self.descriptor_dim)
-        if not all_neighbours and self._whole_lattice(maps, points) and not self._head_grad(self._lattice_map(maps)):
+        inference = not self.training and not self._head_grad(self._lattice_map(maps))
+        if inference and not all_neighbours and self._whole_lattice(maps, points):
             return self._describe_lattice(maps)
         height, width = maps.size
         # the 4 integer neighbours of each point, clamped as grid_sample's border padding does
@@ -312,8 +314,7 @@ class RDN(nn.Module):
         """FEN at the stride-4 grid :math:`(B, 128, H_g, W_g)`: the lattice map, or the dense one's grid pixels."""
         if maps.lattice is not None:
             return maps.lattice
-        half = LATTICE_STRIDE // 2
-        return maps.d_low[..., half::LATTICE_STRIDE, half::LATTICE_STRIDE]
+        return lattice_samples(maps.d_low)
 
     @staticmethod
     def _whole_lattice(maps: RDNMaps, points: torch.Tensor) -> bool:
@@ -352,11 +353,8 @@ class RDN(nn.Module):
                 features[..., start : start + values.shape[1]] = upsampled.permute(0, 2, 3, 1)
                 start += values.shape[1]
             fused = self.hffm.fusion(features.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
-            _unit_halves(
-                features[..., :channels].flatten(1, 2),
-                fused.flatten(1, 2),
-                out=descriptors[:, top * columns : block.stop * columns],
-            )
+            d_low = lattice[:, :, block].permute(0, 2, 3, 1).flatten(1, 2)
+            _unit_halves(d_low, fused.flatten(1, 2), out=descriptors[:, top * columns : block.stop * columns])
         return descriptors
 
     def matchability_at(self, maps: RDNMaps, points: torch.Tensor, name: str = "points") -> torch.Tensor:

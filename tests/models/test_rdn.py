@@ -3,6 +3,8 @@ import torch
 
 from rdn_kornia.models import RDN, sample_descriptors
 
+from ..markers import needs_bf16
+
 
 @pytest.fixture(scope="module", params=[128, 40], ids=["fusion128", "fusion40"])
 def rdn(request) -> RDN:
@@ -63,7 +65,7 @@ def test_the_head_in_chunks_equals_one_pass(rdn, monkeypatch, points_per_pixel):
 
 @pytest.mark.parametrize("lattice", [False, True])
 @pytest.mark.parametrize("dense", [False, True])
-@pytest.mark.parametrize("size", [(40, 56), (67, 33)])
+@pytest.mark.parametrize("size", [(40, 56), (67, 33), (5, 70), (70, 6)])  # 10 x 14, 17 x 8, 1 x 17, 17 x 1 grids
 def test_the_whole_stride_4_grid_equals_the_same_points_otherwise(lattice, dense, size, monkeypatch):
     """grid_points(H, W, 4) in its order take the head over lattice rows in blocks (the last one short): the values
     of the same points described one by one (another order), of the dense map, and with autograd."""
@@ -75,7 +77,7 @@ def test_the_whole_stride_4_grid_equals_the_same_points_otherwise(lattice, dense
     image = torch.rand(2, 3, *size)
     points = grid_points(*size, 4).expand(2, -1, -1)
     order = torch.randperm(points.shape[1])
-    monkeypatch.setattr(rdn_module, "_HEAD_CHUNK", 40)  # blocks of 3 rows at width 56, 5 at width 33
+    monkeypatch.setattr(rdn_module, "_HEAD_CHUNK", 45)  # blocks of 3, 5, 2 and 45 rows: 3 + 3 + 3 + 1, 5 + 5 + 5 + 2
     calls = []
     whole_lattice = RDN._describe_lattice
     monkeypatch.setattr(RDN, "_describe_lattice", lambda self, maps: calls.append(1) or whole_lattice(self, maps))
@@ -87,10 +89,31 @@ def test_the_whole_stride_4_grid_equals_the_same_points_otherwise(lattice, dense
     assert len(calls) == 1  # the grid in its order, not the shuffled points
     torch.testing.assert_close(grid[:, order], shuffled, atol=1e-6, rtol=0)
     torch.testing.assert_close(grid, expected, atol=1e-5, rtol=0)
-    with_grad = rdn.describe(rdn.encode(image.requires_grad_()), points)
-    with_grad.sum().backward()
-    assert image.grad is not None and image.grad.abs().sum() > 0
+    with_grad = rdn.describe(rdn.encode(image), points)  # the head's weights need gradients
+    (with_grad * torch.randn_like(with_grad)).sum().backward()
+    assert rdn.hffm.fusion[-1].weight.grad.abs().sum() > 0
     torch.testing.assert_close(with_grad.detach(), grid, atol=1e-5, rtol=0)
+    with torch.no_grad():  # training mode: BatchNorm's batch statistics depend on the blocks, so never the lattice path
+        rdn.train().describe(rdn.encode(image), points)
+    assert len(calls) == 1
+
+
+@needs_bf16
+def test_the_whole_stride_4_grid_under_bfloat16_autocast():
+    """Under bf16 autocast the lattice path's upsampling weights round differently from grid_sample's by float32
+    ulps, which bfloat16's rounding of the fusion's inputs can magnify: equal to bf16 precision."""
+    from rdn_kornia.geometry import grid_points
+
+    torch.manual_seed(0)
+    rdn = RDN(mchan=1, lattice=True).eval()
+    image = torch.rand(1, 3, 33, 47)
+    points = grid_points(33, 47, 4)[None]
+    order = torch.randperm(points.shape[1])
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        maps = rdn.encode(image)
+        grid, shuffled = rdn.describe(maps, points), rdn.describe(maps, points[:, order])
+    assert grid.dtype == torch.float32
+    torch.testing.assert_close(grid[:, order], shuffled, atol=3e-3, rtol=0)
 
 
 def test_subpixel_descriptor_differs_from_nearest_pixel(rdn):
