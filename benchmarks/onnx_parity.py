@@ -6,7 +6,8 @@
 Each weight is exported once (``rdn_kornia.onnx_export.export_onnx`` at the first size) and run in onnxruntime at
 every size, through the dynamic axes, on a random image: once at the stride-4 grid points, once at 300 random
 sub-pixel points. The reference is the float32 PyTorch network with its BatchNorm layers (``load_rdn``), so the
-folding is measured too. Printed: the largest absolute difference of any descriptor entry.
+folding is measured too. Printed: the largest absolute difference of any descriptor entry, and of any matchability
+score for weights with a head (``-`` without one).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ def main() -> None:
     from rdn_kornia.onnx_export import export_onnx
 
     torch.manual_seed(0)
-    print("| weights | size | points | max abs difference |\n|---|---|---|---|")
+    print("| weights | size | points | max abs difference | scores: max abs difference |\n|---|---|---|---|---|")
     for weights in args.weights:
         with tempfile.TemporaryDirectory() as folder:
             path = export_onnx(RDNFeature.from_pretrained(weights), Path(folder) / "rdn.onnx", *args.sizes[0])
@@ -47,9 +48,14 @@ def main() -> None:
             for kind, points in (("grid", grid_points(height, width, stride=4)[None]), ("sub-pixel", subpixel)):
                 with torch.no_grad():
                     expected = reference.at_points(image, points)
-                (descriptors,) = session.run(["descriptors"], {"image": image.numpy(), "keypoints": points.numpy()})
-                error = (torch.from_numpy(descriptors) - expected).abs().max().item()
-                print(f"| {weights} | {height}x{width} | {points.shape[1]} {kind} | {error:.1e} |")
+                outputs = session.run(None, {"image": image.numpy(), "keypoints": points.numpy()})
+                error = (torch.from_numpy(outputs[0]) - expected).abs().max().item()
+                scores = "-"
+                if reference.matchability is not None:
+                    with torch.no_grad():
+                        expected_scores = reference.matchability_at(reference.encode(image), points)
+                    scores = f"{(torch.from_numpy(outputs[1]) - expected_scores).abs().max().item():.1e}"
+                print(f"| {weights} | {height}x{width} | {points.shape[1]} {kind} | {error:.1e} | {scores} |")
 
 
 if __name__ == "__main__":
