@@ -15,6 +15,9 @@ __all__ = ["GUIDANCE", "MAX_ZOOM", "GuidedMatcher"]
 
 MAX_ZOOM = 4.0  # the most a block's similarity may zoom, up or down (bounds the guided windows)
 GUIDANCE = "similarity"  # this stage's model of a block's motion, recorded in stored settings
+#: blocks whose landing is fitted at once: their (256, 120, 16) complex temporaries (16 neighbours) are 4 MB each, and
+#: fewer, larger passes spend less time per operation than chunks of ``chunk_size``
+_LANDING_CHUNK = 256
 
 
 class GuidedMatcher(nn.Module):
@@ -31,7 +34,7 @@ class GuidedMatcher(nn.Module):
         cell: the side of a block, in grid points (the coarse stage's).
         radius: the window's margin, in grid points.
         neighbours: the coarse matches each block's similarity is fitted to.
-        chunk_size: blocks matched at once (bounds the memory).
+        chunk_size: blocks matched in their windows at once (bounds the memory).
 
     Shape:
         - Input: unit descriptors :math:`(R_i, C_i, D)` at pixels :math:`(R_i, C_i, 2)` of each grid, and the coarse
@@ -87,7 +90,7 @@ class GuidedMatcher(nn.Module):
         bottom, right = (top + cell - 1).clamp(max=rows0 - 1), (left + cell - 1).clamp(max=cols0 - 1)
         corners = torch.stack([points0[r][:, c] for r in (top, bottom) for c in (left, right)], 2).flatten(0, 1)
         tolerance = cell * float(stride1.max())  # an image-1 block
-        landed = torch.cat([self.land(part, from0, to1, tolerance) for part in corners.split(self.chunk_size)])
+        landed = torch.cat([self.land(part, from0, to1, tolerance) for part in corners.split(_LANDING_CHUNK)])
         landed = (landed - points1[0, 0]) / stride1  # (Nb, 4, 2) in image-1 grid steps
         low = landed.amin(1).round().long() - self.radius  # (Nb, 2) as (column, row)
         limit = torch.tensor([cols1, rows1], device=device)
