@@ -23,7 +23,9 @@ import torch
 from bench_common import astronaut, cpu_name, parse_size
 
 from rdn_kornia import RDNFeature
-from rdn_kornia.models.fen import _lattice_count, lattice_samples
+from rdn_kornia.geometry import grid_shape
+from rdn_kornia.models.fen import lattice_samples
+from rdn_kornia.models.int8 import pack
 from rdn_kornia.weights import DEFAULT_WEIGHTS, PRETRAINED
 
 
@@ -49,8 +51,8 @@ def int8_convolution(layer, features: torch.Tensor) -> torch.Tensor:
 def fen_rows(feature: RDNFeature, image: torch.Tensor, repeats: int) -> list[tuple[str, float, float]]:
     """(layer, ms, G multiply-adds) of FEN's int8 lattice net."""
     fen = feature.descriptor.rdn.fen
-    layers = fen._int8_layers[4]
-    rows, columns = (_lattice_count(size, 4) for size in image.shape[-2:])
+    layers = pack(fen, fen.int8_ranges, lattice=True)
+    rows, columns = grid_shape(*image.shape[-2:], 4)
     first = layers[0]
     standardized = fen._standardize(image).float().contiguous(memory_format=torch.channels_last)
 
