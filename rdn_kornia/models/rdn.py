@@ -346,15 +346,17 @@ class RDN(nn.Module):
             block = slice(top, min(top + step, rows))
             # (B, rows, columns, C): a channels-last map for the head, rows of pixels for the halves
             features = lattice.new_empty(batch, block.stop - top, columns, width_in, dtype=torch.float32)
-            features[..., :channels] = lattice[:, :, block].permute(0, 2, 3, 1)
+            d_low = lattice[:, :, block].permute(0, 2, 3, 1)  # (B, rows, columns, 128)
+            features[..., :channels] = d_low
             start = channels
             for values, (first, second, weight) in zip(branches, along_y):
                 upsampled = interpolate_axis(values, 2, first[block], second[block], weight[block])
                 features[..., start : start + values.shape[1]] = upsampled.permute(0, 2, 3, 1)
                 start += values.shape[1]
             fused = self.hffm.fusion(features.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
-            d_low = lattice[:, :, block].permute(0, 2, 3, 1).flatten(1, 2)
-            _unit_halves(d_low, fused.flatten(1, 2), out=descriptors[:, top * columns : block.stop * columns])
+            _unit_halves(
+                d_low.flatten(1, 2), fused.flatten(1, 2), out=descriptors[:, top * columns : block.stop * columns]
+            )
         return descriptors
 
     def matchability_at(self, maps: RDNMaps, points: torch.Tensor, name: str = "points") -> torch.Tensor:
