@@ -1,13 +1,16 @@
-"""What this CPU computes with: whether it has bfloat16 natively or at all, and which instruction set torch's kernels
-(ATen's and oneDNN's) use, restricted or not (``ATEN_CPU_CAPABILITY``, ``ONEDNN_MAX_CPU_ISA``)."""
+"""What this CPU computes with: whether it has bfloat16 natively or at all, which instruction set torch's kernels
+(ATen's and oneDNN's) use, restricted or not (``ATEN_CPU_CAPABILITY``, ``ONEDNN_MAX_CPU_ISA``), and how many of its
+cores other processes keep busy (:func:`load_adapted_threads`)."""
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import platform
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -17,18 +20,23 @@ __all__ = [
     "CompileUnsupported",
     "Int8Unsupported",
     "bf16_kernels",
+    "busy_cpus",
     "compile_supported",
     "cpu_report",
     "int8_supported",
+    "load_adapted_threads",
     "native_bf16",
     "onednn_isa",
     "require_bf16_kernels",
     "require_compile_support",
     "require_int8_support",
+    "threads_for_load",
 ]
 
 #: the environment variables that restrict torch's CPU kernels to a lower instruction set
 RESTRICTIONS = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA")
+#: set to ``0`` to keep torch's thread count whatever the load (:func:`load_adapted_threads`)
+ADAPTIVE_THREADS = "RDN_KORNIA_ADAPTIVE_THREADS"
 
 
 class Bf16Unsupported(ValueError):
@@ -190,3 +198,50 @@ def require_int8_support() -> None:
             f"{platform.machine()!r} with quantized engines {torch.backends.quantized.supported_engines}: use float32 "
             "(int8=False, or fen.quantize(None) for a FEN quantized elsewhere)"
         )
+
+
+def busy_cpus(proc: Path = Path("/proc")) -> int | None:
+    """How many threads of other processes are runnable now, machine-wide: the kernel's count of runnable threads
+    (``procs_running`` of ``/proc/stat``) less this process's own runnable ones (``/proc/self/task/*/stat``, its
+    OpenMP workers included). ``None`` where ``proc`` cannot be read (not Linux)."""
+    try:
+        stat = (proc / "stat").read_text()
+        running = next(int(line.split()[1]) for line in stat.splitlines() if line.startswith("procs_running "))
+        own = 0
+        for task in (proc / "self" / "task").iterdir():
+            with contextlib.suppress(OSError):  # a thread that ended meanwhile
+                own += (task / "stat").read_text().rsplit(")", 1)[1].split()[0] == "R"
+    except (OSError, StopIteration, ValueError, IndexError):
+        return None
+    return max(0, running - own)
+
+
+def threads_for_load(threads: int, proc: Path = Path("/proc")) -> int:
+    """``threads`` torch threads, fewer where other processes keep the machine's cores busy: at most the cores
+    (``os.cpu_count()``) that their runnable threads (:func:`busy_cpus`) leave idle, at least 1; ``threads`` where the
+    load cannot be read."""
+    busy = busy_cpus(proc)
+    if busy is None:
+        return threads
+    return max(1, min(threads, (os.cpu_count() or 1) - busy))
+
+
+@contextlib.contextmanager
+def load_adapted_threads() -> Iterator[int]:
+    """Run a block with torch's intra-op threads lowered to :func:`threads_for_load` of its current count, and set back
+    after: on cores that other processes keep busy, threads that wait at every parallel region for a descheduled
+    sibling are slower than fewer threads. Yields the count used.
+
+    The count is read once, when the block starts, and is process-wide while it runs: other Python threads that use
+    torch meanwhile get it too. ``RDN_KORNIA_ADAPTIVE_THREADS=0`` keeps torch's count whatever the load.
+    """
+    threads = torch.get_num_threads()
+    adapted = threads if os.environ.get(ADAPTIVE_THREADS, "1") == "0" else threads_for_load(threads)
+    if adapted == threads:
+        yield threads
+        return
+    torch.set_num_threads(adapted)
+    try:
+        yield adapted
+    finally:
+        torch.set_num_threads(threads)

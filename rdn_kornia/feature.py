@@ -12,7 +12,7 @@ from kornia.feature import LocalFeature, get_laf_center, laf_from_center_scale_o
 from torch import nn
 
 from .checks import check_image_layout
-from .cpu import int8_supported, native_bf16, require_bf16_kernels
+from .cpu import int8_supported, load_adapted_threads, native_bf16, require_bf16_kernels
 from .geometry import coordinate_dtype, grid_points, grid_shape
 from .models import RDN, RDNMaps, optimize_for_inference
 from .models.fen import LATTICE_STRIDE
@@ -300,6 +300,7 @@ class RDNDescriptor(nn.Module):
         with self._autocast(points.device):
             return self.rdn.matchability_at(maps, points.float(), name).to(points.dtype)
 
+    @load_adapted_threads()
     def forward(self, image: torch.Tensor, lafs: torch.Tensor) -> torch.Tensor:
         check_image_layout(image)
         KORNIA_CHECK_LAF(lafs)
@@ -338,6 +339,10 @@ class RDNFeature(LocalFeature):
     With weights that carry a matchability head (:attr:`RDNDescriptor.has_matchability`) the responses are its
     probabilities, and where the grid at ``stride`` has more than ``max_keypoints`` points the best-scored ones are
     kept, best first, instead of a wider grid. Without one, the responses are 1 and the grid widens.
+
+    Each call runs with torch's threads lowered where other processes keep the machine's cores busy, and set back
+    after (:func:`~rdn_kornia.cpu.load_adapted_threads`; ``RDN_KORNIA_ADAPTIVE_THREADS=0`` keeps them), as
+    :class:`RDNDescriptor`'s calls and :class:`~rdn_kornia.matcher.RDNMatcher`'s do.
 
     Args:
         weights: ``None`` (untrained), a shipped name (``"realphoto_wide_m2"``) or a checkpoint path (see
@@ -378,6 +383,7 @@ class RDNFeature(LocalFeature):
         )
         super().__init__(DenseGridDetector(stride, border, max_keypoints), descriptor)
 
+    @load_adapted_threads()
     def forward(
         self, img: torch.Tensor, mask: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -426,8 +432,9 @@ class RDNFeature(LocalFeature):
     ) -> RDNFeature:
         """RDN with the shipped weights (default), or those of a local checkpoint file, in eval mode.
 
-        Nothing is downloaded: the shipped weights are inside the package. Nothing outside the module changes (the
-        ``rdn-kornia`` command also keeps freed memory for reuse: :func:`rdn_kornia.memory.keep_freed_memory`).
+        Nothing is downloaded: the shipped weights are inside the package. Nothing outside the module changes once a
+        call returns (during one, torch's threads may be lowered: see the class; the ``rdn-kornia`` command also
+        keeps freed memory for reuse: :func:`rdn_kornia.memory.keep_freed_memory`).
 
         Args:
             weights: a shipped name (``"realphoto_wide_m2"``) or the path of a checkpoint written by this library.

@@ -191,8 +191,11 @@ class RDNTraining(L.LightningModule):
         if r2d2_weights is not None:
             load_r2d2_weights(self.rdn.fen, r2d2_weights)
         if freeze_fen:
-            if r2d2_weights is None:
-                warnings.warn("freeze_fen=True without r2d2_weights freezes a randomly initialised FEN", stacklevel=2)
+            if r2d2_weights is None and init_weights is None:
+                warnings.warn(
+                    "freeze_fen=True without init_weights or r2d2_weights freezes a randomly initialised FEN",
+                    stacklevel=2,
+                )
             self.rdn.fen.requires_grad_(False).eval()  # Lightning keeps the modes it finds when fit starts
         if freeze_descriptor:
             self.rdn.fen.requires_grad_(False).eval()

@@ -1,4 +1,7 @@
 import os
+import subprocess
+import sys
+import time
 
 import pytest
 import torch
@@ -11,11 +14,15 @@ from rdn_kornia.cpu import (
     Bf16Unsupported,
     CompileUnsupported,
     bf16_kernels,
+    busy_cpus,
     compile_supported,
     cpu_report,
     int8_supported,
+    load_adapted_threads,
     onednn_isa,
+    threads_for_load,
 )
+from rdn_kornia.matcher import RDNMatcher
 from rdn_kornia.models import RDN, optimize_for_inference
 
 
@@ -110,3 +117,79 @@ def test_a_onednn_restriction_below_avx512_rules_bf16_out(monkeypatch, cap, allo
     """torch's probes read the hardware: under ``ONEDNN_MAX_CPU_ISA=AVX2`` an AMX CPU must choose as an AVX2 one."""
     monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", cap)
     assert rdn_kornia.cpu._restriction_allows_bf16() is allows
+
+
+def _proc(root, running: int, states: list[str]):
+    """A fake ``/proc``: ``procs_running`` and this process's threads in ``states`` (names with spaces and parens)."""
+    (root / "self" / "task").mkdir(parents=True)
+    (root / "stat").write_text(f"cpu  1 2 3 4\nctxt 99\nprocs_running {running}\nprocs_blocked 0\n")
+    for number, state in enumerate(states):
+        (root / "self" / "task" / str(number)).mkdir()
+        (root / "self" / "task" / str(number) / "stat").write_text(f"{number} (py (worker) {number}) {state} 1 1 1 0")
+    return root
+
+
+def test_busy_cpus_counts_the_runnable_threads_of_other_processes(tmp_path):
+    assert busy_cpus(_proc(tmp_path / "a", 5, ["R", "S", "R"])) == 3
+    assert busy_cpus(_proc(tmp_path / "b", 1, ["R", "R"])) == 0  # never below 0
+    assert busy_cpus(tmp_path / "missing") is None
+
+
+def test_threads_for_load_leaves_the_cores_others_keep_busy(tmp_path, monkeypatch):
+    monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    assert threads_for_load(4, _proc(tmp_path / "idle", 1, ["R"])) == 4
+    assert threads_for_load(2, _proc(tmp_path / "one", 2, ["R"])) == 2
+    assert threads_for_load(4, _proc(tmp_path / "two", 3, ["R"])) == 2
+    assert threads_for_load(4, _proc(tmp_path / "all", 9, ["R"])) == 1  # at least one
+    assert threads_for_load(3, tmp_path / "missing") == 3
+
+
+def test_busy_cpus_sees_two_busy_loops():
+    loops = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        time.sleep(1.0)  # both started and spinning (runnable, on a core or waiting for one)
+        assert busy_cpus() >= 2
+        assert threads_for_load(64) <= max(1, os.cpu_count() - 2)
+    finally:
+        for loop in loops:
+            loop.kill()
+            loop.wait()
+
+
+@pytest.fixture
+def two_threads():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_load_adapted_threads_lowers_torchs_threads_for_the_block_only(two_threads, monkeypatch):
+    monkeypatch.setattr(rdn_kornia.cpu, "threads_for_load", lambda threads: 1)
+    with load_adapted_threads() as used:
+        assert used == 1 and torch.get_num_threads() == 1
+    assert torch.get_num_threads() == 2
+    with pytest.raises(RuntimeError, match="inside"), load_adapted_threads():
+        raise RuntimeError("inside")
+    assert torch.get_num_threads() == 2
+    monkeypatch.setenv("RDN_KORNIA_ADAPTIVE_THREADS", "0")
+    with load_adapted_threads() as used:
+        assert used == 2 and torch.get_num_threads() == 2
+
+
+def test_feature_descriptor_and_matcher_calls_run_with_the_adapted_threads(two_threads, monkeypatch, image):
+    monkeypatch.setattr(rdn_kornia.cpu, "threads_for_load", lambda threads: 1)
+    seen = []
+    encode = RDN.encode
+
+    def recording(self, *args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return encode(self, *args, **kwargs)
+
+    monkeypatch.setattr(RDN, "encode", recording)
+    feature = RDNFeature(mchan=1).eval()
+    with torch.no_grad():
+        lafs = feature(image)[0]
+        feature.descriptor(image, lafs)
+    RDNMatcher(feature)({"image0": image, "image1": image})
+    assert seen == [1, 1, 1, 1] and torch.get_num_threads() == 2

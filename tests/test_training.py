@@ -1,5 +1,7 @@
 """RDNTraining through Lightning's public loop: it learns, freezes FEN on request, and refuses bad options."""
 
+import warnings
+
 import lightning as L
 import pytest
 import torch
@@ -39,6 +41,14 @@ def test_freeze_fen_trains_hffm_only(photo, tmp_path):
     trainer(tmp_path, max_steps=2, limit_val_batches=0).fit(module, one_pair(photo, 64))
     assert all(torch.equal(value, fen[key]) for key, value in module.rdn.fen.state_dict().items())
     assert not all(torch.equal(value, hffm[key]) for key, value in module.rdn.hffm.state_dict().items())
+
+
+def test_freeze_fen_warns_only_of_a_random_fen():
+    with pytest.warns(UserWarning, match="randomly initialised FEN"):
+        RDNTraining(mchan=1, freeze_fen=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        RDNTraining(mchan=1, lattice=True, init_weights="realphoto_m1", freeze_fen=True)
 
 
 def test_r2d2_initialisation(tmp_path, r2d2_state_dict):

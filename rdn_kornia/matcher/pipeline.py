@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from ..checks import check_image_layout
+from ..cpu import load_adapted_threads
 from ..feature import RDNFeature
 from ..geometry import coordinate_dtype, grid_shape, scale_points
 from ..image import max_side_size, resize_max_side
@@ -128,6 +129,7 @@ class RDNMatcher(nn.Module):
         return {"feature": self.feature.settings, "guidance": GUIDANCE, **self.config.settings()}
 
     @torch.inference_mode()
+    @load_adapted_threads()
     def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Match each pair ``data["image0"][b]``, ``data["image1"][b]``; the outputs of all pairs, concatenated.
 
@@ -135,6 +137,8 @@ class RDNMatcher(nn.Module):
         where its image's mask is 0 (the nearest pixel). Unlike ``LocalFeatureMatcher``'s, they act after matching:
         masked grid points still take part in it. Features are always computed here: precomputed ``lafs``,
         ``responses`` or ``descriptors`` are refused; other keys (a data loader's ``K0``, ``depth0``, ...) are ignored.
+        Runs with torch's threads lowered where other processes keep the cores busy, as
+        :class:`~rdn_kornia.RDNFeature` does (:func:`~rdn_kornia.cpu.load_adapted_threads`).
         """
         if not isinstance(data, dict) or not {"image0", "image1"} <= data.keys():
             keys = sorted(data) if isinstance(data, dict) else type(data).__name__
