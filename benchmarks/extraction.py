@@ -13,6 +13,8 @@ model and the input are built first; then the resident set size (RSS) is read an
 (``/proc/self/clear_refs``, see ``bench_common.PeakMemory``), the first call is made, and its peak memory is the
 peak RSS minus that baseline. That call is the warm-up; the time is the median of ``--repeats`` further calls, under
 ``torch.inference_mode()`` with ``torch.set_num_threads(--threads)`` (and ``cv2.setNumThreads`` for OpenCV).
+RDN's calls lower torch's threads where other processes keep the cores busy (``--busy-loops``), unless
+``RDN_KORNIA_ADAPTIVE_THREADS=0`` (``rdn_kornia.cpu.load_adapted_threads``).
 
 Configurations, all on the same image (scikit-image's ``astronaut`` resized to each size, contiguous NCHW):
 

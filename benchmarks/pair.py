@@ -36,10 +36,11 @@ extractions, the matching and the refinement):
 Every pipeline runs in a fresh Python process (the script re-invokes itself with ``--single``): models and images are
 built, the first pair is the warm-up (its peak memory above the baseline RSS is reported, as in ``extraction.py``),
 and the time is the median of ``--repeats`` further pairs, under ``torch.inference_mode()`` with
-``torch.set_num_threads(--threads)`` (and ``cv2.setNumThreads``). A match is correct when the homography maps its
-image-0 point within :data:`CORRECT_PX` pixels of its image-1 point; precision@3 is correct / matches. The ratio
-column is the pipeline's time over XFeat + mutual NN's: issue 14's target for the default pipeline is at most 2.0.
-Linux only (``/proc``).
+``torch.set_num_threads(--threads)`` (and ``cv2.setNumThreads``). RDN's calls lower torch's threads where other
+processes keep the cores busy, unless ``RDN_KORNIA_ADAPTIVE_THREADS=0`` (``rdn_kornia.cpu.load_adapted_threads``). A
+match is correct when the homography maps its image-0 point within :data:`CORRECT_PX` pixels of its image-1 point;
+precision@3 is correct / matches. The ratio column is the pipeline's time over XFeat + mutual NN's: issue 14's target
+for the default pipeline is at most 2.0. Linux only (``/proc``).
 """
 
 from __future__ import annotations

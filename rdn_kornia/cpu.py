@@ -10,6 +10,7 @@ import os
 import platform
 import subprocess
 import sys
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -20,13 +21,13 @@ __all__ = [
     "CompileUnsupported",
     "Int8Unsupported",
     "bf16_kernels",
-    "busy_cpus",
     "compile_supported",
     "cpu_report",
     "int8_supported",
     "load_adapted_threads",
     "native_bf16",
     "onednn_isa",
+    "other_runnable_threads",
     "require_bf16_kernels",
     "require_compile_support",
     "require_int8_support",
@@ -200,48 +201,61 @@ def require_int8_support() -> None:
         )
 
 
-def busy_cpus(proc: Path = Path("/proc")) -> int | None:
-    """How many threads of other processes are runnable now, machine-wide: the kernel's count of runnable threads
-    (``procs_running`` of ``/proc/stat``) less this process's own runnable ones (``/proc/self/task/*/stat``, its
-    OpenMP workers included). ``None`` where ``proc`` cannot be read (not Linux)."""
+def other_runnable_threads(proc: Path = Path("/proc")) -> int | None:
+    """How many threads of other processes are runnable now (on a core, or waiting for one), host-wide: the kernel's
+    count of runnable threads (``procs_running`` of ``/proc/stat``) less this process's own runnable ones
+    (``/proc/self/task/*/stat``, its OpenMP workers included). ``None`` where ``proc`` cannot be read (not Linux)."""
     try:
         stat = (proc / "stat").read_text()
         running = next(int(line.split()[1]) for line in stat.splitlines() if line.startswith("procs_running "))
-        own = 0
-        for task in (proc / "self" / "task").iterdir():
-            with contextlib.suppress(OSError):  # a thread that ended meanwhile
-                own += (task / "stat").read_text().rsplit(")", 1)[1].split()[0] == "R"
+        tasks = list((proc / "self" / "task").iterdir())
     except (OSError, StopIteration, ValueError, IndexError):
         return None
+    own = 0
+    for task in tasks:
+        try:  # bytes: a thread's name need not be UTF-8; it may hold spaces and parentheses, the state follows the last
+            own += (task / "stat").read_bytes().rsplit(b")", 1)[1].split()[0] == b"R"
+        except (OSError, IndexError):  # a thread that ended meanwhile
+            continue
     return max(0, running - own)
 
 
 def threads_for_load(threads: int, proc: Path = Path("/proc")) -> int:
     """``threads`` torch threads, fewer where other processes keep the machine's cores busy: at most the cores
-    (``os.cpu_count()``) that their runnable threads (:func:`busy_cpus`) leave idle, at least 1; ``threads`` where the
-    load cannot be read."""
-    busy = busy_cpus(proc)
-    if busy is None:
+    (``os.cpu_count()``, host-wide like the count of runnable threads) that their runnable threads
+    (:func:`other_runnable_threads`) leave idle, at least 1; ``threads`` where the load cannot be read."""
+    others = other_runnable_threads(proc)
+    if others is None:
         return threads
-    return max(1, min(threads, (os.cpu_count() or 1) - busy))
+    return max(1, min(threads, (os.cpu_count() or 1) - others))
+
+
+#: held while a block of :func:`load_adapted_threads` runs: one adapts at a time
+_ADAPTING = threading.Lock()
 
 
 @contextlib.contextmanager
 def load_adapted_threads() -> Iterator[int]:
     """Run a block with torch's intra-op threads lowered to :func:`threads_for_load` of its current count, and set back
     after: on cores that other processes keep busy, threads that wait at every parallel region for a descheduled
-    sibling are slower than fewer threads. Yields the count used.
+    sibling are slower than fewer threads. Yields the count the block runs with.
 
-    The count is read once, when the block starts, and is process-wide while it runs: other Python threads that use
-    torch meanwhile get it too. ``RDN_KORNIA_ADAPTIVE_THREADS=0`` keeps torch's count whatever the load.
+    The load is read once, when the block starts. One block adapts at a time: a block inside another (RDNMatcher's
+    calls of its feature) or beside one in another Python thread keeps the count it finds, so that each count set is
+    the one set back. With ``RDN_KORNIA_ADAPTIVE_THREADS=0`` (exactly ``0``) no block changes the count.
     """
-    threads = torch.get_num_threads()
-    adapted = threads if os.environ.get(ADAPTIVE_THREADS, "1") == "0" else threads_for_load(threads)
-    if adapted == threads:
-        yield threads
+    if os.environ.get(ADAPTIVE_THREADS, "1") == "0" or not _ADAPTING.acquire(blocking=False):
+        yield torch.get_num_threads()
         return
-    torch.set_num_threads(adapted)
     try:
-        yield adapted
+        threads = torch.get_num_threads()
+        adapted = threads if threads == 1 else threads_for_load(threads)
+        if adapted != threads:
+            torch.set_num_threads(adapted)
+        try:
+            yield adapted
+        finally:
+            if adapted != threads:
+                torch.set_num_threads(threads)
     finally:
-        torch.set_num_threads(threads)
+        _ADAPTING.release()

@@ -267,6 +267,7 @@ class RDNDescriptor(nn.Module):
             require_bf16_kernels()
         return torch.autocast(device.type, dtype=torch.bfloat16)
 
+    @load_adapted_threads()
     def encode(self, image: torch.Tensor, dense: bool = False, name: str = "image") -> RDNMaps:
         """FEN's map and HFFM's pooled maps of an image batch :math:`(B, C, H, W)` (checked, and named ``name`` in
         errors), for :meth:`describe` (``dense``: FEN at every pixel even where only the grid is needed, for many
@@ -275,6 +276,7 @@ class RDNDescriptor(nn.Module):
         with self._autocast(image.device):
             return self.rdn.encode(image.float(), dense, name)
 
+    @load_adapted_threads()
     def describe(self, maps: RDNMaps, points: torch.Tensor, name: str = "points") -> torch.Tensor:
         """Descriptors :math:`(B, N, 256)` at sub-pixel points :math:`(B, N, 2)` (checked, and named ``name`` in
         errors) from :meth:`encode`'s maps, in the points' float dtype."""
@@ -289,6 +291,7 @@ class RDNDescriptor(nn.Module):
         """Whether the weights carry a matchability head (:meth:`matchability`)."""
         return self.rdn.matchability is not None
 
+    @load_adapted_threads()
     def matchability(self, maps: RDNMaps, points: torch.Tensor, name: str = "points") -> torch.Tensor:
         """The matchability head's probabilities :math:`(B, N)` in [0, 1] at ``points`` :math:`(B, N, 2)` (their
         nearest pixels) from :meth:`encode`'s maps: how likely each point's descriptor finds its true match
@@ -312,6 +315,7 @@ class RDNDescriptor(nn.Module):
             return image.new_zeros(image.shape[0], 0, RDN.descriptor_dim)
         return self.describe(maps, points, "LAF centres").to(image.dtype)
 
+    @load_adapted_threads()
     def dense(self, image: torch.Tensor) -> torch.Tensor:
         """Dense descriptors :math:`(B, 256, H, W)` of an image :math:`(B, C, H, W)`, in the image's dtype."""
         check_image_layout(image)
@@ -341,8 +345,9 @@ class RDNFeature(LocalFeature):
     kept, best first, instead of a wider grid. Without one, the responses are 1 and the grid widens.
 
     Each call runs with torch's threads lowered where other processes keep the machine's cores busy, and set back
-    after (:func:`~rdn_kornia.cpu.load_adapted_threads`; ``RDN_KORNIA_ADAPTIVE_THREADS=0`` keeps them), as
-    :class:`RDNDescriptor`'s calls and :class:`~rdn_kornia.matcher.RDNMatcher`'s do.
+    after (:func:`~rdn_kornia.cpu.load_adapted_threads`; ``RDN_KORNIA_ADAPTIVE_THREADS=0`` keeps them), as the
+    public calls of :class:`RDNDescriptor` (``forward``, ``encode``, ``describe``, ``matchability``, ``dense``) and
+    :class:`~rdn_kornia.matcher.RDNMatcher` (``forward``, ``match_pair``, ``describe``, ``match_described``) do.
 
     Args:
         weights: ``None`` (untrained), a shipped name (``"realphoto_wide_m2"``) or a checkpoint path (see

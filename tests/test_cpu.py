@@ -1,7 +1,9 @@
 import os
 import subprocess
 import sys
+import threading
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -14,12 +16,12 @@ from rdn_kornia.cpu import (
     Bf16Unsupported,
     CompileUnsupported,
     bf16_kernels,
-    busy_cpus,
     compile_supported,
     cpu_report,
     int8_supported,
     load_adapted_threads,
     onednn_isa,
+    other_runnable_threads,
     threads_for_load,
 )
 from rdn_kornia.matcher import RDNMatcher
@@ -129,10 +131,14 @@ def _proc(root, running: int, states: list[str]):
     return root
 
 
-def test_busy_cpus_counts_the_runnable_threads_of_other_processes(tmp_path):
-    assert busy_cpus(_proc(tmp_path / "a", 5, ["R", "S", "R"])) == 3
-    assert busy_cpus(_proc(tmp_path / "b", 1, ["R", "R"])) == 0  # never below 0
-    assert busy_cpus(tmp_path / "missing") is None
+def test_other_runnable_threads_counts_the_runnable_threads_of_other_processes(tmp_path):
+    assert other_runnable_threads(_proc(tmp_path / "a", 5, ["R", "S", "R"])) == 3
+    assert other_runnable_threads(_proc(tmp_path / "b", 1, ["R", "R"])) == 0  # never below 0
+    undecodable = _proc(tmp_path / "c", 4, ["R"])
+    (undecodable / "self" / "task" / "1").mkdir()
+    (undecodable / "self" / "task" / "1" / "stat").write_bytes(b"1 (\xff\xfe) R 1 1")  # a name that is not UTF-8
+    assert other_runnable_threads(undecodable) == 2
+    assert other_runnable_threads(tmp_path / "missing") is None
 
 
 def test_threads_for_load_leaves_the_cores_others_keep_busy(tmp_path, monkeypatch):
@@ -144,12 +150,14 @@ def test_threads_for_load_leaves_the_cores_others_keep_busy(tmp_path, monkeypatc
     assert threads_for_load(3, tmp_path / "missing") == 3
 
 
-def test_busy_cpus_sees_two_busy_loops():
+@pytest.mark.skipif(not Path("/proc/stat").is_file(), reason="reads Linux's /proc")
+def test_two_busy_loops_are_counted_and_leave_their_cores():
     loops = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
     try:
         time.sleep(1.0)  # both started and spinning (runnable, on a core or waiting for one)
-        assert busy_cpus() >= 2
-        assert threads_for_load(64) <= max(1, os.cpu_count() - 2)
+        assert other_runnable_threads() >= 2
+        cores = os.cpu_count()
+        assert threads_for_load(cores) <= max(1, cores - 2)
     finally:
         for loop in loops:
             loop.kill()
@@ -157,17 +165,20 @@ def test_busy_cpus_sees_two_busy_loops():
 
 
 @pytest.fixture
-def two_threads():
+def two_threads(monkeypatch):
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
+    monkeypatch.setattr(rdn_kornia.cpu, "threads_for_load", lambda threads: 1)  # as beside busy loops
     yield
     torch.set_num_threads(threads)
 
 
 def test_load_adapted_threads_lowers_torchs_threads_for_the_block_only(two_threads, monkeypatch):
-    monkeypatch.setattr(rdn_kornia.cpu, "threads_for_load", lambda threads: 1)
     with load_adapted_threads() as used:
         assert used == 1 and torch.get_num_threads() == 1
+        with load_adapted_threads() as inner:  # a call inside a call keeps the count
+            assert inner == 1 and torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 1
     assert torch.get_num_threads() == 2
     with pytest.raises(RuntimeError, match="inside"), load_adapted_threads():
         raise RuntimeError("inside")
@@ -177,8 +188,29 @@ def test_load_adapted_threads_lowers_torchs_threads_for_the_block_only(two_threa
         assert used == 2 and torch.get_num_threads() == 2
 
 
-def test_feature_descriptor_and_matcher_calls_run_with_the_adapted_threads(two_threads, monkeypatch, image):
-    monkeypatch.setattr(rdn_kornia.cpu, "threads_for_load", lambda threads: 1)
+def test_a_block_beside_an_adapting_one_in_another_thread_keeps_its_count(two_threads):
+    entered, leave, seen = threading.Event(), threading.Event(), []
+
+    def other() -> None:
+        with load_adapted_threads() as used:
+            seen.append(used)
+            entered.set()
+            leave.wait(10)
+
+    thread = threading.Thread(target=other)
+    thread.start()
+    assert entered.wait(10)
+    with load_adapted_threads() as used:  # the other thread adapts now: this one does not touch the count
+        seen.append(used)
+    leave.set()
+    thread.join(10)
+    assert seen[0] == 1 and seen[1] == torch.get_num_threads() == 2
+    with load_adapted_threads() as used:  # adapting again once the other is done
+        assert used == 1
+
+
+@pytest.mark.parametrize("weights", [None, "realphoto_wide_m2"], ids=["no head", "matchability head"])
+def test_public_calls_run_with_the_adapted_threads(two_threads, monkeypatch, image, weights):
     seen = []
     encode = RDN.encode
 
@@ -187,9 +219,11 @@ def test_feature_descriptor_and_matcher_calls_run_with_the_adapted_threads(two_t
         return encode(self, *args, **kwargs)
 
     monkeypatch.setattr(RDN, "encode", recording)
-    feature = RDNFeature(mchan=1).eval()
+    feature = RDNFeature(mchan=1).eval() if weights is None else RDNFeature.from_pretrained(weights)
+    matcher = RDNMatcher(feature)
     with torch.no_grad():
         lafs = feature(image)[0]
         feature.descriptor(image, lafs)
-    RDNMatcher(feature)({"image0": image, "image1": image})
-    assert seen == [1, 1, 1, 1] and torch.get_num_threads() == 2
+        matcher({"image0": image, "image1": image})
+        matcher.match_described(matcher.describe(image), matcher.describe(image))
+    assert seen == [1] * 6 and torch.get_num_threads() == 2

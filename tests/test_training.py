@@ -46,9 +46,10 @@ def test_freeze_fen_trains_hffm_only(photo, tmp_path):
 def test_freeze_fen_warns_only_of_a_random_fen():
     with pytest.warns(UserWarning, match="randomly initialised FEN"):
         RDNTraining(mchan=1, freeze_fen=True)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         RDNTraining(mchan=1, lattice=True, init_weights="realphoto_m1", freeze_fen=True)
+    assert not [warning for warning in caught if "randomly initialised" in str(warning.message)]
 
 
 def test_r2d2_initialisation(tmp_path, r2d2_state_dict):

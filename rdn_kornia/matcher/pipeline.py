@@ -167,6 +167,7 @@ class RDNMatcher(nn.Module):
             "batch_indexes": batch_indexes.to(keypoints0.device),
         }
 
+    @load_adapted_threads()
     def match_pair(self, image0: torch.Tensor, image1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Keypoints :math:`(M, 2)` in both images and confidences :math:`(M,)` of one pair :math:`(1, C, H, W)`
         (refused with :class:`~rdn_kornia.memory.InsufficientMemoryError` where its :meth:`peak_memory` exceeds the
@@ -222,6 +223,7 @@ class RDNMatcher(nn.Module):
         """The long side of an image of ``(H, W)`` ``size`` shrunk by :attr:`~MatcherConfig.cross_scale`."""
         return round(max(size) * self.config.cross_scale)
 
+    @load_adapted_threads()
     def describe(self, image: torch.Tensor, name: str = "image", dense: bool = False) -> GridDescription:
         """One image :math:`(1, C, H, W)` described on its grid, to match with others by :meth:`match_described`
         (``dense``: FEN at every pixel, faster for the pixel windows of :meth:`needs_pixels`); refused like
@@ -323,6 +325,7 @@ class RDNMatcher(nn.Module):
         """Whether refining matches into an image-1 grid :math:`(R, C, 2)` reads its image's maps off the grid."""
         return self.refiner is not None and self.refiner.window_radius(float(grid_stride(points1).max())) > 0
 
+    @load_adapted_threads()
     def match_described(
         self, grid0: GridDescription, grid1: GridDescription
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
