@@ -89,6 +89,24 @@ def test_guided_equals_brute_force_on_shifted_random_descriptors(random_feature)
     assert touching(found_guided) == touching(found_brute) == twins
 
 
+def test_guided_keeps_a_match_only_where_it_is_mutual_in_the_windows(random_feature):
+    """Two image-0 points of neighbouring blocks both find image-1 point j nearest in their windows; only the one
+    that j finds nearest in its own window (image 1's block landed in image 0) keeps it."""
+    rows, cols = 16, 16
+    points = grid_points(rows * 4, cols * 4, 4).reshape(rows, cols, 2)
+    descriptors0 = F.normalize(torch.randn(rows, cols, 256, generator=torch.Generator().manual_seed(1)), dim=-1)
+    descriptors1 = descriptors0.clone()  # every point is its own twin: the coarse blocks match in place
+    a, b, j = (5, 4), (5, 8), (5, 6)  # blocks of columns 4-7 and 8-11: both windows (3 steps of margin) hold column 6
+    target = descriptors1[j].clone()
+    descriptors0[a] = target
+    descriptors0[b] = F.normalize(target + 0.3 * descriptors0[b], dim=-1)  # near j, less near than a
+    descriptors1[b] = F.normalize(torch.randn(256, generator=torch.Generator().manual_seed(2)), dim=-1)  # b's twin gone
+    (a, b, j) = (point[0] * cols + point[1] for point in (a, b, j))  # flat indices
+    found = guided(RDNMatcher(random_feature), descriptors0, points, descriptors1, points)
+    assert (a, j) in found
+    assert not any(pair[0] == b for pair in found)  # b's nearest is j, whose nearest is a
+
+
 @pytest.mark.parametrize("weights", ["builtin", DEFAULT_WEIGHTS])
 def test_guided_equals_brute_force_on_a_photo_shifted_by_grid_steps(photo, weights):
     """Shifted by (24, 8) px, multiples of the stride: the grid points' twins are the answer, where unambiguous, and
