@@ -230,8 +230,8 @@ def threads_for_load(threads: int, proc: Path = Path("/proc")) -> int:
     return max(1, min(threads, (os.cpu_count() or 1) - others))
 
 
-#: held while a block of :func:`load_adapted_threads` runs: one adapts at a time
-_ADAPTING = threading.Lock()
+#: per Python thread (torch's thread count is one per thread): whether a block of :func:`load_adapted_threads` runs
+_ADAPTING = threading.local()
 
 
 @contextlib.contextmanager
@@ -240,13 +240,16 @@ def load_adapted_threads() -> Iterator[int]:
     after: on cores that other processes keep busy, threads that wait at every parallel region for a descheduled
     sibling are slower than fewer threads. Yields the count the block runs with.
 
-    The load is read once, when the block starts. One block adapts at a time: a block inside another (RDNMatcher's
-    calls of its feature) or beside one in another Python thread keeps the count it finds, so that each count set is
-    the one set back. With ``RDN_KORNIA_ADAPTIVE_THREADS=0`` (exactly ``0``) no block changes the count.
+    The load is read once, when the block starts. torch keeps one count per thread, so each Python thread adapts its
+    own; a block inside another of the same thread (RDNMatcher's calls of its feature) keeps the count it finds.
+    torch reads the count a thread starts with when the thread first uses torch: a Python thread that does so while a
+    block has lowered the count keeps the lowered count. With ``RDN_KORNIA_ADAPTIVE_THREADS=0`` (exactly ``0``) no
+    block changes the count.
     """
-    if os.environ.get(ADAPTIVE_THREADS, "1") == "0" or not _ADAPTING.acquire(blocking=False):
+    if os.environ.get(ADAPTIVE_THREADS, "1") == "0" or getattr(_ADAPTING, "active", False):
         yield torch.get_num_threads()
         return
+    _ADAPTING.active = True
     try:
         threads = torch.get_num_threads()
         adapted = threads if threads == 1 else threads_for_load(threads)
@@ -258,4 +261,4 @@ def load_adapted_threads() -> Iterator[int]:
             if adapted != threads:
                 torch.set_num_threads(threads)
     finally:
-        _ADAPTING.release()
+        _ADAPTING.active = False

@@ -347,7 +347,8 @@ class RDNFeature(LocalFeature):
     Each call runs with torch's threads lowered where other processes keep the machine's cores busy, and set back
     after (:func:`~rdn_kornia.cpu.load_adapted_threads`; ``RDN_KORNIA_ADAPTIVE_THREADS=0`` keeps them), as the
     public calls of :class:`RDNDescriptor` (``forward``, ``encode``, ``describe``, ``matchability``, ``dense``) and
-    :class:`~rdn_kornia.matcher.RDNMatcher` (``forward``, ``match_pair``, ``describe``, ``match_described``) do.
+    :class:`~rdn_kornia.matcher.RDNMatcher` (``forward``, ``match_pair``, ``describe``, ``match_described``,
+    ``match_grids``) do.
 
     Args:
         weights: ``None`` (untrained), a shipped name (``"realphoto_wide_m2"``) or a checkpoint path (see

@@ -154,8 +154,11 @@ def test_threads_for_load_leaves_the_cores_others_keep_busy(tmp_path, monkeypatc
 def test_two_busy_loops_are_counted_and_leave_their_cores():
     loops = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
     try:
-        time.sleep(1.0)  # both started and spinning (runnable, on a core or waiting for one)
-        assert other_runnable_threads() >= 2
+        deadline, counted = time.monotonic() + 10, 0
+        while counted < 2 and time.monotonic() < deadline:  # until both spin (on a core, or waiting for one)
+            time.sleep(0.2)
+            counted = other_runnable_threads()
+        assert counted >= 2
         cores = os.cpu_count()
         assert threads_for_load(cores) <= max(1, cores - 2)
     finally:
@@ -165,21 +168,23 @@ def test_two_busy_loops_are_counted_and_leave_their_cores():
 
 
 @pytest.fixture
-def two_threads(monkeypatch):
+def adapting(monkeypatch):
+    """Two torch threads, and every adaptation lowering them to one (as beside busy loops): its calls, counted."""
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
-    monkeypatch.setattr(rdn_kornia.cpu, "threads_for_load", lambda threads: 1)  # as beside busy loops
-    yield
+    calls = []
+    monkeypatch.setattr(rdn_kornia.cpu, "threads_for_load", lambda threads: calls.append(threads) or 1)
+    yield calls
     torch.set_num_threads(threads)
 
 
-def test_load_adapted_threads_lowers_torchs_threads_for_the_block_only(two_threads, monkeypatch):
+def test_load_adapted_threads_lowers_torchs_threads_for_the_block_only(adapting, monkeypatch):
     with load_adapted_threads() as used:
         assert used == 1 and torch.get_num_threads() == 1
-        with load_adapted_threads() as inner:  # a call inside a call keeps the count
+        with load_adapted_threads() as inner:  # a block inside a block keeps the count, without reading the load
             assert inner == 1 and torch.get_num_threads() == 1
         assert torch.get_num_threads() == 1
-    assert torch.get_num_threads() == 2
+    assert torch.get_num_threads() == 2 and len(adapting) == 1
     with pytest.raises(RuntimeError, match="inside"), load_adapted_threads():
         raise RuntimeError("inside")
     assert torch.get_num_threads() == 2
@@ -188,29 +193,32 @@ def test_load_adapted_threads_lowers_torchs_threads_for_the_block_only(two_threa
         assert used == 2 and torch.get_num_threads() == 2
 
 
-def test_a_block_beside_an_adapting_one_in_another_thread_keeps_its_count(two_threads):
+def test_each_python_thread_adapts_its_own_count(adapting):
     entered, leave, seen = threading.Event(), threading.Event(), []
 
     def other() -> None:
+        torch.set_num_threads(2)
         with load_adapted_threads() as used:
             seen.append(used)
             entered.set()
             leave.wait(10)
+        seen.append(torch.get_num_threads())
 
     thread = threading.Thread(target=other)
     thread.start()
     assert entered.wait(10)
-    with load_adapted_threads() as used:  # the other thread adapts now: this one does not touch the count
+    assert torch.get_num_threads() == 2  # the other thread's lowered count is its own
+    with load_adapted_threads() as used:
         seen.append(used)
     leave.set()
     thread.join(10)
-    assert seen[0] == 1 and seen[1] == torch.get_num_threads() == 2
-    with load_adapted_threads() as used:  # adapting again once the other is done
-        assert used == 1
+    assert seen == [1, 1, 2] and torch.get_num_threads() == 2
 
 
 @pytest.mark.parametrize("weights", [None, "realphoto_wide_m2"], ids=["no head", "matchability head"])
-def test_public_calls_run_with_the_adapted_threads(two_threads, monkeypatch, image, weights):
+def test_every_public_call_adapts_once(adapting, monkeypatch, image, weights):
+    """Each public call of the feature, its descriptor and the matcher reads the load once (the calls inside it keep
+    that count) and runs with the adapted count."""
     seen = []
     encode = RDN.encode
 
@@ -220,10 +228,26 @@ def test_public_calls_run_with_the_adapted_threads(two_threads, monkeypatch, ima
 
     monkeypatch.setattr(RDN, "encode", recording)
     feature = RDNFeature(mchan=1).eval() if weights is None else RDNFeature.from_pretrained(weights)
-    matcher = RDNMatcher(feature)
+    descriptor, matcher = feature.descriptor, RDNMatcher(feature)
     with torch.no_grad():
-        lafs = feature(image)[0]
-        feature.descriptor(image, lafs)
-        matcher({"image0": image, "image1": image})
-        matcher.match_described(matcher.describe(image), matcher.describe(image))
-    assert seen == [1] * 6 and torch.get_num_threads() == 2
+        grid0, grid1 = matcher.describe(image), matcher.describe(image)
+        points = grid0.points.reshape(1, -1, 2)
+        calls = [
+            lambda: feature(image),
+            lambda: descriptor(image, feature(image)[0]),
+            lambda: descriptor.encode(image),
+            lambda: descriptor.describe(grid0.maps, points),
+            lambda: descriptor.dense(image),
+            lambda: matcher({"image0": image, "image1": image}),
+            lambda: matcher.match_pair(image, image),
+            lambda: matcher.match_described(grid0, grid1),
+            lambda: matcher.match_grids(grid0.descriptors, grid0.points, grid1.descriptors, grid1.points),
+        ]
+        if descriptor.has_matchability:
+            calls.append(lambda: descriptor.matchability(grid0.maps, points))
+        adapting.clear()
+        for number, call in enumerate(calls, 1):
+            call()
+            # the descriptor's call above makes two: the feature's, then the descriptor's own
+            assert len(adapting) == number + (number > 1), f"call {number}"
+    assert set(seen) == {1} and torch.get_num_threads() == 2

@@ -401,6 +401,7 @@ class RDNMatcher(nn.Module):
         full = self.config.full_contrast
         return 1.0 if full is None else min(1.0, contrast / full)
 
+    @load_adapted_threads()
     def match_grids(
         self, descriptors0: torch.Tensor, points0: torch.Tensor, descriptors1: torch.Tensor, points1: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
