@@ -16,11 +16,10 @@ call each, under ``torch.inference_mode()``, the image scikit-image's ``astronau
 from __future__ import annotations
 
 import argparse
-import time
 from collections.abc import Callable
 
 import torch
-from bench_common import astronaut, cpu_name, parse_size
+from bench_common import astronaut, cpu_name, parse_size, seconds
 
 from rdn_kornia import RDNFeature
 from rdn_kornia.geometry import grid_shape
@@ -30,13 +29,9 @@ from rdn_kornia.weights import DEFAULT_WEIGHTS, PRETRAINED
 
 
 def median_ms(call: Callable[[], object], repeats: int) -> float:
+    """The median milliseconds of ``repeats`` calls after one warm-up call."""
     call()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - start)
-    return 1000 * torch.tensor(times).median().item()
+    return 1000 * torch.tensor([seconds(call) for _ in range(repeats)]).median().item()
 
 
 def int8_convolution(layer, features: torch.Tensor) -> torch.Tensor:
