@@ -9,6 +9,13 @@ def _seed() -> None:
     torch.manual_seed(0)
 
 
+@pytest.fixture(autouse=True)
+def _fixed_threads(monkeypatch) -> None:
+    """torch's thread count as set, whatever the machine's load (rdn_kornia.cpu.load_adapted_threads): tests that
+    compare two calls bit for bit must not see them run with different counts (tests/test_cpu.py unsets it)."""
+    monkeypatch.setenv("RDN_KORNIA_ADAPTIVE_THREADS", "0")
+
+
 @pytest.fixture(scope="session")
 def photo() -> torch.Tensor:
     """A real photo (scikit-image's astronaut), float RGB (1, 3, 512, 512) in [0, 1]."""

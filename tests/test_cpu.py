@@ -170,6 +170,7 @@ def test_two_busy_loops_are_counted_and_leave_their_cores():
 @pytest.fixture
 def adapting(monkeypatch):
     """Two torch threads, and every adaptation lowering them to one (as beside busy loops): its calls, counted."""
+    monkeypatch.delenv("RDN_KORNIA_ADAPTIVE_THREADS")  # as a user's process has it: adapting
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     calls = []
