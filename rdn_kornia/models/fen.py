@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["FEN", "LATTICE_STRIDE", "ConvReLU", "lattice_samples", "load_r2d2_weights", "widen_fen"]
+__all__ = ["FEN", "LATTICE_STRIDE", "ConvReLU", "OneDNNConv", "lattice_samples", "load_r2d2_weights", "widen_fen"]
 
 # ImageNet statistics, as R2D2 normalises its input.
 _RGB_MEAN = (0.485, 0.456, 0.406)
@@ -228,7 +228,7 @@ class FEN(nn.Module):
                 yield features
             first = False
             stride, padding, dilation, crop = next(convs)
-            if isinstance(module, ConvReLU):
+            if isinstance(module, OneDNNConv):
                 features = module.convolve(features, stride, padding, dilation)
             else:
                 features = F.conv2d(features, module.weight, module.bias, stride, padding, dilation)
@@ -282,13 +282,17 @@ def _normalize(features: torch.Tensor) -> torch.Tensor:
     return features.div_(torch.linalg.vector_norm(features, dim=1, keepdim=True).clamp_min_(1e-12))
 
 
-class ConvReLU(nn.Conv2d):
-    """A convolution and the ReLU after it (:func:`~rdn_kornia.models.fuse_conv_relu` makes them one module).
-
-    Without gradients on the CPU both run as one oneDNN primitive (``mkldnn::_convolution_pointwise``, the kernel
-    inductor fuses them into): no second pass over the output and one parallel region instead of two. Under autocast
-    it computes in the autocast dtype, as ``conv2d`` would. Elsewhere ``conv2d`` then ReLU.
+class OneDNNConv(nn.Conv2d):
+    """A convolution that, without gradients on the CPU, runs as one oneDNN primitive
+    (``mkldnn::_convolution_pointwise``): the same kernel for any number of torch threads, so the same bits whatever
+    :func:`~rdn_kornia.cpu.load_adapted_threads` chooses (``F.conv2d`` takes another kernel with one thread than
+    with two, whose float sums round otherwise). :func:`~rdn_kornia.models.optimize_for_inference` makes every
+    convolution of a network one (:class:`ConvReLU` where a ReLU follows). Under autocast it computes in the autocast
+    dtype, as ``conv2d`` would. Elsewhere ``conv2d``.
     """
+
+    #: the primitive's post-op: ``"none"``, or ``"relu"`` in :class:`ConvReLU`
+    activation: str = "none"
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.convolve(features, self.stride, self.padding, self.dilation)
@@ -302,13 +306,23 @@ class ConvReLU(nn.Conv2d):
         fused = fused and not tracing
         dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else features.dtype
         if not fused or dtype not in (torch.float32, torch.bfloat16):
+            output = F.conv2d(features, self.weight, self.bias, stride, padding, dilation, self.groups)
             # in place, as the nn.ReLU(inplace=True) it replaces (ONNX's shape solver fails on an out-of-place one)
-            return F.conv2d(features, self.weight, self.bias, stride, padding, dilation, self.groups).relu_()
+            return output.relu_() if self.activation == "relu" else output
         bias = None if self.bias is None else self.bias.to(dtype)
         pairs = [list(value) if isinstance(value, tuple) else [value, value] for value in (padding, stride, dilation)]
         return torch.ops.mkldnn._convolution_pointwise(
-            features.to(dtype), self.weight.to(dtype), bias, *pairs, self.groups, "relu", [], ""
+            features.to(dtype), self.weight.to(dtype), bias, *pairs, self.groups, self.activation, [], ""
         )
+
+
+class ConvReLU(OneDNNConv):
+    """A convolution and the ReLU after it, one oneDNN primitive as :class:`OneDNNConv`
+    (:func:`~rdn_kornia.models.fuse_conv_relu` makes them one module): no second pass over the output and one
+    parallel region instead of two, the kernel inductor fuses them into. Elsewhere ``conv2d`` then ReLU.
+    """
+
+    activation = "relu"
 
 
 def lattice_samples(dense: torch.Tensor) -> torch.Tensor:

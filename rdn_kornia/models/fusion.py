@@ -1,5 +1,6 @@
 """Inference speed-ups that keep the descriptors: BatchNorm folded into convolutions, each ReLU fused with its
-convolution, channels-last memory, and optionally FEN compiled by inductor with frozen weights."""
+convolution, every convolution on one oneDNN primitive (the same bits for any number of threads), channels-last
+memory, and optionally FEN compiled by inductor with frozen weights."""
 
 from __future__ import annotations
 
@@ -9,9 +10,9 @@ import torch
 from torch import nn
 
 from ..cpu import require_compile_support
-from .fen import FEN, ConvReLU
+from .fen import FEN, ConvReLU, OneDNNConv
 
-__all__ = ["fold_batch_norm", "fuse_conv_relu", "optimize_for_inference"]
+__all__ = ["fold_batch_norm", "fuse_conv_relu", "onednn_convolutions", "optimize_for_inference"]
 
 
 @torch.no_grad()
@@ -41,6 +42,16 @@ def fold_batch_norm(module: nn.Module) -> nn.Module:
     return module
 
 
+def _onednn(conv: nn.Conv2d, kind: type[OneDNNConv]) -> OneDNNConv:
+    """``conv`` as a ``kind`` that holds the same parameters (the same state dict)."""
+    onednn = kind(
+        conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding, conv.dilation,
+        conv.groups, conv.bias is not None, device="meta",
+    )  # fmt: skip
+    onednn.weight, onednn.bias = conv.weight, conv.bias
+    return onednn
+
+
 def fuse_conv_relu(module: nn.Module) -> nn.Module:
     """Make every convolution of an ``nn.Sequential`` that a ReLU follows (directly or after the ``nn.Identity`` of
     a folded BatchNorm) a :class:`~rdn_kornia.models.fen.ConvReLU`, in place; that ReLU becomes ``nn.Identity``.
@@ -56,20 +67,30 @@ def fuse_conv_relu(module: nn.Module) -> nn.Module:
             after = next((child for child in following if not isinstance(child, nn.Identity)), None)
             if not isinstance(after, nn.ReLU):
                 continue
-            fused = ConvReLU(
-                conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding, conv.dilation,
-                conv.groups, conv.bias is not None, device="meta",
-            )  # fmt: skip
-            fused.weight, fused.bias = conv.weight, conv.bias
-            setattr(sequence, name, fused)
+            setattr(sequence, name, _onednn(conv, ConvReLU))
             relu_name = children[index + 1 + following.index(after)][0]
             setattr(sequence, relu_name, nn.Identity())
     return module
 
 
+def onednn_convolutions(module: nn.Module, skip: tuple[type[nn.Module], ...] = ()) -> nn.Module:
+    """Make every plain ``nn.Conv2d`` inside ``module`` (zero padding), but those inside modules of the types
+    ``skip``, a :class:`~rdn_kornia.models.fen.OneDNNConv` holding the same parameters, in place: the same outputs
+    to float rounding, and the same bits for any number of threads."""
+    for name, child in module.named_children():
+        if isinstance(child, skip):
+            continue
+        if type(child) is nn.Conv2d and child.padding_mode == "zeros":
+            setattr(module, name, _onednn(child, OneDNNConv))
+        else:
+            onednn_convolutions(child, skip)
+    return module
+
+
 def optimize_for_inference(module: nn.Module, compile: bool = False) -> nn.Module:
-    """An eval-mode copy of ``module`` with BatchNorm folded, each ReLU fused with its convolution (eager only) and
-    channels-last weights (faster oneDNN convolutions).
+    """An eval-mode copy of ``module`` with BatchNorm folded, each ReLU fused with its convolution (eager only), every
+    convolution a :class:`~rdn_kornia.models.fen.OneDNNConv` (FEN's left to inductor when compiled) and channels-last
+    weights (faster oneDNN convolutions).
 
     The descriptors stay equal to the plain module's to float tolerance (a test).
 
@@ -89,6 +110,5 @@ def optimize_for_inference(module: nn.Module, compile: bool = False) -> nn.Modul
     if compile:  # inductor fuses each convolution and its ReLU itself, from plain convolutions
         for fen in [m for m in optimized.modules() if isinstance(m, FEN)]:
             fen.compile(options={"freezing": True})
-    else:
-        fuse_conv_relu(optimized)
-    return optimized
+        return onednn_convolutions(optimized, skip=(FEN,))
+    return onednn_convolutions(fuse_conv_relu(optimized))

@@ -7,7 +7,15 @@ import torch.nn.functional as F
 from torch._dynamo.utils import counters
 
 from rdn_kornia.geometry import grid_points
-from rdn_kornia.models import RDN, ConvReLU, fold_batch_norm, fuse_conv_relu, optimize_for_inference
+from rdn_kornia.models import (
+    RDN,
+    ConvReLU,
+    OneDNNConv,
+    fold_batch_norm,
+    fuse_conv_relu,
+    onednn_convolutions,
+    optimize_for_inference,
+)
 
 from ..markers import needs_bf16, needs_compile
 
@@ -89,10 +97,63 @@ def test_each_relu_is_fused_with_its_convolution_and_the_parameters_stay():
     assert optimized.state_dict().keys() == fold_batch_norm(copy.deepcopy(rdn)).state_dict().keys()
 
 
+def test_every_convolution_of_an_optimized_network_is_one_onednn_primitive():
+    rdn = trained_like(RDN(mchan=1, matchability=True))
+    optimized = optimize_for_inference(rdn)
+    convolutions = [m for m in optimized.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert len(convolutions) == len([m for m in rdn.modules() if isinstance(m, torch.nn.Conv2d)])
+    assert all(isinstance(m, OneDNNConv) for m in convolutions)
+    plain = [m for m in convolutions if not isinstance(m, ConvReLU)]
+    assert len(plain) == 3 + 1 + 1  # FEN's three 2x2 layers, the fusion's last and the matchability head's last
+    assert optimized.state_dict().keys() == fold_batch_norm(copy.deepcopy(rdn)).state_dict().keys()
+
+
+def test_an_optimized_network_gives_the_same_bits_with_one_thread_and_with_two():
+    """``F.conv2d`` takes another kernel with one thread than with two, whose float sums round otherwise; the
+    threads that ``load_adapted_threads`` chooses must not change a descriptor or a matchability score."""
+    optimized = optimize_for_inference(trained_like(RDN(mchan=1, lattice=True, matchability=True)))
+    image = torch.rand(1, 3, 160, 224, generator=torch.Generator().manual_seed(0))
+    grid = grid_points(160, 224, 4).unsqueeze(0)
+    off_grid = torch.tensor([[[3.3, 7.1], [100.5, 80.25]]])
+    threads = torch.get_num_threads()
+    outputs = []
+    try:
+        for count in (1, 2):
+            torch.set_num_threads(count)
+            with torch.inference_mode():
+                maps = optimized.encode(image)
+                outputs.append(
+                    [
+                        optimized.describe(maps, grid),
+                        optimized.describe(maps, off_grid),
+                        optimized.matchability_at(maps, grid),
+                    ]
+                )
+    finally:
+        torch.set_num_threads(threads)
+    for one, two in zip(*outputs):
+        assert torch.equal(one, two)
+
+
+def test_onednn_convolution_equals_the_convolution_and_skips_what_it_is_told_to():
+    conv = torch.nn.Conv2d(8, 16, 3, padding=2, dilation=2)
+    wrapped = onednn_convolutions(torch.nn.Sequential(copy.deepcopy(conv)))[0]
+    assert type(wrapped) is OneDNNConv
+    image = torch.randn(2, 8, 23, 30).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        expected, output = conv(image), wrapped(image)
+    assert expected.lt(0).any() and (output - expected).abs().max() < 1e-5  # no ReLU
+    nested = torch.nn.Sequential(torch.nn.Sequential(torch.nn.Conv2d(3, 4, 1)), torch.nn.Conv2d(4, 4, 1))
+    onednn_convolutions(nested, skip=(torch.nn.Sequential,))  # the outer one is the module itself, not skipped
+    assert type(nested[0][0]) is torch.nn.Conv2d and type(nested[1]) is OneDNNConv
+
+
 @needs_compile
 def test_a_compiled_network_leaves_the_fusion_to_inductor():
     rdn = trained_like(RDN(mchan=1))
-    assert not any(isinstance(m, ConvReLU) for m in optimize_for_inference(rdn, compile=True).modules())
+    optimized = optimize_for_inference(rdn, compile=True)
+    assert not any(isinstance(m, ConvReLU) for m in optimized.modules())
+    assert all(type(m) is torch.nn.Conv2d for m in optimized.fen.modules() if isinstance(m, torch.nn.Conv2d))
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
