@@ -11,8 +11,10 @@ them and ``ONEDNN_MAX_CPU_ISA`` allows):
 - activations: ``uint8`` with one scale and zero point per layer, from the range that :func:`calibrate_int8`
   measured on images (the ``quantile`` and ``1 - quantile`` of the layer's outputs, widened to hold 0), so the zero
   padding of every convolution stays an exact 0;
-- the first convolution (3 channels: little work, and the least room for rounding) stays float32; its ReLU output,
-  scaled to the second layer's input, is rounded into ``uint8``;
+- the first convolution stays float32: with 27 weights an output channel it has the least room for rounding (in
+  int8, on the 8-bit image with ImageNet's standardisation folded into its weights, the default's lattice
+  descriptors fell to a mean cosine of 0.971 with float32's, from 0.998). Its ReLU output, scaled to the second
+  layer's input, is rounded into ``uint8``, in strips of rows on large images (:data:`_STRIP_BYTES`);
 - the last convolution returns float32, which FEN then normalises.
 
 The descriptors differ from float32 ones by rounding (``tests/models/test_int8.py`` bounds their cosine).
@@ -37,6 +39,10 @@ CALIBRATION_QUANTILE = 0.9999
 _WEIGHT_MAX = 63
 #: the most outputs a layer keeps for the quantiles (``torch.quantile``'s limit is 2**24), evenly strided
 _QUANTILE_SAMPLES = 4_000_000
+#: the largest float32 output of the first layer computed at once: glibc serves blocks above 32 MB with a fresh
+#: ``mmap`` on every call, paged in 4 kB at a time (:mod:`rdn_kornia.memory`), which took longer than the
+#: convolution itself; in strips of at most this size it reuses the heap
+_STRIP_BYTES = 16 * 2**20
 
 
 class _FirstLayer(NamedTuple):
@@ -212,12 +218,7 @@ def run(layers: list[_FirstLayer | _Layer], features: torch.Tensor) -> torch.Ten
     if features.device.type != "cpu":
         raise ValueError(f"int8 FEN runs on the CPU only, got an image on {features.device}: quantize(None) first")
     rows, columns = (_lattice_count(size, LATTICE_STRIDE) for size in features.shape[-2:])
-    first = layers[0]
-    features = features.float().contiguous(memory_format=torch.channels_last)
-    scaled = torch.ops.mkldnn._convolution_pointwise(
-        features, first.weight, first.bias, first.padding, [1, 1], [1, 1], 1, "relu", [], ""
-    )
-    quantized = scaled.clamp_max_(255).to(torch.uint8)  # ReLU'd and + 0.5: truncation rounds to nearest
+    quantized = _first_layer(layers[0], features.float().contiguous(memory_format=torch.channels_last))
     for layer in layers[1:]:
         quantized = torch.ops.onednn.qconv2d_pointwise(
             quantized, layer.input_scale, layer.input_zero_point, layer.weight, layer.weight_scales,
@@ -227,3 +228,31 @@ def run(layers: list[_FirstLayer | _Layer], features: torch.Tensor) -> torch.Ten
         if layer.crop:  # as FEN.lattice: output j is pixel 4 (j - 1) + 2
             quantized = quantized[..., 1 : rows + 1, 1 : columns + 1].contiguous(memory_format=torch.channels_last)
     return quantized
+
+
+def _first_layer(first: _FirstLayer, features: torch.Tensor) -> torch.Tensor:
+    """The float32 first convolution of a channels-last image :math:`(B, 3, H, W)`, rounded into the second layer's
+    ``uint8`` input :math:`(B, C, H, W)`: in strips of rows, each float32 output within :data:`_STRIP_BYTES`, where
+    the whole one would be larger (the same values: each output pixel is the same sum)."""
+    batch, _, height, width = features.shape
+    channels, _, kernel, _ = first.weight.shape
+    rows = max(1, _STRIP_BYTES // (batch * channels * width * 4))
+    if rows >= height:  # ReLU'd and + 0.5: truncation rounds to nearest
+        return _first_convolution(first, features, first.padding).clamp_max_(255).to(torch.uint8)
+    padding = first.padding[0]  # the rows' zero padding, written once; the columns' the convolution's own
+    padded = features.new_zeros(batch, features.shape[1], height + 2 * padding, width)
+    padded = padded.contiguous(memory_format=torch.channels_last)
+    padded[..., padding : padding + height, :] = features
+    quantized = torch.empty(batch, channels, height, width, dtype=torch.uint8, memory_format=torch.channels_last)
+    for top in range(0, height, rows):
+        bottom = min(top + rows, height)
+        strip = _first_convolution(first, padded[..., top : bottom + kernel - 1, :], [0, first.padding[1]])
+        quantized[..., top:bottom, :] = strip.clamp_max_(255)
+    return quantized
+
+
+def _first_convolution(first: _FirstLayer, features: torch.Tensor, padding: list[int]) -> torch.Tensor:
+    """:func:`pack`'s float32 first layer (its ReLU fused) with this ``padding``."""
+    return torch.ops.mkldnn._convolution_pointwise(
+        features, first.weight, first.bias, padding, [1, 1], [1, 1], 1, "relu", [], ""
+    )

@@ -115,6 +115,30 @@ def test_int8_tiles_equal_the_whole_image(photo):
     assert cosines(whole.movedim(1, -1), tiled.movedim(1, -1)).min() > 0.999
 
 
+@needs_int8
+@pytest.mark.parametrize("strip_bytes", [7 * 16 * 280 * 4, 16 * 280 * 4])  # strips of 7 rows, of 1 row
+def test_the_first_layer_in_strips_equals_the_whole_image(photo, monkeypatch, strip_bytes):
+    from rdn_kornia.models import int8
+
+    feature = RDNFeature.from_pretrained(int8=True)
+    fen = feature.descriptor.rdn.fen
+    first = fen._int8_layers[4][0]
+    image = fen._standardize(photo[..., :200, :280]).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        whole = int8._first_layer(first, image)
+        monkeypatch.setattr(int8, "_STRIP_BYTES", strip_bytes)
+        strips = int8._first_layer(first, image)
+    assert (
+        strips.shape == whole.shape
+        and strips.dtype == torch.uint8
+        and strips.is_contiguous(memory_format=torch.channels_last)
+    )
+    # the same sum at every pixel (a strip off by a row or without its padding changes most of them)
+    assert (strips.int() - whole.int()).abs().max() <= 1
+    assert strips.ne(whole).float().mean() < 1e-4
+    assert whole.float().mean() > 1  # not all zero
+
+
 def test_calibration_needs_images_and_eval_mode():
     fen = RDN(mchan=1, lattice=True).fen
     with pytest.raises(ValueError, match="eval mode"):
