@@ -10,6 +10,7 @@ from torch import nn
 from rdn_kornia import RDNFeature
 from rdn_kornia.geometry import grid_points
 from rdn_kornia.models import RDN
+from rdn_kornia.models.fen import TILE_SIZE
 from rdn_kornia.onnx_export import export_onnx
 from rdn_kornia.weights import load_rdn
 
@@ -81,7 +82,7 @@ def test_random_weights_dynamic_and_static(tmp_path, random_rdn):
     path = tmp_path / "rdn.onnx"
     dynamic = _session(export_onnx(random_rdn, path, *SIZES[0]))
     assert any(isinstance(module, nn.BatchNorm2d) for module in random_rdn.modules())  # a folded copy was exported
-    assert random_rdn.fen.tile_size == 1024
+    assert random_rdn.fen.tile_size == TILE_SIZE  # the export leaves the model's own setting
     for size in SIZES:
         for kind in ("grid", "subpixel"):
             _assert_parity(random_rdn, dynamic, size, kind)

@@ -9,7 +9,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["FEN", "LATTICE_STRIDE", "ConvReLU", "OneDNNConv", "lattice_samples", "load_r2d2_weights", "widen_fen"]
+__all__ = [
+    "FEN",
+    "LATTICE_STRIDE",
+    "TILE_SIZE",
+    "ConvReLU",
+    "OneDNNConv",
+    "lattice_samples",
+    "load_r2d2_weights",
+    "widen_fen",
+]
 
 # ImageNet statistics, as R2D2 normalises its input.
 _RGB_MEAN = (0.485, 0.456, 0.406)
@@ -39,6 +48,12 @@ _LATTICE_CONVS = (
 )
 
 
+#: FEN's default tile side in eval mode: a tile's float32 lattice output with its overlap, (B, 128, 255, 255), stays
+#: within the 32 MiB above which glibc maps every allocation afresh, paged in 4 kB at a time on every call
+#: (:mod:`rdn_kornia.memory`); a 1024-px tile's does not
+TILE_SIZE = 960
+
+
 class FEN(nn.Module):
     r"""Full-resolution L2-Net: every "stride 2" of L2-Net becomes a doubling of the dilation that follows.
 
@@ -58,7 +73,8 @@ class FEN(nn.Module):
     Args:
         mchan: width multiplier; 4 is R2D2's and the paper's.
         dim: output descriptor size.
-        tile_size: the side of the tiles (without overlap) in eval mode; ``None`` never tiles.
+        tile_size: the side of the tiles (without overlap) in eval mode (default :data:`TILE_SIZE`); ``None``
+            never tiles.
 
     Shape:
         - Input: :math:`(B, 3, H, W)` RGB or :math:`(B, 1, H, W)` grey, float in [0, 1].
@@ -73,7 +89,7 @@ class FEN(nn.Module):
 
     receptive_field: int = 51
 
-    def __init__(self, mchan: int = 4, dim: int = 128, tile_size: int | None = 1024) -> None:
+    def __init__(self, mchan: int = 4, dim: int = 128, tile_size: int | None = TILE_SIZE) -> None:
         super().__init__()
         if mchan < 1:
             raise ValueError(f"mchan must be >= 1, got {mchan}")

@@ -11,7 +11,7 @@ from torch import nn
 
 from ..checks import check_image, check_image_layout, check_points
 from ..geometry import grid_points, grid_shape
-from .fen import FEN, LATTICE_STRIDE, is_channels_last, lattice_samples
+from .fen import FEN, LATTICE_STRIDE, TILE_SIZE, is_channels_last, lattice_samples
 from .hffm import HFFM, interpolate_axis, lattice_interpolation, sample_upsampled, size_tensor
 from .matchability import MatchabilityHead
 
@@ -164,7 +164,7 @@ class RDN(nn.Module):
         self,
         mchan: int = 4,
         pool_sizes: tuple[int, ...] = (64, 32, 16, 8),
-        tile_size: int | None = 1024,
+        tile_size: int | None = TILE_SIZE,
         lattice: bool = False,
         fusion_dim: int = 128,
         matchability: bool = False,
