@@ -24,7 +24,7 @@ from bench_common import astronaut, cpu_name, parse_size, seconds
 from rdn_kornia import RDNFeature
 from rdn_kornia.geometry import grid_shape
 from rdn_kornia.models.fen import lattice_samples
-from rdn_kornia.models.int8 import pack
+from rdn_kornia.models.int8 import first_layer, pack
 from rdn_kornia.weights import DEFAULT_WEIGHTS, PRETRAINED
 
 
@@ -51,15 +51,11 @@ def fen_rows(feature: RDNFeature, image: torch.Tensor, repeats: int) -> list[tup
     first = layers[0]
     standardized = fen._standardize(image).float().contiguous(memory_format=torch.channels_last)
 
-    def first_layer() -> torch.Tensor:
-        scaled = torch.ops.mkldnn._convolution_pointwise(
-            standardized, first.weight, first.bias, first.padding, [1, 1], [1, 1], 1, "relu", [], ""
-        )
-        return scaled.clamp_max_(255).to(torch.uint8)
-
-    features = first_layer()
+    features = first_layer(first, standardized)
     macs = features.shape[-2] * features.shape[-1] * first.weight[0].numel() * first.weight.shape[0]
-    table = [("1 (float32, then rounded to uint8)", median_ms(first_layer, repeats), macs / 1e9)]
+    table = [
+        ("1 (float32, then rounded to uint8)", median_ms(lambda: first_layer(first, standardized), repeats), macs / 1e9)
+    ]
     for index, layer in enumerate(layers[1:], 2):
         output = int8_convolution(layer, features)
         kernel = layer.weight_scales.numel() * features.shape[1] * (2 if index >= 7 else 3) ** 2

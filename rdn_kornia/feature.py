@@ -177,8 +177,9 @@ class RDNDescriptor(nn.Module):
             AVX2 only) the first call refuses ``True`` with :class:`~rdn_kornia.cpu.Bf16Unsupported`.
             ``None``: on where this machine's CPU has native bf16 (:func:`native_bf16`, the default of
             :meth:`RDNFeature.from_pretrained`); :attr:`bf16` holds the choice made.
-        optimize: inference only: fold BatchNorm into the convolutions, fuse each ReLU with its convolution and use
-            channels-last memory (:func:`~rdn_kornia.models.optimize_for_inference`): the same descriptors, faster.
+        optimize: inference only: fold BatchNorm into the convolutions, run each convolution as one oneDNN primitive
+            (its ReLU fused; the same bits for any number of threads) and use channels-last memory
+            (:func:`~rdn_kornia.models.optimize_for_inference`): the same descriptors, faster.
         compile: with ``optimize``, also compile FEN with inductor (seconds per new image size).
         int8: with ``optimize``, run FEN in int8 on oneDNN (:meth:`~rdn_kornia.models.FEN.quantize`), with the
             activation ranges shipped for these weights (:func:`~rdn_kornia.weights.int8_calibration`), on images on

@@ -42,6 +42,12 @@ def fold_batch_norm(module: nn.Module) -> nn.Module:
     return module
 
 
+def _plain(module: nn.Module) -> bool:
+    """Whether ``module`` is a plain ``nn.Conv2d`` that a :class:`~rdn_kornia.models.fen.OneDNNConv` can replace
+    (zero padding given in pixels: oneDNN's primitive knows neither other padding modes nor ``"same"``)."""
+    return type(module) is nn.Conv2d and module.padding_mode == "zeros" and not isinstance(module.padding, str)
+
+
 def _onednn(conv: nn.Conv2d, kind: type[OneDNNConv]) -> OneDNNConv:
     """``conv`` as a ``kind`` that holds the same parameters (the same state dict)."""
     onednn = kind(
@@ -61,7 +67,7 @@ def fuse_conv_relu(module: nn.Module) -> nn.Module:
     for sequence in [m for m in module.modules() if isinstance(m, nn.Sequential)]:
         children = list(sequence.named_children())
         for index, (name, conv) in enumerate(children):
-            if type(conv) is not nn.Conv2d:
+            if not _plain(conv):
                 continue
             following = [child for _, child in children[index + 1 :]]
             after = next((child for child in following if not isinstance(child, nn.Identity)), None)
@@ -74,13 +80,13 @@ def fuse_conv_relu(module: nn.Module) -> nn.Module:
 
 
 def onednn_convolutions(module: nn.Module, skip: tuple[type[nn.Module], ...] = ()) -> nn.Module:
-    """Make every plain ``nn.Conv2d`` inside ``module`` (zero padding), but those inside modules of the types
-    ``skip``, a :class:`~rdn_kornia.models.fen.OneDNNConv` holding the same parameters, in place: the same outputs
-    to float rounding, and the same bits for any number of threads."""
+    """Make every plain ``nn.Conv2d`` inside ``module`` (zero padding in pixels), but those inside modules of the
+    types ``skip`` (``module`` itself included), a :class:`~rdn_kornia.models.fen.OneDNNConv` holding the same
+    parameters, in place: the same outputs to float rounding, and the same bits for any number of threads."""
+    if isinstance(module, skip):
+        return module
     for name, child in module.named_children():
-        if isinstance(child, skip):
-            continue
-        if type(child) is nn.Conv2d and child.padding_mode == "zeros":
+        if _plain(child):
             setattr(module, name, _onednn(child, OneDNNConv))
         else:
             onednn_convolutions(child, skip)

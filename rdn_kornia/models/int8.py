@@ -14,7 +14,7 @@ them and ``ONEDNN_MAX_CPU_ISA`` allows):
 - the first convolution stays float32: with 27 weights an output channel it has the least room for rounding (in
   int8, on the 8-bit image with ImageNet's standardisation folded into its weights, the default's lattice
   descriptors fell to a mean cosine of 0.971 with float32's, from 0.998). Its ReLU output, scaled to the second
-  layer's input, is rounded into ``uint8``, in strips of rows on large images (:data:`_STRIP_BYTES`);
+  layer's input, is rounded into ``uint8``, in strips of rows on large images (:func:`first_layer`);
 - the last convolution returns float32, which FEN then normalises.
 
 The descriptors differ from float32 ones by rounding (``tests/models/test_int8.py`` bounds their cosine).
@@ -31,7 +31,7 @@ from torch import nn
 from ..cpu import require_int8_support
 from .fen import _LATTICE_CONVS, FEN, LATTICE_STRIDE, ConvReLU, _lattice_count
 
-__all__ = ["CALIBRATION_QUANTILE", "calibrate_int8", "pack", "run"]
+__all__ = ["CALIBRATION_QUANTILE", "calibrate_int8", "first_layer", "pack", "run"]
 
 #: the share of each layer's outputs that its calibrated range holds, at either end (:func:`calibrate_int8`)
 CALIBRATION_QUANTILE = 0.9999
@@ -39,9 +39,10 @@ CALIBRATION_QUANTILE = 0.9999
 _WEIGHT_MAX = 63
 #: the most outputs a layer keeps for the quantiles (``torch.quantile``'s limit is 2**24), evenly strided
 _QUANTILE_SAMPLES = 4_000_000
-#: the largest float32 output of the first layer computed at once: glibc serves blocks above 32 MB with a fresh
-#: ``mmap`` on every call, paged in 4 kB at a time (:mod:`rdn_kornia.memory`), which took longer than the
-#: convolution itself; in strips of at most this size it reuses the heap
+#: glibc's largest mmap threshold: it serves every block above it with a fresh ``mmap``, paged in 4 kB at a time on
+#: every call (:mod:`rdn_kornia.memory`), which took longer than the first convolution itself; so a float32 first
+#: layer output above it is computed in strips of rows of at most :data:`_STRIP_BYTES`, which reuse the heap
+_MMAP_THRESHOLD = 32 * 2**20
 _STRIP_BYTES = 16 * 2**20
 
 
@@ -155,9 +156,14 @@ def pack(fen: FEN, ranges: Sequence[tuple[float, float]], lattice: bool) -> list
             "int8 needs a ReLU after FEN's first convolution and its range to start at 0 (its rounding into uint8 "
             f"relies on both), got the range {tuple(ranges[0])}"
         )
+    first, _ = convs[0]
+    if first.stride != (1, 1) or first.dilation != (1, 1) or 2 * first.padding[0] != first.kernel_size[0] - 1:
+        raise ValueError(
+            "int8 needs FEN's first convolution to keep the image's size (stride 1, dilation 1, padding of half its "
+            f"kernel: its strips of rows rely on it), got {first}"
+        )
     require_int8_support()
     quantizations = [_quantization(low, high) for low, high in ranges]
-    first, _ = convs[0]
     scale = quantizations[0][0]
 
     def geometry(index: int) -> tuple[int, int, int, bool]:
@@ -218,7 +224,7 @@ def run(layers: list[_FirstLayer | _Layer], features: torch.Tensor) -> torch.Ten
     if features.device.type != "cpu":
         raise ValueError(f"int8 FEN runs on the CPU only, got an image on {features.device}: quantize(None) first")
     rows, columns = (_lattice_count(size, LATTICE_STRIDE) for size in features.shape[-2:])
-    quantized = _first_layer(layers[0], features.float().contiguous(memory_format=torch.channels_last))
+    quantized = first_layer(layers[0], features.float().contiguous(memory_format=torch.channels_last))
     for layer in layers[1:]:
         quantized = torch.ops.onednn.qconv2d_pointwise(
             quantized, layer.input_scale, layer.input_zero_point, layer.weight, layer.weight_scales,
@@ -230,18 +236,20 @@ def run(layers: list[_FirstLayer | _Layer], features: torch.Tensor) -> torch.Ten
     return quantized
 
 
-def _first_layer(first: _FirstLayer, features: torch.Tensor) -> torch.Tensor:
-    """The float32 first convolution of a channels-last image :math:`(B, 3, H, W)`, rounded into the second layer's
-    ``uint8`` input :math:`(B, C, H, W)`: in strips of rows, each float32 output within :data:`_STRIP_BYTES`, where
-    the whole one would be larger (the same values: each output pixel is the same sum)."""
+def first_layer(first: _FirstLayer, features: torch.Tensor) -> torch.Tensor:
+    """:func:`pack`'s float32 first convolution of a channels-last image :math:`(B, 3, H, W)`, rounded into the
+    second layer's ``uint8`` input :math:`(B, C, H, W)`, as :func:`run` runs it: in strips of rows of at most
+    :data:`_STRIP_BYTES` of float32 output where the whole one would exceed :data:`_MMAP_THRESHOLD` (the same sum at
+    every pixel)."""
     batch, _, height, width = features.shape
     channels, _, kernel, _ = first.weight.shape
-    rows = max(1, _STRIP_BYTES // (batch * channels * width * 4))
-    if rows >= height:  # ReLU'd and + 0.5: truncation rounds to nearest
+    if batch * channels * height * width * 4 <= _MMAP_THRESHOLD:  # ReLU'd and + 0.5: truncation rounds to nearest
         return _first_convolution(first, features, first.padding).clamp_max_(255).to(torch.uint8)
+    rows = max(1, _STRIP_BYTES // (batch * channels * width * 4))
     padding = first.padding[0]  # the rows' zero padding, written once; the columns' the convolution's own
-    padded = features.new_zeros(batch, features.shape[1], height + 2 * padding, width)
-    padded = padded.contiguous(memory_format=torch.channels_last)
+    size = (batch, features.shape[1], height + 2 * padding, width)
+    padded = torch.empty(size, dtype=features.dtype, memory_format=torch.channels_last)
+    padded[..., :padding, :], padded[..., padding + height :, :] = 0, 0
     padded[..., padding : padding + height, :] = features
     quantized = torch.empty(batch, channels, height, width, dtype=torch.uint8, memory_format=torch.channels_last)
     for top in range(0, height, rows):

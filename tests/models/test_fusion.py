@@ -135,17 +135,34 @@ def test_an_optimized_network_gives_the_same_bits_with_one_thread_and_with_two()
         assert torch.equal(one, two)
 
 
-def test_onednn_convolution_equals_the_convolution_and_skips_what_it_is_told_to():
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_onednn_convolution_equals_the_convolution(dtype):
     conv = torch.nn.Conv2d(8, 16, 3, padding=2, dilation=2)
     wrapped = onednn_convolutions(torch.nn.Sequential(copy.deepcopy(conv)))[0]
     assert type(wrapped) is OneDNNConv
     image = torch.randn(2, 8, 23, 30).contiguous(memory_format=torch.channels_last)
-    with torch.inference_mode():
+    bf16 = dtype == torch.bfloat16
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         expected, output = conv(image), wrapped(image)
-    assert expected.lt(0).any() and (output - expected).abs().max() < 1e-5  # no ReLU
-    nested = torch.nn.Sequential(torch.nn.Sequential(torch.nn.Conv2d(3, 4, 1)), torch.nn.Conv2d(4, 4, 1))
-    onednn_convolutions(nested, skip=(torch.nn.Sequential,))  # the outer one is the module itself, not skipped
-    assert type(nested[0][0]) is torch.nn.Conv2d and type(nested[1]) is OneDNNConv
+    assert output.dtype == expected.dtype == dtype
+    assert expected.lt(0).any() and (output.float() - expected.float()).abs().max() < (2e-2 if bf16 else 1e-5)
+
+
+class _Kept(torch.nn.Sequential):
+    """A module type that ``onednn_convolutions`` is told to skip."""
+
+
+def test_onednn_convolutions_skip_what_they_are_told_to_and_what_onednn_cannot_pad():
+    kept, reflected, same = (
+        _Kept(torch.nn.Conv2d(3, 4, 1)),
+        torch.nn.Conv2d(4, 4, 3, padding=1),
+        torch.nn.Conv2d(4, 4, 3),
+    )
+    reflected.padding_mode, same.padding = "reflect", "same"
+    network = onednn_convolutions(torch.nn.Sequential(kept, torch.nn.Conv2d(4, 4, 1), reflected, same), (_Kept,))
+    assert [type(m) for m in network] == [_Kept, OneDNNConv, torch.nn.Conv2d, torch.nn.Conv2d]
+    assert type(kept[0]) is torch.nn.Conv2d
+    assert type(onednn_convolutions(kept, (_Kept,))[0]) is torch.nn.Conv2d  # the module itself is skipped too
 
 
 @needs_compile
@@ -154,6 +171,7 @@ def test_a_compiled_network_leaves_the_fusion_to_inductor():
     optimized = optimize_for_inference(rdn, compile=True)
     assert not any(isinstance(m, ConvReLU) for m in optimized.modules())
     assert all(type(m) is torch.nn.Conv2d for m in optimized.fen.modules() if isinstance(m, torch.nn.Conv2d))
+    assert all(type(m) is OneDNNConv for m in optimized.hffm.modules() if isinstance(m, torch.nn.Conv2d))
 
 
 @pytest.mark.parametrize("dtype", DTYPES)

@@ -116,27 +116,32 @@ def test_int8_tiles_equal_the_whole_image(photo):
 
 
 @needs_int8
-@pytest.mark.parametrize("strip_bytes", [7 * 16 * 280 * 4, 16 * 280 * 4])  # strips of 7 rows, of 1 row
-def test_the_first_layer_in_strips_equals_the_whole_image(photo, monkeypatch, strip_bytes):
+@pytest.mark.parametrize(("batch", "rows"), [(1, 7), (1, 1), (2, 3)])
+def test_the_first_layer_in_strips_equals_the_whole_image(photo, monkeypatch, batch, rows):
     from rdn_kornia.models import int8
 
-    feature = RDNFeature.from_pretrained(int8=True)
-    fen = feature.descriptor.rdn.fen
+    fen = RDNFeature.from_pretrained(int8=True).descriptor.rdn.fen
     first = fen._int8_layers[4][0]
-    image = fen._standardize(photo[..., :200, :280]).contiguous(memory_format=torch.channels_last)
+    image = fen._standardize(photo[..., :200, :280].expand(batch, -1, -1, -1))
+    image = image.contiguous(memory_format=torch.channels_last)
     with torch.inference_mode():
-        whole = int8._first_layer(first, image)
-        monkeypatch.setattr(int8, "_STRIP_BYTES", strip_bytes)
-        strips = int8._first_layer(first, image)
-    assert (
-        strips.shape == whole.shape
-        and strips.dtype == torch.uint8
-        and strips.is_contiguous(memory_format=torch.channels_last)
-    )
-    # the same sum at every pixel (a strip off by a row or without its padding changes most of them)
+        whole = int8.first_layer(first, image)
+        monkeypatch.setattr(int8, "_MMAP_THRESHOLD", 0)  # strips at any size
+        monkeypatch.setattr(int8, "_STRIP_BYTES", rows * batch * first.weight.shape[0] * 280 * 4)
+        strips = int8.first_layer(first, image)
+    assert strips.shape == whole.shape and strips.dtype == torch.uint8
+    assert strips.is_contiguous(memory_format=torch.channels_last)
+    # the same sum at every pixel, to a rounding step (a strip off by a row or without its padding changes most)
     assert (strips.int() - whole.int()).abs().max() <= 1
     assert strips.ne(whole).float().mean() < 1e-4
     assert whole.float().mean() > 1  # not all zero
+
+
+def test_int8_refuses_a_first_layer_that_changes_the_image_size():
+    rdn = optimize_for_inference(trained_like(RDN(mchan=1, lattice=True)))
+    rdn.fen.ops[0].padding = (0, 0)
+    with pytest.raises(ValueError, match="first convolution to keep the image's size"):
+        rdn.fen.quantize(((0.0, 1.0),) * 8)
 
 
 def test_calibration_needs_images_and_eval_mode():
