@@ -1,10 +1,10 @@
 """Host and device memory: how much a computation may allocate (:func:`available_memory`, and the error of one
 refused before it allocates), and host-memory reuse for CPU inference, an explicit opt-in.
 
-By default glibc serves every allocation above 32 MB with a fresh ``mmap`` and returns it to the kernel when the
-tensor is freed, so each full-resolution activation of FEN is paged in (one fault and one zeroed 4-kB page at a
-time) on every call (``benchmarks/extraction.py`` times both settings). Keeping freed memory in the heap, as
-inference runtimes keep an arena (ONNX Runtime's CPU arena, jemalloc / tcmalloc as PyTorch's tuning guide
+By default glibc serves every allocation above :data:`MMAP_THRESHOLD_MAX` with a fresh ``mmap`` and returns it to
+the kernel when the tensor is freed, so each full-resolution activation of FEN is paged in (one fault and one zeroed
+4-kB page at a time) on every call (``benchmarks/extraction.py`` times both settings). Keeping freed memory in the
+heap, as inference runtimes keep an arena (ONNX Runtime's CPU arena, jemalloc / tcmalloc as PyTorch's tuning guide
 recommends), lets the next extraction reuse it.
 
 That setting is process-wide and glibc-only (Linux); elsewhere these functions do nothing and say so. No library
@@ -23,6 +23,7 @@ import torch
 __all__ = [
     "FALLBACK_MEMORY",
     "MAX_KEPT_BYTES",
+    "MMAP_THRESHOLD_MAX",
     "InsufficientMemoryError",
     "available_memory",
     "keep_freed_memory",
@@ -39,6 +40,10 @@ _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4
 #: the most free memory at the top of the heap that :func:`keep_freed_memory` keeps (mallopt takes a C int)
 MAX_KEPT_BYTES = 2**31 - 1
+#: glibc's largest mmap threshold on 64-bit (``DEFAULT_MMAP_THRESHOLD_MAX``): by default every block above it is a
+#: fresh ``mmap``, paged in 4 kB at a time, on every call; a block within it is served from the heap once freed
+#: blocks of its size have raised the threshold
+MMAP_THRESHOLD_MAX = 32 * 2**20
 
 
 class InsufficientMemoryError(MemoryError, ValueError):

@@ -49,8 +49,8 @@ _LATTICE_CONVS = (
 
 
 #: FEN's default tile side in eval mode: a tile's float32 lattice output with its overlap, (1, 128, 254, 254) for
-#: one image, stays within the 32 MiB above which glibc maps every allocation afresh, paged in 4 kB at a time on every
-#: call (:mod:`rdn_kornia.memory`); a 1024-px tile's does not
+#: one image, stays within :data:`~rdn_kornia.memory.MMAP_THRESHOLD_MAX` (32 MiB), above which glibc maps every
+#: allocation afresh on every call; a 1024-px tile's does not
 TILE_SIZE = 960
 
 

@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from ..cpu import require_int8_support
+from ..memory import MMAP_THRESHOLD_MAX
 from .fen import _LATTICE_CONVS, FEN, LATTICE_STRIDE, ConvReLU, _lattice_count
 
 __all__ = ["CALIBRATION_QUANTILE", "calibrate_int8", "first_layer", "pack", "run"]
@@ -39,10 +40,9 @@ CALIBRATION_QUANTILE = 0.9999
 _WEIGHT_MAX = 63
 #: the most outputs a layer keeps for the quantiles (``torch.quantile``'s limit is 2**24), evenly strided
 _QUANTILE_SAMPLES = 4_000_000
-#: glibc's largest mmap threshold: it serves every block above it with a fresh ``mmap``, paged in 4 kB at a time on
-#: every call (:mod:`rdn_kornia.memory`), which took longer than the first convolution itself; so a float32 first
-#: layer output above it is computed in strips of rows of at most :data:`_STRIP_BYTES`, which reuse the heap
-_MMAP_THRESHOLD = 32 * 2**20
+#: the float32 first layer's output computed at once where the whole one would pass glibc's
+#: :data:`~rdn_kornia.memory.MMAP_THRESHOLD_MAX`, whose fresh pages on every call took longer than the convolution
+#: itself: strips of rows this size reuse the heap
 _STRIP_BYTES = 16 * 2**20
 
 
@@ -239,11 +239,11 @@ def run(layers: list[_FirstLayer | _Layer], features: torch.Tensor) -> torch.Ten
 def first_layer(first: _FirstLayer, features: torch.Tensor) -> torch.Tensor:
     """:func:`pack`'s float32 first convolution of a channels-last image :math:`(B, 3, H, W)`, rounded into the
     second layer's ``uint8`` input :math:`(B, C, H, W)`, as :func:`run` runs it: in strips of rows of at most
-    :data:`_STRIP_BYTES` of float32 output where the whole one would exceed :data:`_MMAP_THRESHOLD` (the same sum at
-    every pixel)."""
+    :data:`_STRIP_BYTES` of float32 output where the whole one would exceed
+    :data:`~rdn_kornia.memory.MMAP_THRESHOLD_MAX` (the same sum at every pixel)."""
     batch, _, height, width = features.shape
     channels, _, kernel, _ = first.weight.shape
-    if batch * channels * height * width * 4 <= _MMAP_THRESHOLD:  # ReLU'd and + 0.5: truncation rounds to nearest
+    if batch * channels * height * width * 4 <= MMAP_THRESHOLD_MAX:  # ReLU'd and + 0.5: truncation rounds to nearest
         return _first_convolution(first, features, first.padding).clamp_max_(255).to(torch.uint8)
     rows = max(1, _STRIP_BYTES // (batch * channels * width * 4))
     padding = first.padding[0]  # the rows' zero padding, written once; the columns' the convolution's own

@@ -126,7 +126,7 @@ def test_the_first_layer_in_strips_equals_the_whole_image(photo, monkeypatch, ba
     image = image.contiguous(memory_format=torch.channels_last)
     with torch.inference_mode():
         whole = int8.first_layer(first, image)
-        monkeypatch.setattr(int8, "_MMAP_THRESHOLD", 0)  # strips at any size
+        monkeypatch.setattr(int8, "MMAP_THRESHOLD_MAX", 0)  # strips at any size
         monkeypatch.setattr(int8, "_STRIP_BYTES", rows * batch * first.weight.shape[0] * 280 * 4)
         strips = int8.first_layer(first, image)
     assert strips.shape == whole.shape and strips.dtype == torch.uint8
